@@ -1,0 +1,33 @@
+# The two commands of the README: `make demo` and `make test`. Both bootstrap .venv (Python 3.12) themselves.
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+# First Python 3.12 found: on PATH, else a pyenv install.
+PYTHON312 ?= $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/bin/python3.12; do \
+	command -v $$p >/dev/null 2>&1 && $$p -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null \
+	&& { command -v $$p; break; }; done)
+OUT ?= outputs/demo
+PYTEST_ARGS ?=
+
+.PHONY: venv test demo bench clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -n "$(PYTHON312)" || { echo "make: no Python 3.12 found (install it, or pass PYTHON312=/path/to/python3.12)" >&2; exit 1; }
+	@test -x $(PY) || $(PYTHON312) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[test]"
+	@touch $@
+
+test: $(STAMP)
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+demo: $(STAMP)
+	$(PY) -m lerobot_maseil.demos.changepoint --out $(OUT)
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_moca.py --out benchmarks/results
+
+clean:
+	rm -rf $(VENV) outputs .pytest_cache

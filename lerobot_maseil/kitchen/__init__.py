@@ -1,0 +1,1 @@
+"""Franka Kitchen for LeRobot: subtask definitions, env, datasets and scripted expert."""

@@ -1,0 +1,157 @@
+"""Franka Kitchen subtasks: names, where each object sits in the state, its goal, and the D4RL completion rule.
+
+The single source of truth for every kitchen module (env wrapper, dataset converter, scripted expert,
+evaluation). Indices are into the 30-dim D4RL state = robot joint positions (9) + object joint
+positions (21), which is also the layout of MuJoCo's `qpos` in gymnasium-robotics FrankaKitchen-v1
+(robot qpos at v1 observation[0:9], object qpos at v1 observation[18:39]).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+# The 7 subtasks in a fixed order: a subtask's index in this tuple is its id in every dataset column.
+SUBTASKS: tuple[str, ...] = (
+    "microwave",
+    "kettle",
+    "bottom burner",
+    "top burner",
+    "light switch",
+    "slide cabinet",
+    "hinge cabinet",
+)
+
+# Object joints of each subtask, as indices into the 30-dim D4RL state (robot 0:9, objects 9:30).
+SUBTASK_STATE_INDICES: dict[str, tuple[int, ...]] = {
+    "bottom burner": (11, 12),
+    "top burner": (15, 16),
+    "light switch": (17, 18),
+    "slide cabinet": (19,),
+    "hinge cabinet": (20, 21),
+    "microwave": (22,),
+    "kettle": (23, 24, 25, 26, 27, 28, 29),
+}
+
+# Goal joint values of each subtask (D4RL / gymnasium-robotics OBS_ELEMENT_GOALS).
+SUBTASK_GOALS: dict[str, tuple[float, ...]] = {
+    "bottom burner": (-0.88, -0.01),
+    "top burner": (-0.92, -0.01),
+    "light switch": (-0.69, -0.05),
+    "slide cabinet": (0.37,),
+    "hinge cabinet": (0.0, 1.45),
+    "microwave": (-0.75,),
+    "kettle": (-0.23, 0.75, 1.62, 0.99, 0.0, 0.0, -0.06),
+}
+
+# D4RL completion rule: a subtask is done when its joints are within this L2 distance of the goal.
+COMPLETION_THRESHOLD = 0.3
+
+ROBOT_QPOS_DIM = 9
+OBJECT_QPOS_DIM = 21
+STATE_DIM = ROBOT_QPOS_DIM + OBJECT_QPOS_DIM  # 30
+GOAL_DIM = STATE_DIM  # the goal uses the state's layout, zeros outside the task's objects
+
+# The four task orders of the shared human demos, and the paper's three evaluation orders.
+NAMED_TASK_ORDERS: dict[str, tuple[str, ...]] = {
+    "MBLS": ("microwave", "bottom burner", "light switch", "slide cabinet"),
+    "MKSH": ("microwave", "kettle", "slide cabinet", "hinge cabinet"),
+    "MKTL": ("microwave", "kettle", "top burner", "light switch"),
+    "KBLH": ("kettle", "bottom burner", "light switch", "hinge cabinet"),
+}
+PAPER_EVAL_ORDERS: tuple[str, ...] = ("MBLS", "MKSH", "MKTL")
+
+
+def validate_task_order(task_order: Sequence[str]) -> tuple[str, ...]:
+    """Return `task_order` as a tuple, raising ValueError for an empty order, unknown names or repeats."""
+    order = tuple(task_order)
+    if not order:
+        raise ValueError("task_order: expected at least one subtask, got an empty list")
+    unknown = [name for name in order if name not in SUBTASK_GOALS]
+    if unknown:
+        raise ValueError(f"task_order: unknown subtask(s) {unknown}; known subtasks are {list(SUBTASKS)}")
+    if len(set(order)) != len(order):
+        raise ValueError(f"task_order: each subtask may appear once, got {list(order)}")
+    return order
+
+
+def resolve_task_order(name_or_order: str | Sequence[str]) -> tuple[str, ...]:
+    """A named order ('MBLS') or a comma-separated / explicit list of subtask names, validated."""
+    if isinstance(name_or_order, str):
+        if name_or_order in NAMED_TASK_ORDERS:
+            return NAMED_TASK_ORDERS[name_or_order]
+        return validate_task_order([part.strip() for part in name_or_order.split(",") if part.strip()])
+    return validate_task_order(name_or_order)
+
+
+def goal_vector(task_order: Sequence[str]) -> np.ndarray:
+    """The 30-dim goal of a task order: each subtask's goal values at its object indices, zeros elsewhere."""
+    goal = np.zeros(GOAL_DIM, dtype=np.float32)
+    for name in validate_task_order(task_order):
+        goal[list(SUBTASK_STATE_INDICES[name])] = SUBTASK_GOALS[name]
+    return goal
+
+
+def subtask_distance(state: np.ndarray, name: str) -> np.ndarray:
+    """L2 distance of the subtask's object joints to their goal; `state` is (..., 30), result (...)."""
+    state = np.asarray(state)
+    if state.shape[-1] != STATE_DIM:
+        raise ValueError(f"state: expected last dimension {STATE_DIM} (robot 9 + objects 21), got {state.shape}")
+    joints = state[..., list(SUBTASK_STATE_INDICES[name])]
+    return np.linalg.norm(joints - np.asarray(SUBTASK_GOALS[name]), axis=-1)
+
+
+def subtask_completed(state: np.ndarray, name: str) -> np.ndarray:
+    """D4RL rule: True where the subtask's object joints are within COMPLETION_THRESHOLD of the goal."""
+    return subtask_distance(state, name) < COMPLETION_THRESHOLD
+
+
+class OrderedProgress:
+    """Online ordered-prefix score of a task order (the kitchen score, max len(order)).
+
+    Subtask i is credited at the first step after subtask i-1 was credited where it is complete. A subtask
+    that is already complete when its predecessor is credited (done out of order and left done) is not
+    credited until it is undone and done again: out-of-order completion scores less.
+    """
+
+    def __init__(self, task_order: Sequence[str]):
+        self.task_order = validate_task_order(task_order)
+        self.reset()
+
+    def reset(self) -> None:
+        self.score = 0
+        self.completion_steps: list[int] = []
+        self._step = 0
+        self._armed = True  # the next subtask was incomplete at (or after) its predecessor's credit
+
+    def update(self, state: np.ndarray) -> int:
+        """Advance with the 30-dim state after one env step; returns the score so far."""
+        while self.score < len(self.task_order):
+            done = bool(subtask_completed(state, self.task_order[self.score]))
+            if not done:
+                self._armed = True
+                break
+            if not self._armed:
+                break
+            self.score += 1
+            self.completion_steps.append(self._step)
+            # The subtask after it must be seen incomplete from here on before it can count.
+            self._armed = False
+        self._step += 1
+        return self.score
+
+    @property
+    def is_success(self) -> bool:
+        return self.score == len(self.task_order)
+
+
+def ordered_score(states: np.ndarray, task_order: Sequence[str]) -> tuple[int, list[int]]:
+    """Score of a whole (T, 30) state trajectory: (ordered-prefix score, step at which each was credited)."""
+    states = np.asarray(states)
+    if states.ndim != 2 or states.shape[1] != STATE_DIM:
+        raise ValueError(f"states: expected shape (T, {STATE_DIM}), got {states.shape}")
+    progress = OrderedProgress(task_order)
+    for state in states:
+        progress.update(state)
+    return progress.score, list(progress.completion_steps)
