@@ -9,6 +9,7 @@ positions (21), which is also the layout of MuJoCo's `qpos` in gymnasium-robotic
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -155,3 +156,28 @@ def ordered_score(states: np.ndarray, task_order: Sequence[str]) -> tuple[int, l
     for state in states:
         progress.update(state)
     return progress.score, list(progress.completion_steps)
+
+
+@dataclass(frozen=True)
+class KitchenEpisode:
+    """One demonstration in the D4RL layout, whatever its source (human teleop or the scripted expert).
+
+    states[t] is the 30-dim state (robot qpos 9 + object qpos 21) observed before actions[t] was applied.
+    The goal is not stored: it follows from `task_order` (`goal_vector`).
+    """
+
+    states: np.ndarray  # (T, 30) float32
+    actions: np.ndarray  # (T, 9) float32, joint-velocity commands in [-1, 1]
+    task_order: tuple[str, ...]
+    source: str  # "human" or "scripted"
+
+    def __post_init__(self):
+        if self.states.ndim != 2 or self.states.shape[1] != STATE_DIM:
+            raise ValueError(f"states: expected shape (T, {STATE_DIM}), got {self.states.shape}")
+        if self.actions.shape != (self.states.shape[0], ROBOT_QPOS_DIM):
+            raise ValueError(f"actions: expected shape ({self.states.shape[0]}, {ROBOT_QPOS_DIM}), got {self.actions.shape}")
+        if self.states.shape[0] < 2:
+            raise ValueError(f"episode too short: {self.states.shape[0]} steps, need at least 2")
+        if not (np.isfinite(self.states).all() and np.isfinite(self.actions).all()):
+            raise ValueError("states/actions: contain NaN or inf")
+        object.__setattr__(self, "task_order", validate_task_order(self.task_order))
