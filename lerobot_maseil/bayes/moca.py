@@ -1,0 +1,367 @@
+"""MOCA: Bayesian online changepoint detection over run lengths, with ALPaCA as the predictive model.
+
+Run length r_t = number of points of the current segment seen before step t, r in {0..R-1}; the last bin
+absorbs (it means "R-1 or more", with statistics of the last R-1 points). Hypothesis r at step t carries the
+ALPaCA statistics of the points t-r..t-1 only. With hazard lambda (iid Bernoulli changepoints):
+
+    ll[t, r]   = log p(y_t | x_t, eta_{t-1}[r])                  run-length predictive, (B, T, R)
+    loss_t     = -logsumexp_r(ll[t, r] + log b_t(r))              -log p(y_t | y_{1:t-1})
+    post_t(r)  = softmax_r(ll[t, r] + log b_t(r))                 p(r_t = r | y_{1:t})
+    b_{t+1}(0) = lambda,  b_{t+1}(r+1) = (1 - lambda) post_t(r),  b_{t+1}(R-1) += (1 - lambda) post_t(R-1)
+
+sum_t loss_t = -log p(y_{1:T} | x_{1:T}) exactly when R >= T. The run-length predictive has two
+implementations with the same result:
+
+- "recursive": the filter's own form, Sherman-Morrison updates of every hypothesis, shifted each step.
+- "banded": all (t, r) at once. In the whitened basis psi = C^T phi (P0 = C C^T), the points of the segment
+  that starts at d have prior covariance sigma_k^2 (I + Psi Psi^T), and the Cholesky factor L of that
+  R x R matrix holds the chain rule of the whole segment: the predictive variance of its i-th point given the
+  i before it is sigma_k^2 L_ii^2 and L^{-1} (Y - Phi K0) are its standardised innovations. One batched
+  Cholesky per segment start gives every run length, with no prefix-sum cancellation.
+- "blocked" (default, fastest): C steps at a time. The C new points are the same for every hypothesis, so
+  the block's joint predictive under hypothesis d is N(Phi K_d, sigma_k^2 (I + Phi P_d Phi^T)); a C x C
+  Cholesky of it gives the block's chain rule, and the same factor gives the rank-C (Woodbury) update
+  P_d <- P_d - V^T V, K_d <- K_d + V^T u with V = L^{-1} Phi P_d, u = L^{-1} (Y - Phi K_d). The heavy
+  work is GEMMs over all hypotheses at once, and P is read and written once per block, not once per step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from . import alpaca
+from ._validate import LOG_ZERO, check_prefix_mask, check_tensor
+
+PredictiveMethod = Literal["blocked", "banded", "recursive"]
+DEFAULT_BLOCK_SIZE = 16
+
+
+def _check_sequence(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int) -> None:
+    n_phi, n_y = prior.mean.shape[-2:]
+    if prior.mean.ndim != 2:
+        raise ValueError(f"prior: expected a single-head prior (n_phi, n_y), got mean {tuple(prior.mean.shape)}")
+    check_tensor("phi", phi, shape=(None, None, n_phi))
+    check_tensor("y", y, shape=(None, None, n_y))
+    if phi.ndim != 3 or y.ndim != 3 or phi.shape[:2] != y.shape[:2]:
+        raise ValueError(f"phi, y: expected (B, T, n_phi) and (B, T, n_y), got {tuple(phi.shape)} and {tuple(y.shape)}")
+    if phi.dtype != y.dtype or phi.dtype != prior.mean.dtype:
+        raise ValueError(f"dtype mismatch: phi {phi.dtype}, y {y.dtype}, prior {prior.mean.dtype}")
+    if max_run_length < 2:
+        raise ValueError(f"max_run_length: expected >= 2, got {max_run_length}")
+
+
+def window_to_time(ll_window: Tensor) -> Tensor:
+    """Re-index (B, D, R) [segment start d, offset i] to (B, T, R) [step t = d + i, run length i]; r > t -> 0."""
+    _, steps, runs = ll_window.shape
+    t = torch.arange(steps, device=ll_window.device)[:, None]
+    r = torch.arange(runs, device=ll_window.device)[None, :]
+    start = (t - r).clamp(min=0).expand(ll_window.shape[0], steps, runs)
+    return torch.where(r <= t, ll_window.gather(1, start), torch.zeros((), dtype=ll_window.dtype))
+
+
+def time_to_window(ll_time: Tensor) -> Tensor:
+    """Inverse of window_to_time: (B, T, R) [t, r] to (B, T, R) [d, i] with t = d + i; past the end -> 0."""
+    _, steps, runs = ll_time.shape
+    d = torch.arange(steps, device=ll_time.device)[:, None]
+    i = torch.arange(runs, device=ll_time.device)[None, :]
+    t = d + i
+    step = t.clamp(max=steps - 1).expand(ll_time.shape[0], steps, runs)
+    picked = ll_time.gather(1, step)
+    return torch.where(t < steps, picked, torch.zeros((), dtype=ll_time.dtype))
+
+
+def _segment_chain_rule(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int) -> Tensor:
+    """Banded form, window index: out[b, d, i] = log p(y_{d+i} | x_{d+i}, points d..d+i-1), (B, T, R)."""
+    batch, steps, _ = phi.shape
+    runs = max_run_length
+    psi = phi @ prior.cov_cholesky  # rows psi_t^T = phi_t^T C, (B, T, n_phi)
+    residual = y - phi @ prior.mean  # e_t = y_t - K0^T phi_t, (B, T, n_y)
+    # Zero padding past the end: a zero point is uninformative and never enters earlier rows of a window.
+    psi = F.pad(psi, (0, 0, 0, runs - 1))  # (B, T + R - 1, n_phi)
+    residual = F.pad(residual, (0, 0, 0, runs - 1))
+    gram = psi @ psi.transpose(-1, -2)  # psi_i . psi_j, (B, T', T'), T' = T + R - 1
+    index = torch.arange(steps, device=phi.device)[:, None] + torch.arange(runs, device=phi.device)[None, :]
+    window_gram = gram[:, index[:, :, None], index[:, None, :]]  # (B, T, R, R): segment from d, points d..d+R-1
+    eye = torch.eye(runs, dtype=phi.dtype, device=phi.device)
+    chol = torch.linalg.cholesky(window_gram + eye)  # L, (B, T, R, R)
+    window_residual = residual[:, index]  # (B, T, R, n_y)
+    innovation = torch.linalg.solve_triangular(chol, window_residual, upper=False)  # standardised, (B, T, R, n_y)
+    log_scale = chol.diagonal(dim1=-2, dim2=-1).log()  # log L_ii = 0.5 log s, (B, T, R)
+    noise_var = prior.noise_var
+    return -0.5 * (alpaca.LOG_2PI + noise_var.log() + innovation.square() / noise_var).sum(-1) - y.shape[-1] * log_scale
+
+
+def _recursive_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int) -> Tensor:
+    """Recursive form, time index: out[b, t, r] = log p(y_t | x_t, eta_{t-1}[r]), (B, T, R)."""
+    batch, steps, _ = phi.shape
+    eta0 = alpaca.prior_stats(prior)
+    shape = (batch, max_run_length)
+    # eta[r] for every hypothesis; at t = 0 only r = 0 is reachable, the others hold the prior too.
+    stats = alpaca.Stats(eta0.cov.expand(*shape, -1, -1), eta0.natural_mean.expand(*shape, -1, -1))
+    prior_cov, prior_natural = eta0.cov.expand(batch, 1, -1, -1), eta0.natural_mean.expand(batch, 1, -1, -1)
+    out = []
+    for t in range(steps):
+        phi_t = phi[:, t, None, :].expand(*shape, -1)  # (B, R, n_phi)
+        y_t = y[:, t, None, :].expand(*shape, -1)
+        out.append(alpaca.log_predictive_prob(stats, prior.noise_var, phi_t, y_t))  # (B, R)
+        grown = alpaca.recursive_update(stats, phi_t, y_t)
+        # Shift: r + 1 <- update(r); r = 0 restarts from the prior; the oldest (R-1) statistics drop out.
+        stats = alpaca.Stats(
+            torch.cat([prior_cov, grown.cov[:, :-1]], 1), torch.cat([prior_natural, grown.natural_mean[:, :-1]], 1)
+        )
+    ll = torch.stack(out, 1)
+    runs = torch.arange(max_run_length, device=phi.device)
+    reachable = runs[None, :] <= torch.arange(steps, device=phi.device)[:, None]
+    return torch.where(reachable, ll, torch.zeros((), dtype=ll.dtype))
+
+
+def _blocked_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, block: int) -> Tensor:
+    """Blocked form, time index: out[b, t, r] = log p(y_t | x_t, the r points before t), (B, T, R)."""
+    batch, steps, n_phi = phi.shape
+    n_y = y.shape[-1]
+    runs = max_run_length
+    n_blocks = -(-steps // block)
+    pad = n_blocks * block - steps
+    phi, y = F.pad(phi, (0, 0, 0, pad)), F.pad(y, (0, 0, 0, pad))  # zero points are uninformative
+    device, dtype = phi.device, phi.dtype
+    # Hypotheses touched by a block starting at t0: segment starts d = t0-R+1 .. t0+C-1, oldest first. The
+    # first R-1 carry statistics from earlier blocks; the last C start inside the block (at the prior) and
+    # see only the block's points from their start on.
+    n_hyp = runs - 1 + block
+    step_in_block = torch.arange(block, device=device)
+    start_in_block = torch.arange(n_hyp, device=device) - (runs - 1)  # d - t0
+    visible = (step_in_block[None, :] >= start_in_block[:, None]).to(dtype)  # (H, C)
+    # Where each (step j, run length r) of the block reads from: hypothesis index j - r + R - 1.
+    gather_hyp = step_in_block[:, None] - torch.arange(runs, device=device)[None, :] + runs - 1  # (C, R)
+    gather_step = step_in_block[:, None].expand(block, runs)
+    carried = runs - 1
+    # Layouts chosen so that every product over hypotheses is a reshape + one GEMM, never a permute copy:
+    # P_d is symmetric, so P_d Phi^T = (Phi P_d)^T; the mean is stored transposed, K_d^T.
+    cov = prior.cov.expand(batch, carried, n_phi, n_phi).contiguous()  # P_d, (B, R-1, n_phi, n_phi)
+    mean_t = prior.mean.transpose(-1, -2).expand(batch, carried, n_y, n_phi).contiguous()  # K_d^T, (B, R-1, n_y, n_phi)
+    eye = torch.eye(block, dtype=dtype, device=device)
+    log_norm = -0.5 * (alpaca.LOG_2PI + prior.noise_var.log()).sum()
+    visible_new = visible[carried:, None, :]  # (C, 1, C): new hypothesis d sees block steps >= d
+    out = []
+    for k in range(n_blocks):
+        phi_blk_t = phi[:, k * block : (k + 1) * block].transpose(1, 2)  # Phi^T, (B, n_phi, C), shared by all
+        y_blk_t = y[:, k * block : (k + 1) * block].transpose(1, 2)  # Y^T, (B, n_y, C)
+        # Carried hypotheses see the whole block; the C new ones share the prior, so P0 Phi^T is computed once.
+        cov_phi = torch.cat(
+            [
+                (cov.view(batch, carried * n_phi, n_phi) @ phi_blk_t).view(batch, carried, n_phi, block),
+                visible_new * (prior.cov @ phi_blk_t)[:, None],
+            ],
+            1,
+        )  # P_d Phi_d^T, (B, H, n_phi, C)
+        predicted_t = torch.cat(
+            [
+                (mean_t.view(batch, carried * n_y, n_phi) @ phi_blk_t).view(batch, carried, n_y, block),
+                (prior.mean.transpose(-1, -2) @ phi_blk_t)[:, None].expand(-1, block, -1, -1),
+            ],
+            1,
+        )  # (Phi K_d)^T, (B, H, n_y, C)
+        phi_vis = visible[None, :, :, None] * phi_blk_t.transpose(1, 2)[:, None]  # Phi_d, (B, H, C, n_phi)
+        block_cov = eye + phi_vis @ cov_phi  # I + Phi_d P_d Phi_d^T, (B, H, C, C)
+        chol = torch.linalg.cholesky(block_cov)  # L, (B, H, C, C)
+        chol_inv = torch.linalg.solve_triangular(chol, eye, upper=False)  # L^{-1}
+        residual_t = visible[None, :, None, :] * (y_blk_t[:, None] - predicted_t)  # E_d^T, (B, H, n_y, C)
+        innovation_t = residual_t @ chol_inv.transpose(-1, -2)  # u^T = (L^{-1} E)^T, (B, H, n_y, C)
+        diag = chol.diagonal(dim1=-2, dim2=-1)  # L_jj = sqrt(predictive scale s_j), (B, H, C)
+        ll_blk = log_norm - 0.5 * (innovation_t.square() / prior.noise_var[:, None]).sum(-2) - n_y * diag.log()
+        out.append(ll_blk[:, gather_hyp, gather_step])  # (B, C, R)
+        # Rank-C update of the hypotheses that live on into the next block (the last R-1 of H).
+        gain_t = (cov_phi @ chol_inv.transpose(-1, -2))[:, n_hyp - carried :]  # V^T = P Phi^T L^{-T}, (B, R-1, n_phi, C)
+        kept_old = max(carried - block, 0)
+        start_cov = torch.cat([cov[:, carried - kept_old :], prior.cov.expand(batch, carried - kept_old, -1, -1)], 1)
+        start_mean_t = torch.cat(
+            [mean_t[:, carried - kept_old :], prior.mean.transpose(-1, -2).expand(batch, carried - kept_old, -1, -1)], 1
+        )
+        cov = start_cov - gain_t @ gain_t.transpose(-1, -2)  # P <- P - V^T V
+        mean_t = start_mean_t + innovation_t[:, n_hyp - carried :] @ gain_t.transpose(-1, -2)  # K^T <- K^T + u^T V
+    ll = torch.cat(out, 1)[:, :steps]
+    reachable = torch.arange(runs, device=device)[None, :] <= torch.arange(steps, device=device)[:, None]
+    return torch.where(reachable, ll, torch.zeros((), dtype=dtype))
+
+
+def run_length_log_predictive(
+    prior: alpaca.Prior,
+    phi: Tensor,
+    y: Tensor,
+    max_run_length: int,
+    *,
+    method: PredictiveMethod = "blocked",
+    mask: Tensor | None = None,
+    block_size: int = DEFAULT_BLOCK_SIZE,
+) -> Tensor:
+    """ll[b, t, r] = log p(y_t | x_t, the r points before t), for every step and run length: (B, T, R).
+
+    phi: (B, T, n_phi), y: (B, T, n_y), mask: (B, T) bool, padding at the end. Entries with r > t are 0
+    (unreachable). Padded steps are zeroed before use, so whatever they hold never reaches a real step.
+    """
+    alpaca._check_prior(prior)
+    _check_sequence(prior, phi, y, max_run_length)
+    mask = check_prefix_mask("mask", mask, phi.shape[:2])
+    if mask is not None:
+        phi, y = phi * mask[..., None], y * mask[..., None]
+    if method == "blocked":
+        if block_size < 1:
+            raise ValueError(f"block_size: expected >= 1, got {block_size}")
+        return _blocked_log_predictive(prior, phi, y, max_run_length, block_size)
+    if method == "banded":
+        return window_to_time(_segment_chain_rule(prior, phi, y, max_run_length))
+    if method == "recursive":
+        return _recursive_log_predictive(prior, phi, y, max_run_length)
+    raise ValueError(f"method: expected 'blocked', 'banded' or 'recursive', got {method!r}")
+
+
+@dataclass(frozen=True)
+class FilterOutput:
+    nll: Tensor  # -log p(y_t | y_{1:t-1}, x_{1:t}), 0 at padded steps, (B, T)
+    log_belief: Tensor  # log b_t(r) = log p(r_t = r | y_{1:t-1}), before y_t, (B, T, R)
+    log_posterior: Tensor  # log p(r_t = r | y_{1:t}), after y_t, (B, T, R)
+
+
+def _hazard_logs(hazard_logit: Tensor | float, batch: int, like: Tensor) -> tuple[Tensor, Tensor]:
+    """(log lambda, log(1 - lambda)) as (B, 1) from a scalar or per-sequence (B,) logit."""
+    logit = torch.as_tensor(hazard_logit, dtype=like.dtype, device=like.device)
+    if logit.ndim > 1 or (logit.ndim == 1 and logit.shape[0] != batch):
+        raise ValueError(f"hazard_logit: expected a scalar or shape ({batch},), got {tuple(logit.shape)}")
+    if not bool(torch.isfinite(logit).all()):
+        raise ValueError("hazard_logit: contains NaN or inf")
+    logit = logit.reshape(-1, 1).expand(batch, 1)
+    return F.logsigmoid(logit), F.logsigmoid(-logit)
+
+
+def _grow(log_posterior: Tensor, log_hazard: Tensor, log_stay: Tensor) -> Tensor:
+    """Prior belief of the next step, (B, R): a changepoint with prob lambda, else r -> r + 1 (last bin absorbs)."""
+    grown = torch.cat(
+        [log_posterior[:, :-2], torch.logaddexp(log_posterior[:, -2:-1], log_posterior[:, -1:])], 1
+    )  # post(r) moved to r + 1, for r + 1 = 1..R-1
+    return torch.cat([log_hazard, log_stay + grown], 1)
+
+
+def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask: Tensor | None = None) -> FilterOutput:
+    """Filter the run-length belief through a sequence, from b_1 = delta(r = 0).
+
+    log_predictive: ll (B, T, R) from `run_length_log_predictive`; hazard_logit: logit(lambda), scalar or (B,);
+    mask: (B, T) bool with padding at the end. At a padded step the belief is carried unchanged and the
+    loss is 0, so a padded batch gives each sequence exactly the result it gets alone.
+    """
+    check_tensor("log_predictive", log_predictive, shape=(None, None, None))
+    if log_predictive.ndim != 3 or log_predictive.shape[-1] < 2:
+        raise ValueError(f"log_predictive: expected (B, T, R) with R >= 2, got {tuple(log_predictive.shape)}")
+    batch, steps, runs = log_predictive.shape
+    mask = check_prefix_mask("mask", mask, (batch, steps))
+    log_hazard, log_stay = _hazard_logs(hazard_logit, batch, log_predictive)
+    log_belief = torch.full((batch, runs), LOG_ZERO, dtype=log_predictive.dtype, device=log_predictive.device)
+    log_belief[:, 0] = 0.0
+    nlls, beliefs, posteriors = [], [], []
+    for t in range(steps):
+        joint = log_predictive[:, t] + log_belief  # log p(y_t, r_t | y_{1:t-1}), (B, R)
+        log_evidence = torch.logsumexp(joint, -1)  # log p(y_t | y_{1:t-1}), (B,)
+        log_posterior = joint - log_evidence[:, None]
+        beliefs.append(log_belief)
+        posteriors.append(log_posterior)
+        nlls.append(-log_evidence)
+        next_belief = _grow(log_posterior, log_hazard, log_stay)
+        log_belief = next_belief if mask is None else torch.where(mask[:, t, None], next_belief, log_belief)
+    nll = torch.stack(nlls, 1)
+    if mask is not None:
+        nll = torch.where(mask, nll, torch.zeros((), dtype=nll.dtype))
+    return FilterOutput(nll, torch.stack(beliefs, 1), torch.stack(posteriors, 1))
+
+
+@dataclass(frozen=True)
+class SmootherOutput:
+    log_marginal: Tensor  # log p(r_t = r | y_{1:T}), (B, T, R)
+    changepoint_prob: Tensor  # p(r_t = 0 | y_{1:T}): a new segment starts at t (1 at t = 0), (B, T)
+
+
+def run_length_smoother(
+    log_predictive: Tensor, filtered: FilterOutput, hazard_logit: Tensor | float, mask: Tensor | None = None
+) -> SmootherOutput:
+    """Backward pass over the same run-length HMM: p(r_t | whole sequence), and so p(changepoint at t | all).
+
+    log beta_t(r) = log p(y_{t+1:T} | r_t = r, y_{1:t}), normalised each step (only ratios over r matter):
+    beta_t(r) = lambda ll_{t+1}(0) beta_{t+1}(0) + (1 - lambda) ll_{t+1}(r') beta_{t+1}(r'), r' = min(r+1, R-1).
+    Padded steps (mask False) contribute nothing.
+    """
+    check_tensor("log_predictive", log_predictive, shape=(None, None, None))
+    batch, steps, runs = log_predictive.shape
+    if filtered.log_posterior.shape != log_predictive.shape:
+        raise ValueError(
+            f"filtered: expected the filter output of this log_predictive {tuple(log_predictive.shape)}, "
+            f"got log_posterior {tuple(filtered.log_posterior.shape)}"
+        )
+    mask = check_prefix_mask("mask", mask, (batch, steps))
+    log_hazard, log_stay = _hazard_logs(hazard_logit, batch, log_predictive)
+    log_beta = torch.zeros(batch, runs, dtype=log_predictive.dtype, device=log_predictive.device)
+    betas = [log_beta]
+    for t in range(steps - 2, -1, -1):
+        ahead = log_predictive[:, t + 1] + log_beta  # (B, R)
+        restart = log_hazard + ahead[:, :1]  # (B, 1)
+        grow = log_stay + torch.cat([ahead[:, 1:], ahead[:, -1:]], 1)  # r -> min(r + 1, R - 1)
+        step_beta = torch.logaddexp(restart, grow)
+        step_beta = step_beta - torch.logsumexp(step_beta, -1, keepdim=True)
+        if mask is not None:  # beyond the end the future is empty: beta = 1
+            step_beta = torch.where(mask[:, t + 1, None], step_beta, torch.zeros((), dtype=step_beta.dtype))
+        log_beta = step_beta
+        betas.append(log_beta)
+    log_beta_all = torch.stack(betas[::-1], 1)  # (B, T, R)
+    joint = filtered.log_posterior + log_beta_all
+    log_marginal = joint - torch.logsumexp(joint, -1, keepdim=True)
+    changepoint_prob = log_marginal[..., 0].exp()
+    if mask is not None:
+        changepoint_prob = torch.where(mask, changepoint_prob, torch.zeros((), dtype=changepoint_prob.dtype))
+    return SmootherOutput(log_marginal, changepoint_prob)
+
+
+class Moca(nn.Module):
+    """MOCA's learnable parts: a feature backbone x -> phi, the ALPaCA prior, and the hazard logit.
+
+    `forward` returns the filter output for a batch of sequences; its `nll` summed is the meta-training loss.
+    """
+
+    def __init__(
+        self,
+        backbone: nn.Module,
+        prior: alpaca.AlpacaPrior,
+        max_run_length: int,
+        *,
+        hazard: float = 0.05,
+        learn_hazard: bool = False,
+        method: PredictiveMethod = "blocked",
+    ):
+        super().__init__()
+        if not 0.0 < hazard < 1.0:
+            raise ValueError(f"hazard: expected a probability in (0, 1), got {hazard}")
+        if max_run_length < 2:
+            raise ValueError(f"max_run_length: expected >= 2, got {max_run_length}")
+        self.backbone, self.prior = backbone, prior
+        self.max_run_length, self.method = max_run_length, method
+        logit = torch.logit(torch.tensor(hazard))
+        if learn_hazard:
+            self.hazard_logit = nn.Parameter(logit)
+        else:
+            self.register_buffer("hazard_logit", logit)
+
+    def log_predictive(self, x: Tensor, y: Tensor, mask: Tensor | None = None) -> Tensor:
+        return run_length_log_predictive(
+            self.prior(), self.backbone(x), y, self.max_run_length, method=self.method, mask=mask
+        )
+
+    def forward(self, x: Tensor, y: Tensor, mask: Tensor | None = None) -> FilterOutput:
+        return run_length_filter(self.log_predictive(x, y, mask), self.hazard_logit, mask)
+
+    @torch.no_grad()
+    def changepoint_posterior(self, x: Tensor, y: Tensor, mask: Tensor | None = None) -> tuple[FilterOutput, SmootherOutput]:
+        """Filter and smooth without gradients (segmentation is offline)."""
+        ll = self.log_predictive(x, y, mask)
+        filtered = run_length_filter(ll, self.hazard_logit, mask)
+        return filtered, run_length_smoother(ll, filtered, self.hazard_logit, mask)

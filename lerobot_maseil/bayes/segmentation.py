@@ -1,0 +1,184 @@
+"""From run-length beliefs to segment boundaries, and how to score boundaries against ground truth.
+
+A changepoint at t means a new segment starts at step t (t >= 1; step 0 always starts one). Three rules:
+
+- `map_drop_changepoints`: the paper's rule. When the MAP filtered run length falls below zeta after
+  having been at least zeta, the current run started r* steps ago: a changepoint at t - r*.
+- `smoothed_changepoints`: peaks of the smoothed p(changepoint at t | whole demo) above a threshold, at
+  least `min_segment_length` apart (and from either end).
+- `k_segment_changepoints`: the exact MAP segmentation into exactly K segments (dynamic programme over
+  the closed-form segment evidences), for when the number of skills in a demo is known.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from ._validate import check_prefix_mask, check_tensor
+from .moca import time_to_window
+
+
+def _lengths(mask: Tensor | None, batch: int, steps: int, device) -> Tensor:
+    if mask is None:
+        return torch.full((batch,), steps, dtype=torch.long, device=device)
+    return mask.sum(-1)
+
+
+def map_drop_changepoints(log_posterior: Tensor, zeta: int = 5, mask: Tensor | None = None) -> Tensor:
+    """The paper's rule on the filtered posterior log p(r_t | y_{1:t}) (B, T, R): bool changepoints (B, T)."""
+    check_tensor("log_posterior", log_posterior, shape=(None, None, None))
+    batch, steps, runs = log_posterior.shape
+    if not 1 <= zeta < runs:
+        raise ValueError(f"zeta: expected 1 <= zeta < R = {runs}, got {zeta}")
+    mask = check_prefix_mask("mask", mask, (batch, steps))
+    r_map = log_posterior.argmax(-1)  # (B, T)
+    drop = (r_map[:, 1:] < zeta) & (r_map[:, :-1] >= zeta)  # at steps 1..T-1
+    if mask is not None:
+        drop = drop & mask[:, 1:]
+    t = torch.arange(1, steps, device=log_posterior.device)
+    start = (t - r_map[:, 1:]).clamp(min=1)  # the run that the drop reveals began here
+    hits = torch.zeros(batch, steps, dtype=torch.long, device=log_posterior.device)
+    return hits.scatter_add_(1, start, drop.long()) > 0
+
+
+def smoothed_changepoints(
+    changepoint_prob: Tensor, threshold: float = 0.5, min_segment_length: int = 1, mask: Tensor | None = None
+) -> Tensor:
+    """Peaks of p(changepoint at t | all) (B, T) above `threshold`, >= `min_segment_length` apart: bool (B, T).
+
+    A step is kept when it is the largest within min_segment_length - 1 steps on either side (earlier step
+    wins a tie), so kept changepoints are at least min_segment_length apart; none lies closer than that to
+    either end of the sequence.
+    """
+    check_tensor("changepoint_prob", changepoint_prob, shape=(None, None))
+    if changepoint_prob.ndim != 2:
+        raise ValueError(f"changepoint_prob: expected (B, T), got {tuple(changepoint_prob.shape)}")
+    if not 0.0 <= threshold < 1.0:
+        raise ValueError(f"threshold: expected a probability in [0, 1), got {threshold}")
+    if min_segment_length < 1:
+        raise ValueError(f"min_segment_length: expected >= 1, got {min_segment_length}")
+    batch, steps = changepoint_prob.shape
+    mask = check_prefix_mask("mask", mask, (batch, steps))
+    prob = changepoint_prob.double()
+    # Tie-break towards the earlier step without moving any value across the threshold.
+    ranked = prob - 1e-12 * torch.arange(steps, device=prob.device, dtype=prob.dtype) / steps
+    radius = min_segment_length - 1
+    local_max = F.max_pool1d(ranked[:, None], 2 * radius + 1, stride=1, padding=radius)[:, 0] if radius else ranked
+    t = torch.arange(steps, device=prob.device)
+    lengths = _lengths(mask, batch, steps, prob.device)
+    inside = (t[None, :] >= min_segment_length) & (t[None, :] <= lengths[:, None] - min_segment_length)
+    return (ranked >= local_max) & (prob > threshold) & inside
+
+
+@dataclass(frozen=True)
+class KSegmentResult:
+    changepoints: Tensor  # bool (B, T)
+    log_evidence: Tensor  # log p(y | best K-segmentation), (B,)
+
+
+def k_segment_changepoints(
+    log_predictive: Tensor, n_segments: int, mask: Tensor | None = None, min_segment_length: int = 1
+) -> KSegmentResult:
+    """Exact MAP split of each sequence into exactly `n_segments` segments of length <= R.
+
+    With a fixed number of segments the hazard prior is the same for every split, so the MAP split
+    maximises the sum of segment log evidences, log p(segment) = sum_i ll[d + i, i] (chain rule along the
+    segment), computed from ll (B, T, R) of `run_length_log_predictive`. Dynamic programme over
+    (segments used, steps covered), vectorised over batch and candidate lengths.
+    """
+    check_tensor("log_predictive", log_predictive, shape=(None, None, None))
+    batch, steps, runs = log_predictive.shape
+    if n_segments < 1:
+        raise ValueError(f"n_segments: expected >= 1, got {n_segments}")
+    if not 1 <= min_segment_length <= runs:
+        raise ValueError(f"min_segment_length: expected 1..R={runs}, got {min_segment_length}")
+    mask = check_prefix_mask("mask", mask, (batch, steps))
+    lengths = _lengths(mask, batch, steps, log_predictive.device)
+    too_short = lengths < n_segments * min_segment_length
+    too_long = lengths > n_segments * runs
+    if bool(too_short.any()) or bool(too_long.any()):
+        bad = int(torch.nonzero(too_short | too_long)[0, 0])
+        raise ValueError(
+            f"sequence {bad} of length {int(lengths[bad])} cannot be split into {n_segments} segments of "
+            f"length {min_segment_length}..{runs} (R); raise max_run_length or change n_segments"
+        )
+    device, dtype = log_predictive.device, log_predictive.dtype
+    # segment_ll[b, d, l-1] = log evidence of the segment of length l starting at d.
+    segment_ll = time_to_window(log_predictive).cumsum(-1)  # (B, T, R)
+    end = torch.arange(steps + 1, device=device)[:, None]  # steps covered e, (T+1, 1)
+    length = torch.arange(1, runs + 1, device=device)[None, :]  # candidate last-segment length l, (1, R)
+    start = end - length  # (T+1, R)
+    valid = (start >= 0) & (length >= min_segment_length)
+    start_c = start.clamp(min=0)
+    seg_score = segment_ll[:, start_c, (length - 1).expand_as(start_c)]  # (B, T+1, R)
+    neg_inf = torch.tensor(float("-inf"), dtype=dtype, device=device)
+    best = torch.full((batch, steps + 1), float("-inf"), dtype=dtype, device=device)
+    best[:, 0] = 0.0  # zero segments cover zero steps
+    choices = []
+    for _ in range(n_segments):
+        candidate = torch.where(valid, best[:, start_c] + seg_score, neg_inf)  # (B, T+1, R)
+        best, choice = candidate.max(-1)
+        choices.append(choice + 1)  # length of the last segment, (B, T+1)
+    rows = torch.arange(batch, device=device)
+    changepoints = torch.zeros(batch, steps, dtype=torch.bool, device=device)
+    e = lengths.clone()
+    log_evidence = best[rows, e]
+    for k in range(n_segments - 1, 0, -1):
+        e = e - choices[k][rows, e]
+        changepoints[rows, e] = True
+    return KSegmentResult(changepoints, log_evidence)
+
+
+@dataclass(frozen=True)
+class BoundaryScore:
+    true_positives: int
+    false_positives: int
+    false_negatives: int
+
+    @property
+    def precision(self) -> float:
+        found = self.true_positives + self.false_positives
+        return self.true_positives / found if found else 1.0
+
+    @property
+    def recall(self) -> float:
+        real = self.true_positives + self.false_negatives
+        return self.true_positives / real if real else 1.0
+
+    @property
+    def f1(self) -> float:
+        p, r = self.precision, self.recall
+        return 2 * p * r / (p + r) if p + r else 0.0
+
+    def __add__(self, other: BoundaryScore) -> BoundaryScore:
+        return BoundaryScore(
+            self.true_positives + other.true_positives,
+            self.false_positives + other.false_positives,
+            self.false_negatives + other.false_negatives,
+        )
+
+
+def boundary_score(predicted: Sequence[int], true: Sequence[int], tolerance: int) -> BoundaryScore:
+    """Match predicted to true boundaries one to one within +-tolerance steps, closest pairs first."""
+    if tolerance < 0:
+        raise ValueError(f"tolerance: expected >= 0, got {tolerance}")
+    pairs = sorted(
+        (abs(p - t), i, j) for i, p in enumerate(predicted) for j, t in enumerate(true) if abs(p - t) <= tolerance
+    )
+    used_pred, used_true = set(), set()
+    for _, i, j in pairs:
+        if i not in used_pred and j not in used_true:
+            used_pred.add(i)
+            used_true.add(j)
+    tp = len(used_pred)
+    return BoundaryScore(tp, len(predicted) - tp, len(true) - tp)
+
+
+def changepoint_steps(changepoints: Tensor) -> list[list[int]]:
+    """Bool (B, T) -> the changepoint steps of each sequence."""
+    return [torch.nonzero(row)[:, 0].tolist() for row in changepoints]

@@ -1,0 +1,136 @@
+import math
+
+import pytest
+import torch
+
+from lerobot_maseil.bayes import alpaca
+
+from .conftest import random_prior
+
+
+def _data(n_points, n_phi, n_y, seed=1, batch=()):
+    g = torch.Generator().manual_seed(seed)
+    phi = torch.randn(*batch, n_points, n_phi, generator=g, dtype=torch.float64)
+    y = torch.randn(*batch, n_points, n_y, generator=g, dtype=torch.float64)
+    return phi, y
+
+
+def _evidence_as_written_in_maths_md(prior, phi, y):
+    """The closed form exactly as maths.md writes it, in raw (unwhitened) natural statistics."""
+    n, n_y = y.shape
+    precision0 = torch.linalg.inv(prior.cov)
+    q0 = precision0 @ prior.mean
+    precision_n = precision0 + phi.T @ phi
+    q_n = q0 + phi.T @ y
+    quad = (y.T @ y).diagonal() + (q0.T @ prior.cov @ q0).diagonal() - (q_n.T @ torch.linalg.inv(precision_n) @ q_n).diagonal()
+    return (
+        -n * n_y / 2 * math.log(2 * math.pi)
+        - n / 2 * prior.noise_var.log().sum()
+        - n_y / 2 * (torch.logdet(precision_n) - torch.logdet(precision0))
+        - 0.5 * (quad / prior.noise_var).sum()
+    )
+
+
+def test_sequential_predictive_log_probs_sum_to_closed_form_evidence(prior64):
+    phi, y = _data(12, 3, 2)
+    stats = alpaca.prior_stats(prior64)
+    total = torch.zeros((), dtype=torch.float64)
+    for t in range(12):
+        total = total + alpaca.log_predictive_prob(stats, prior64.noise_var, phi[t], y[t])
+        stats = alpaca.recursive_update(stats, phi[t], y[t])
+    evidence = alpaca.segment_log_evidence(prior64, phi, y)
+    assert torch.allclose(total, evidence, atol=1e-10, rtol=0)
+    assert torch.allclose(evidence, _evidence_as_written_in_maths_md(prior64, phi, y), atol=1e-9, rtol=0)
+
+
+def test_recursive_updates_equal_batch_posterior(prior64):
+    phi, y = _data(9, 3, 2)
+    stats = alpaca.prior_stats(prior64)
+    for t in range(9):
+        stats = alpaca.recursive_update(stats, phi[t], y[t])
+    batch = alpaca.batch_posterior(prior64, phi, y)
+    assert torch.allclose(stats.cov, batch.cov, atol=1e-12)
+    assert torch.allclose(stats.natural_mean, batch.natural_mean, atol=1e-12)
+    # K_n = Lambda_n^{-1} Q_n is the regularised least-squares solution pulled towards K0.
+    precision0 = torch.linalg.inv(prior64.cov)
+    direct = torch.linalg.solve(precision0 + phi.T @ phi, precision0 @ prior64.mean + phi.T @ y)
+    assert torch.allclose(batch.mean, direct, atol=1e-10)
+
+
+def test_prior_natural_mean_is_precision_times_mean(prior64):
+    """Q0 = Lambda0 K0 (maths.md), not the paper's Lambda0^{-1} K0."""
+    eta0 = alpaca.prior_stats(prior64)
+    assert torch.allclose(eta0.natural_mean, torch.linalg.solve(prior64.cov, prior64.mean), atol=1e-12)
+    assert torch.allclose(eta0.mean, prior64.mean, atol=1e-12)
+
+
+def test_predictive_variance_matches_monte_carlo_sampling(prior64):
+    phi, y = _data(5, 3, 2)
+    stats = alpaca.batch_posterior(prior64, phi, y)
+    query = torch.tensor([0.3, -1.2, 0.8], dtype=torch.float64)
+    mean, var = alpaca.predictive(stats, prior64.noise_var, query)
+    g = torch.Generator().manual_seed(7)
+    n_samples = 200_000
+    # K ~ MN(K_n, P_n, Sigma_eps): column k ~ N(K_n[:, k], sigma_k^2 P_n); then y = K^T x + eps.
+    chol = torch.linalg.cholesky(stats.cov)
+    white = torch.randn(n_samples, 3, 2, generator=g, dtype=torch.float64)
+    weights = stats.mean + (chol @ white) * prior64.noise_var.sqrt()
+    samples = (query[None, :, None] * weights).sum(1) + prior64.noise_var.sqrt() * torch.randn(
+        n_samples, 2, generator=g, dtype=torch.float64
+    )
+    assert torch.allclose(samples.mean(0), mean, atol=4 * float((var / n_samples).sqrt().max()))
+    assert torch.allclose(samples.var(0), var, rtol=0.02)
+
+
+def test_multi_head_scores_every_segment_under_every_head_in_one_call():
+    prior = random_prior(3, 2, heads=4, seed=3)
+    phi, y = _data(7, 3, 2, batch=(5,))
+    mask = torch.ones(5, 7, dtype=torch.bool)
+    mask[1, 4:] = False
+    scores = alpaca.score_heads(prior, alpaca.segment_statistics(phi, y, mask))
+    assert scores.shape == (5, 4)
+    for s in range(5):
+        n = int(mask[s].sum())
+        for z in range(4):
+            expected = alpaca.segment_log_evidence(prior.head(z), phi[s, :n], y[s, :n])
+            assert torch.allclose(scores[s, z], expected, atol=1e-10)
+
+
+def test_prior_covariance_is_positive_definite_and_noise_respects_floor():
+    module = alpaca.AlpacaPrior(6, 3, 2, noise_var_floor=1e-3).double()
+    with torch.no_grad():
+        module.cov_factor.zero_()
+        module.log_cov_diag.fill_(-40.0)  # diagonal underflows towards 0
+        module.log_noise_var.fill_(-80.0)
+    prior = module()
+    assert bool((torch.linalg.eigvalsh(prior.cov) > 0).all())
+    assert bool((prior.noise_var >= 1e-3).all())
+
+
+def test_gradcheck_through_evidence():
+    module = alpaca.AlpacaPrior(2, 2, mean_init_std=0.5).double()
+    phi, y = _data(4, 2, 2)
+    phi.requires_grad_(True)
+    params = (module.mean, module.cov_factor, module.log_cov_diag, module.log_noise_var)
+
+    def evidence(phi_in, *_params):
+        return alpaca.segment_log_evidence(module(), phi_in, y)
+
+    assert torch.autograd.gradcheck(evidence, (phi, *params))
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda p, phi, y: alpaca.segment_log_evidence(p, phi[..., :2], y), "phi"),
+        (lambda p, phi, y: alpaca.segment_log_evidence(p, phi, y[..., :1]), "y"),
+        (lambda p, phi, y: alpaca.segment_log_evidence(p, phi, y.float()), "dtype"),
+        (lambda p, phi, y: alpaca.segment_log_evidence(p, phi.masked_fill(phi > 1, float("nan")), y), "NaN"),
+        (lambda p, phi, y: alpaca.segment_log_evidence(p, phi, y, mask=torch.ones(3)), "mask"),
+        (lambda p, phi, y: alpaca.recursive_update(alpaca.prior_stats(p), phi[0, :2], y[0]), "phi"),
+    ],
+)
+def test_bad_inputs_raise_value_errors_that_name_the_argument(prior64, call, message):
+    phi, y = _data(6, 3, 2)
+    with pytest.raises(ValueError, match=message):
+        call(prior64, phi, y)
