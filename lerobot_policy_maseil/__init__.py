@@ -1,1 +1,1 @@
-import lerobot_maseil  # noqa: F401  (LeRobot imports plugins by distribution name; this registers MASEIL)
+import lerobot_maseil.plugin  # noqa: F401  (LeRobot imports plugins by distribution name; this registers MASEIL)

@@ -181,3 +181,25 @@ class KitchenEpisode:
         if not (np.isfinite(self.states).all() and np.isfinite(self.actions).all()):
             raise ValueError("states/actions: contain NaN or inf")
         object.__setattr__(self, "task_order", validate_task_order(self.task_order))
+
+
+def subtask_labels(states: np.ndarray, task_order: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth per-frame skill labels of a (T, 30) trajectory, from `ordered_score`'s credit steps.
+
+    Returns (subtask_index (T,) int64, subtask_boundary (T,) bool). subtask_index[t] is the SUBTASKS id of
+    the subtask the robot is working on at frame t: the first not-yet-credited subtask of the order, where
+    a subtask credited at frame c counts as done from frame c on (states[c] already shows it complete, so
+    actions[c] already serve the next one). Frames after the last credit keep the last subtask of the order
+    (after full success the robot is holding the final state; after a failure it is still attempting the
+    next subtask, which is then the uncredited one). subtask_boundary[c] is True at each credit frame c.
+    """
+    order = validate_task_order(task_order)
+    states = np.asarray(states)
+    _, completion_steps = ordered_score(states, order)
+    steps = np.asarray(completion_steps, dtype=np.int64)
+    n_done = np.searchsorted(steps, np.arange(states.shape[0]), side="right")  # credits at frames <= t
+    order_ids = np.asarray([SUBTASKS.index(name) for name in order], dtype=np.int64)
+    subtask_index = order_ids[np.minimum(n_done, len(order) - 1)]
+    boundary = np.zeros(states.shape[0], dtype=bool)
+    boundary[steps] = True
+    return subtask_index, boundary

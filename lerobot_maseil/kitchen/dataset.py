@@ -1,0 +1,203 @@
+"""Kitchen demonstrations as local LeRobotDataset v3: one schema for human and scripted data.
+
+Per frame (no images or videos, so ACT / diffusion train on it unchanged):
+
+    observation.state              (9,)  float32  robot joint positions
+    observation.environment_state  (51,) float32  object joint positions (21) + goal (30, from task_order)
+    action                         (9,)  float32  joint-velocity command in [-1, 1]
+    subtask_index                  ()    int64    SUBTASKS id being executed (tasks.subtask_labels)
+    subtask_boundary               ()    bool     True at the frame a subtask is credited complete
+    task / task_index                             the order as "microwave, kettle, ..." (one task per order)
+
+This is also the observation layout of `FrankaKitchenOrderedEnv`, so a policy trained here evaluates there.
+Frame rate is v1's control rate, 12.5 Hz (frame_skip 40 x 0.002 s). Language annotations (LeRobot 0.6's
+`language_persistent` "subtask" rows) are not written: LeRobot fills those columns with its annotation
+pipeline after recording and drops them at record time.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+from lerobot_maseil.kitchen.tasks import (
+    OBJECT_QPOS_DIM,
+    ROBOT_QPOS_DIM,
+    STATE_DIM,
+    KitchenEpisode,
+    goal_vector,
+    resolve_task_order,
+    subtask_labels,
+)
+
+KITCHEN_FPS = 12.5  # v1: frame_skip 40 x timestep 0.002 s = 0.08 s per step
+DEMOS_ENV_VAR = "MASEIL_KITCHEN_DEMOS"
+SUBTASK_INDEX = "subtask_index"
+SUBTASK_BOUNDARY = "subtask_boundary"
+
+ROBOT_JOINT_NAMES = [f"panda0_joint{i}" for i in range(1, 8)] + ["r_gripper_finger_joint", "l_gripper_finger_joint"]
+OBJECT_JOINT_NAMES = [
+    "knob_Joint_1", "bottom_right_burner", "knob_Joint_2", "bottom_left_burner", "knob_Joint_3",
+    "top_right_burner", "knob_Joint_4", "top_left_burner", "light_switch", "light_joint", "slide_cabinet",
+    "left_hinge_cabinet", "right_hinge_cabinet", "microwave",
+    "kettle_x", "kettle_y", "kettle_z", "kettle_qw", "kettle_qx", "kettle_qy", "kettle_qz",
+]  # fmt: skip
+assert len(OBJECT_JOINT_NAMES) == OBJECT_QPOS_DIM
+
+KITCHEN_FEATURES: dict[str, dict] = {
+    OBS_STATE: {"dtype": "float32", "shape": (ROBOT_QPOS_DIM,), "names": ROBOT_JOINT_NAMES},
+    OBS_ENV_STATE: {
+        "dtype": "float32",
+        "shape": (OBJECT_QPOS_DIM + STATE_DIM,),
+        "names": OBJECT_JOINT_NAMES + [f"goal.{n}" for n in ROBOT_JOINT_NAMES + OBJECT_JOINT_NAMES],
+    },
+    ACTION: {"dtype": "float32", "shape": (ROBOT_QPOS_DIM,), "names": ROBOT_JOINT_NAMES},
+    SUBTASK_INDEX: {"dtype": "int64", "shape": (1,), "names": None},
+    SUBTASK_BOUNDARY: {"dtype": "bool", "shape": (1,), "names": None},
+}
+
+
+def task_string(task_order: Sequence[str]) -> str:
+    """The dataset task (and env `task`) of an order: its subtask names joined by ', '."""
+    return ", ".join(resolve_task_order(task_order))
+
+
+def default_demos_path() -> Path:
+    """$MASEIL_KITCHEN_DEMOS, else ../shared/data/kitchen_demos next to the repository (CI's layout)."""
+    if os.environ.get(DEMOS_ENV_VAR):
+        return Path(os.environ[DEMOS_ENV_VAR])
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitchen_demos"
+
+
+def load_human_demos(path: str | Path | None = None, orders: Sequence[str] | None = None) -> list[KitchenEpisode]:
+    """The shared human demos (D4RL 60-dim npz files) as KitchenEpisodes, grouped by file.
+
+    The goal half of the stored observations is dropped: it is rebuilt from `task_order` when writing,
+    because the KBLH file stores D4RL kitchen-mixed's goal, which does not match its demos.
+    `orders`: keep only these task orders (named, e.g. "MBLS", or comma-separated names).
+    """
+    path = Path(path) if path is not None else default_demos_path()
+    files = sorted(path.glob("*.npz")) if path.is_dir() else []
+    if not files:
+        raise FileNotFoundError(
+            f"no kitchen demo .npz files at {path}; set {DEMOS_ENV_VAR} or pass path= "
+            "(the shared demos live in shared/data/kitchen_demos next to the repository)"
+        )
+    wanted = None if orders is None else {resolve_task_order(o) for o in orders}
+    episodes = []
+    for file in files:
+        with np.load(file) as data:
+            order = resolve_task_order([str(name) for name in data["task_order"]])
+            if wanted is not None and order not in wanted:
+                continue
+            episode_index = data["episode_index"]
+            cuts = np.flatnonzero(episode_index[1:] != episode_index[:-1]) + 1
+            states = np.split(data["observations"][:, :STATE_DIM].astype(np.float32), cuts)
+            actions = np.split(data["actions"].astype(np.float32), cuts)
+        episodes += [KitchenEpisode(s, a, order, "human") for s, a in zip(states, actions, strict=True)]
+    if wanted is not None and not episodes:
+        raise ValueError(f"orders: none of {sorted(wanted)} found in {path}")
+    return episodes
+
+
+def episode_frames(episode: KitchenEpisode) -> dict[str, np.ndarray]:
+    """Column arrays of one episode in the dataset schema, (T, ...) each."""
+    T = episode.states.shape[0]
+    goal = np.broadcast_to(goal_vector(episode.task_order), (T, STATE_DIM))
+    subtask_index, boundary = subtask_labels(episode.states, episode.task_order)
+    return {
+        OBS_STATE: episode.states[:, :ROBOT_QPOS_DIM].astype(np.float32),  # (T, 9)
+        OBS_ENV_STATE: np.concatenate([episode.states[:, ROBOT_QPOS_DIM:], goal], axis=1).astype(np.float32),
+        ACTION: episode.actions.astype(np.float32),  # (T, 9)
+        SUBTASK_INDEX: subtask_index,  # (T,)
+        SUBTASK_BOUNDARY: boundary,  # (T,)
+    }
+
+
+def write_kitchen_dataset(
+    episodes: Sequence[KitchenEpisode],
+    root: str | Path,
+    repo_id: str,
+    *,
+    overwrite: bool = False,
+    fps: float = KITCHEN_FPS,
+) -> Path:
+    """Write `episodes` (human or scripted, any mix of orders) as a local LeRobotDataset v3 at `root`.
+
+    Written into a temporary sibling directory and renamed into place at the end, so `root` is either
+    absent or complete. Refuses an existing `root` unless `overwrite=True`. Nothing is pushed to the hub.
+    Read it back with `LeRobotDataset(repo_id, root=root)`. Returns `root`.
+    """
+    root = Path(root)
+    if not episodes:
+        raise ValueError("episodes: expected at least one KitchenEpisode, got none")
+    bad = [i for i, ep in enumerate(episodes) if not isinstance(ep, KitchenEpisode)]
+    if bad:
+        raise ValueError(f"episodes: items {bad[:5]} are not KitchenEpisode")
+    if root.exists() and not overwrite:
+        raise FileExistsError(f"root: {root} already exists; pass overwrite=True to replace it")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = root.parent / f".{root.name}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        dataset = LeRobotDataset.create(
+            repo_id=repo_id, fps=fps, features=KITCHEN_FEATURES, root=tmp, robot_type="franka_kitchen",
+            use_videos=False,
+        )  # fmt: skip
+        for index, episode in enumerate(episodes):
+            frames = episode_frames(episode)
+            T = len(episode.actions)
+            dataset.save_episode(
+                episode_data={
+                    "size": T,
+                    "task": [task_string(episode.task_order)] * T,
+                    "episode_index": index,
+                    "index": None,  # both filled in by save_episode
+                    "task_index": None,
+                    "frame_index": np.arange(T),
+                    "timestamp": (np.arange(T) / fps).astype(np.float32),
+                    **frames,
+                }
+            )
+        dataset.finalize()
+        old = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"
+        if root.exists():
+            root.rename(old)
+        tmp.rename(root)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return root
+
+
+def select_orders(episodes: Sequence[KitchenEpisode], orders: Sequence[str]) -> list[KitchenEpisode]:
+    """Episodes whose task order is one of `orders` (named or comma-separated), in their given order."""
+    wanted = {resolve_task_order(o) for o in orders}
+    return [ep for ep in episodes if ep.task_order in wanted]
+
+
+def holdout_split(
+    episodes: Sequence[KitchenEpisode], k: int, seed: int = 0
+) -> tuple[list[KitchenEpisode], list[KitchenEpisode]]:
+    """(train, held_out): k episodes per task order held out for few-shot evaluation.
+
+    Deterministic in `seed`; both lists keep the input's episode order. An order with no more than k
+    episodes is an error, since it would leave nothing to train on.
+    """
+    if k < 0:
+        raise ValueError(f"k: must be >= 0, got {k}")
+    rng = np.random.default_rng(seed)
+    held: set[int] = set()
+    for order in dict.fromkeys(ep.task_order for ep in episodes):
+        members = [i for i, ep in enumerate(episodes) if ep.task_order == order]
+        if len(members) <= k:
+            raise ValueError(f"k: order {list(order)} has {len(members)} episodes, cannot hold out {k}")
+        held.update(np.asarray(members)[rng.permutation(len(members))[:k]].tolist())
+    train = [ep for i, ep in enumerate(episodes) if i not in held]
+    return train, [ep for i, ep in enumerate(episodes) if i in held]
