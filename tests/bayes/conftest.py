@@ -12,7 +12,8 @@ def random_prior(n_phi: int, n_y: int, *, heads=None, seed: int = 0, dtype=torch
         module.cov_factor.add_(0.4 * torch.randn(module.cov_factor.shape, generator=g, dtype=dtype))
         module.log_noise_var.add_(0.5 * torch.randn(module.log_noise_var.shape, generator=g, dtype=dtype))
     with torch.no_grad():
-        return module()
+        prior = module()
+    return alpaca.Prior(prior.mean.detach(), prior.cov.detach(), prior.noise_var.detach())
 
 
 @pytest.fixture

@@ -1,0 +1,100 @@
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lerobot_maseil import synthetic
+from lerobot_maseil.bayes import alpaca, moca, segmentation
+
+from .brute_force import segmentations
+from .conftest import random_prior
+
+
+@pytest.mark.parametrize("n_segments", [1, 2, 3, 4])
+def test_k_segment_programme_finds_the_best_split_by_enumeration(n_segments):
+    steps = 9
+    prior = random_prior(3, 2, seed=21)
+    g = torch.Generator().manual_seed(21)
+    phi = torch.randn(2, steps, 3, generator=g, dtype=torch.float64)
+    y = torch.randn(2, steps, 2, generator=g, dtype=torch.float64)
+    ll = moca.run_length_log_predictive(prior, phi, y, steps)
+    result = segmentation.k_segment_changepoints(ll, n_segments)
+    for b in range(2):
+        best_value, best_starts = -float("inf"), None
+        for starts in segmentations(steps):
+            if len(starts) != n_segments:
+                continue
+            ends = starts[1:] + (steps,)
+            value = sum(float(alpaca.segment_log_evidence(prior, phi[b, s:e], y[b, s:e])) for s, e in zip(starts, ends))
+            if value > best_value:
+                best_value, best_starts = value, starts
+        assert segmentation.changepoint_steps(result.changepoints[b : b + 1])[0] == list(best_starts[1:])
+        assert abs(float(result.log_evidence[b]) - best_value) < 1e-9
+
+
+def test_k_segment_respects_lengths_and_rejects_impossible_requests():
+    ll = torch.zeros(2, 10, 4)
+    mask = torch.arange(10)[None, :] < torch.tensor([[10], [7]])
+    result = segmentation.k_segment_changepoints(ll, 3, mask=mask, min_segment_length=2)
+    for steps, length in zip(segmentation.changepoint_steps(result.changepoints), (10, 7)):
+        bounds = [0, *steps, length]
+        assert len(steps) == 2 and all(b - a >= 2 for a, b in zip(bounds, bounds[1:]))
+        assert all(b - a <= 4 for a, b in zip(bounds, bounds[1:]))
+    with pytest.raises(ValueError, match="cannot be split"):
+        segmentation.k_segment_changepoints(ll, 2)  # 10 steps, segments of at most R = 4
+    with pytest.raises(ValueError, match="n_segments"):
+        segmentation.k_segment_changepoints(ll, 0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    probs=st.lists(st.floats(0, 1), min_size=2, max_size=60),
+    min_len=st.integers(1, 8),
+    threshold=st.floats(0, 0.99),
+)
+def test_smoothed_rule_keeps_changepoints_apart_and_above_threshold(probs, min_len, threshold):
+    prob = torch.tensor([probs], dtype=torch.float64)
+    found = segmentation.smoothed_changepoints(prob, threshold, min_len)
+    steps = segmentation.changepoint_steps(found)[0]
+    if steps:  # every segment next to a detected changepoint is at least min_len long
+        bounds = [0, *steps, len(probs)]
+        assert all(b - a >= min_len for a, b in zip(bounds, bounds[1:]))
+    assert all(probs[t] > threshold for t in steps)
+
+
+def test_map_drop_rule_places_the_changepoint_where_the_revealed_run_began():
+    steps, runs = 30, 20
+    # A filtered posterior whose MAP run length grows to 14, then falls to 2 at t = 16: the run began at 14.
+    r_map = torch.tensor([min(t, 14) if t < 16 else t - 14 for t in range(steps)])
+    log_post = torch.full((1, steps, runs), -50.0)
+    log_post[0, torch.arange(steps), r_map] = 0.0
+    found = segmentation.map_drop_changepoints(log_post, zeta=5)
+    assert segmentation.changepoint_steps(found) == [[14]]
+    with pytest.raises(ValueError, match="zeta"):
+        segmentation.map_drop_changepoints(log_post, zeta=runs)
+
+
+def test_boundary_score_matches_one_to_one_within_tolerance():
+    score = segmentation.boundary_score([10, 12, 50, 90], [11, 48, 70], tolerance=3)
+    assert (score.true_positives, score.false_positives, score.false_negatives) == (2, 2, 1)
+    assert score.precision == 0.5 and score.recall == pytest.approx(2 / 3)
+    assert segmentation.boundary_score([], [], 3).f1 == 1.0
+
+
+def test_changepoints_of_switching_linear_maps_are_recovered_with_true_features():
+    """Segments of 20-80 steps, noise 0.05, the true prior: F1 >= 0.95 within +-3 steps (smoothed rule)."""
+    stream = synthetic.switching_linear_stream(8, 400, seed=1)
+    prior = alpaca.AlpacaPrior(4, 2, prior_var=1.0, noise_var=0.05**2 + 1e-4)
+    model = moca.Moca(torch.nn.Identity(), prior, max_run_length=100, hazard=1 / 50)
+    score = synthetic.changepoint_f1(model, stream, tolerance=3)
+    assert score.true_positives > 40
+    assert score.f1 >= 0.95, score
+
+
+@pytest.mark.slow
+def test_meta_training_on_sinusoids_learns_a_backbone_that_finds_changepoints():
+    result = synthetic.meta_train_sinusoid(iterations=40, batch=8, steps=100, seed=0)
+    first, last = sum(result.losses[:5]) / 5, sum(result.losses[-5:]) / 5
+    assert last < first - 1.0, (first, last)
+    score = synthetic.changepoint_f1(result.model, synthetic.switching_sinusoid_stream(8, 200, seed=12345))
+    assert score.f1 > 0.6, score
