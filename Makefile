@@ -26,8 +26,11 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m lerobot_maseil.demos.changepoint --out $(OUT)
 
+# Writes JSON + markdown tables to benchmarks/results/ (minutes; not part of `make test`).
 bench: $(STAMP)
 	$(PY) benchmarks/bench_moca.py --out benchmarks/results
+	$(PY) benchmarks/bench_kitchen_replay.py
+	$(PY) benchmarks/bench_kitchen_expert.py
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache
