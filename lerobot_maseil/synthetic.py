@@ -15,6 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from .bayes import alpaca, moca, segmentation
+from .networks import mlp
 
 
 @dataclass(frozen=True)
@@ -79,14 +80,6 @@ def switching_sinusoid_stream(
     y = amplitude[rows, segment_id][..., None] * torch.sin(x - phase[rows, segment_id][..., None])
     y = y + noise_std * torch.randn(batch, steps, 1, generator=g, dtype=torch.float64)
     return Stream(x.to(dtype), y.to(dtype), changepoints, segment_id)
-
-
-def mlp(n_in: int, hidden: tuple[int, ...], n_out: int) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for width in hidden:
-        layers += [nn.Linear(n_in, width), nn.ReLU()]
-        n_in = width
-    return nn.Sequential(*layers, nn.Linear(n_in, n_out))
 
 
 def changepoint_f1(model: moca.Moca, stream: Stream, tolerance: int = 3, min_segment_length: int = 5, threshold: float = 0.5) -> segmentation.BoundaryScore:

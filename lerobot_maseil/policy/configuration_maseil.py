@@ -1,0 +1,235 @@
+"""Configuration of the MASEIL policy (`--policy.type=maseil`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
+SEGMENTATION_RULES = ("smoothed", "map_drop", "k_segments")
+
+
+@PreTrainedConfig.register_subclass("maseil")
+@dataclass
+class MaseilConfig(PreTrainedConfig):
+    """MASEIL: hierarchical imitation learning by MOCA segmentation (E-step) and skills (M-step).
+
+    One training sample is a window of `chunk_size` consecutive steps of one episode (padded at the episode
+    end; padded steps, `action_is_pad`, are masked out everywhere). Per window (maths.md, Algorithm 1):
+    the E-step loss is the MOCA negative log-likelihood of the actions; the window is segmented without
+    gradients; each segment j is scored under every skill head of the primitive, classified by the
+    LSTM + PCOC hierarchy into q(z | h_j), and the M-step loss is the negative ELBO by exact enumeration
+    over the skills. Loss = E-step NLL per step + NELBO per step. Skill labels are never used.
+
+    The paper's delta-weighted NELBO feedback into the E-step is left out: with separate backbones and a
+    hard (no-gradient) segmentation its gradient with respect to the E-step parameters is exactly zero, so a
+    `delta` field would do nothing.
+
+    Inputs: `observation.state` (robot state) and `observation.environment_state` (object state in its
+    first `n_object_dims` entries, then the goal); output: `action`.
+
+    Args:
+        n_skills: Number of skills N (heads of the primitive, classes of PCOC).
+        chunk_size: Window length T in steps; every sample holds T steps of observations and actions.
+        segmenter_features: What the E-step backbone sees: "robot" (observation.state), "robot+objects"
+            (plus the object part of observation.environment_state), "all" (plus the goal). A backbone that
+            sees state and goal can predict a whole demo without any changepoint (maths.md), hence the
+            default "robot+objects".
+        n_object_dims: Number of leading entries of observation.environment_state that are object state
+            (the rest is the goal); 21 for the kitchen datasets.
+        segmenter_hidden_dims: Hidden sizes of the E-step MLP backbone.
+        primitive_hidden_dims: Hidden sizes of the primitive MLP backbone (input: state + environment
+            state, goal included).
+        n_phi: Feature size of both ALPaCA backbones.
+        alpaca_prior_var: Initial prior variance scale of the ALPaCA last layers (P0 ~ prior_var I).
+        alpaca_noise_var: Initial observation noise variance of the ALPaCA models (normalised actions).
+        head_init_std: Standard deviation of the random initial K0 of each skill head (> 0 breaks the
+            symmetry between skills).
+        lstm_hidden_dim: Hidden size of the hierarchy LSTM over a segment's (robot state, object state,
+            action) sequence (not the goal: it is constant over a demo and would name the task, not the skill).
+        lstm_n_layers: Number of LSTM layers.
+        embedding_dim: Size of the PCOC embedding the LSTM state is projected to.
+        pcoc_init_std: Standard deviation of the initial PCOC class prototypes.
+        hazard: Prior changepoint probability per step lambda of MOCA.
+        learn_hazard: Learn the hazard (its logit is a parameter) instead of keeping it fixed.
+        max_run_length: Number R of run-length hypotheses of MOCA (the last one absorbs longer runs).
+        segmentation_rule: How a window is cut into segments: "smoothed" (peaks of the smoothed changepoint
+            posterior above `changepoint_threshold`, `min_segment_length` apart), "map_drop" (the paper's
+            rule: the MAP run length falls below `map_drop_zeta`), "k_segments" (exact MAP split into
+            `k_segments` segments; windows too short for that get fewer).
+        changepoint_threshold: Threshold of the "smoothed" rule.
+        min_segment_length: Minimum segment length of the "smoothed" and "k_segments" rules.
+        map_drop_zeta: zeta of the "map_drop" rule.
+        k_segments: Number of segments per window of the "k_segments" rule.
+        optimizer_lr: AdamW learning rate.
+        optimizer_weight_decay: AdamW weight decay.
+        optimizer_grad_clip_norm: Gradient clipping norm.
+    """
+
+    # Input / output structure.
+    n_obs_steps: int = 1
+    chunk_size: int = 250
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "STATE": NormalizationMode.MEAN_STD,
+            "ENV": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MEAN_STD,
+        }
+    )
+    n_skills: int = 7
+    segmenter_features: str = "robot+objects"
+    n_object_dims: int = 21
+
+    # Architecture: backbones (MLP -> n_phi features for ALPaCA last layers).
+    segmenter_hidden_dims: list[int] = field(default_factory=lambda: [128, 128, 64])
+    primitive_hidden_dims: list[int] = field(default_factory=lambda: [128, 128, 64])
+    n_phi: int = 32
+    alpaca_prior_var: float = 1.0
+    alpaca_noise_var: float = 0.1
+    head_init_std: float = 0.5
+
+    # Architecture: hierarchy (LSTM over a segment -> PCOC embedding).
+    lstm_hidden_dim: int = 128
+    lstm_n_layers: int = 2
+    embedding_dim: int = 16
+    pcoc_init_std: float = 1.0
+
+    # E-step: MOCA run-length filter.
+    hazard: float = 1.0 / 60.0
+    learn_hazard: bool = False
+    max_run_length: int = 100
+
+    # Segmentation of each window (no gradients).
+    segmentation_rule: str = "smoothed"
+    changepoint_threshold: float = 0.5
+    min_segment_length: int = 5
+    map_drop_zeta: int = 5
+    k_segments: int = 4
+
+    # Training preset.
+    optimizer_lr: float = 1e-3
+    optimizer_weight_decay: float = 1e-6
+    optimizer_grad_clip_norm: float = 10.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        positive_ints = {
+            "chunk_size": self.chunk_size,
+            "n_skills": self.n_skills,
+            "n_phi": self.n_phi,
+            "lstm_hidden_dim": self.lstm_hidden_dim,
+            "lstm_n_layers": self.lstm_n_layers,
+            "embedding_dim": self.embedding_dim,
+            "min_segment_length": self.min_segment_length,
+            "k_segments": self.k_segments,
+        }
+        for name, value in positive_ints.items():
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
+        if self.n_obs_steps != 1:
+            raise ValueError(f"n_obs_steps: MASEIL reads windows of chunk_size steps, expected 1, got {self.n_obs_steps}")
+        if self.segmenter_features not in SEGMENTER_FEATURES:
+            raise ValueError(f"segmenter_features: expected one of {SEGMENTER_FEATURES}, got {self.segmenter_features!r}")
+        if self.segmentation_rule not in SEGMENTATION_RULES:
+            raise ValueError(f"segmentation_rule: expected one of {SEGMENTATION_RULES}, got {self.segmentation_rule!r}")
+        if self.n_object_dims < 0:
+            raise ValueError(f"n_object_dims: expected >= 0, got {self.n_object_dims}")
+        for name in ("segmenter_hidden_dims", "primitive_hidden_dims"):
+            dims = getattr(self, name)
+            if any(not isinstance(d, int) or d < 1 for d in dims):
+                raise ValueError(f"{name}: expected a list of integers >= 1, got {dims!r}")
+        if not 0.0 < self.hazard < 1.0:
+            raise ValueError(f"hazard: expected a probability in (0, 1), got {self.hazard}")
+        if self.max_run_length < 2:
+            raise ValueError(f"max_run_length: expected >= 2, got {self.max_run_length}")
+        if not 0.0 <= self.changepoint_threshold < 1.0:
+            raise ValueError(f"changepoint_threshold: expected a probability in [0, 1), got {self.changepoint_threshold}")
+        if not 1 <= self.map_drop_zeta < self.max_run_length:
+            raise ValueError(
+                f"map_drop_zeta: expected 1 <= map_drop_zeta < max_run_length = {self.max_run_length}, got {self.map_drop_zeta}"
+            )
+        if self.segmentation_rule == "k_segments":
+            if self.min_segment_length > self.max_run_length:
+                raise ValueError(
+                    f"min_segment_length: the k_segments rule needs <= max_run_length = {self.max_run_length}, "
+                    f"got {self.min_segment_length}"
+                )
+            if self.k_segments * self.max_run_length < self.chunk_size:
+                raise ValueError(
+                    f"k_segments: {self.k_segments} segments of at most max_run_length = {self.max_run_length} "
+                    f"steps cannot cover chunk_size = {self.chunk_size}"
+                )
+        for name in ("alpaca_prior_var", "alpaca_noise_var", "optimizer_lr"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if self.alpaca_noise_var <= 1e-4:
+            raise ValueError(f"alpaca_noise_var: expected > 1e-4 (the noise floor), got {self.alpaca_noise_var}")
+        for name in ("head_init_std", "pcoc_init_std"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name}: expected > 0 (it breaks the symmetry between skills), got {getattr(self, name)}")
+        if self.optimizer_weight_decay < 0 or self.optimizer_grad_clip_norm < 0:
+            raise ValueError("optimizer_weight_decay, optimizer_grad_clip_norm: expected >= 0")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> None:
+        return None
+
+    def validate_features(self) -> None:
+        if self.robot_state_feature is None:
+            raise ValueError(f"input_features: MASEIL needs {OBS_STATE!r}")
+        if self.action_feature is None:
+            raise ValueError(f"output_features: MASEIL needs {ACTION!r}")
+        if self.image_features:
+            raise ValueError(f"input_features: MASEIL uses state only, got images {list(self.image_features)}")
+        env = self.env_state_feature
+        if env is None:
+            raise ValueError(f"input_features: MASEIL needs {OBS_ENV_STATE!r} (objects and goal)")
+        if self.n_object_dims > env.shape[0]:
+            raise ValueError(
+                f"n_object_dims: {self.n_object_dims} exceeds the size of {OBS_ENV_STATE} ({env.shape[0]})"
+            )
+
+    @property
+    def action_dim(self) -> int:
+        return self.action_feature.shape[0]
+
+    @property
+    def segmenter_input_dim(self) -> int:
+        robot = self.robot_state_feature.shape[0]
+        if self.segmenter_features == "robot":
+            return robot
+        if self.segmenter_features == "robot+objects":
+            return robot + self.n_object_dims
+        return robot + self.env_state_feature.shape[0]
+
+    @property
+    def primitive_input_dim(self) -> int:
+        return self.robot_state_feature.shape[0] + self.env_state_feature.shape[0]
+
+    @property
+    def hierarchy_input_dim(self) -> int:
+        return self.robot_state_feature.shape[0] + self.n_object_dims + self.action_dim
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+
+__all__ = ["MaseilConfig", "SEGMENTATION_RULES", "SEGMENTER_FEATURES"]

@@ -1,0 +1,74 @@
+"""End to end through the real CLIs: convert kitchen demos -> lerobot-train --policy.type=maseil -> resume -> reload."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_maseil.kitchen.dataset import default_demos_path
+
+BIN = Path(sys.executable).parent
+TINY_POLICY = [
+    "--policy.type=maseil", "--policy.device=cpu", "--policy.push_to_hub=false", "--policy.chunk_size=32",
+    "--policy.max_run_length=16", "--policy.n_skills=3", "--policy.n_phi=8", "--policy.segmenter_hidden_dims=[16]",
+    "--policy.primitive_hidden_dims=[16]", "--policy.lstm_hidden_dim=16", "--policy.lstm_n_layers=1",
+    "--policy.embedding_dim=4",
+]  # fmt: skip
+
+
+def run(args: list[str], cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_LEROBOT_HOME": str(cwd / "hf_lerobot"),
+        "WANDB_MODE": "disabled",
+        "OMP_NUM_THREADS": "1",  # tiny ops: more threads on a loaded machine are ~30x slower
+    }
+    result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-5000:]}"
+    return result
+
+
+@pytest.fixture(scope="module")
+def demos_path():
+    path = default_demos_path()
+    if not path.is_dir() or not any(path.glob("*.npz")):
+        pytest.skip(f"shared kitchen demos not found at {path} (set MASEIL_KITCHEN_DEMOS to run this test)")
+    return path
+
+
+@pytest.mark.slow
+def test_lerobot_train_maseil_checkpoint_resume_and_reload(tmp_path, demos_path):
+    data = tmp_path / "kitchen_ds"
+    run([str(BIN / "lerobot-maseil-kitchen-convert"), "--out", str(data), "--demos", str(demos_path),
+         "--orders", "MBLS", "--max-episodes-per-order", "2"], tmp_path)  # fmt: skip
+
+    train_dir = tmp_path / "train"
+    result = run([str(BIN / "lerobot-train"), "--dataset.repo_id=local/kitchen", f"--dataset.root={data}", *TINY_POLICY,
+                  "--steps=3", "--batch_size=2", "--save_freq=3", "--log_freq=1", "--num_workers=0",
+                  "--wandb.enable=false", f"--output_dir={train_dir}"], tmp_path)  # fmt: skip
+    log = result.stdout + result.stderr
+    assert "e_nll:" in log and "skill_usage_entropy:" in log and "step:3 " in log
+    checkpoint = train_dir / "checkpoints" / "000003" / "pretrained_model"
+    config = json.loads((checkpoint / "config.json").read_text())
+    assert config["type"] == "maseil" and config["chunk_size"] == 32 and config["n_skills"] == 3
+    assert (checkpoint / "model.safetensors").exists()
+
+    result = run([str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true",
+                  "--steps=5"], tmp_path)  # fmt: skip
+    log = result.stdout + result.stderr
+    assert "step:4 " in log and "step:5 " in log and "step:1 " not in log
+    assert (train_dir / "checkpoints" / "000005" / "pretrained_model" / "model.safetensors").exists()
+
+    # Reload in-process, as lerobot-eval would (the plugin is imported by LeRobot's discovery).
+    import lerobot_maseil.plugin  # noqa: F401
+    from lerobot_maseil.policy import MaseilPolicy
+
+    policy = MaseilPolicy.from_pretrained(train_dir / "checkpoints" / "000005" / "pretrained_model")
+    assert policy.config.type == "maseil" and policy.config.max_run_length == 16
+    assert policy.model.primitive_prior.mean.shape == (3, 8, 9)

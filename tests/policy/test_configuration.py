@@ -1,0 +1,100 @@
+"""MaseilConfig: validation errors name their field; registration and processor discovery through LeRobot."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from lerobot.configs import PreTrainedConfig
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.optim import AdamWConfig
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+import lerobot_maseil.plugin  # noqa: F401  (what LeRobot's plugin discovery imports)
+from lerobot_maseil.policy import MaseilConfig, MaseilPolicy
+
+FEATURES = {
+    "input_features": {
+        OBS_STATE: PolicyFeature(FeatureType.STATE, (9,)),
+        OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (51,)),
+    },
+    "output_features": {ACTION: PolicyFeature(FeatureType.ACTION, (9,))},
+}
+
+
+def test_defaults_follow_the_paper_and_windows_are_chunk_size_long():
+    cfg = MaseilConfig(**FEATURES)
+    cfg.validate_features()
+    assert (cfg.n_skills, cfg.n_phi, cfg.max_run_length, cfg.chunk_size) == (7, 32, 100, 250)
+    assert cfg.segmenter_hidden_dims == [128, 128, 64] and cfg.lstm_hidden_dim == 128 and cfg.lstm_n_layers == 2
+    assert cfg.hazard == pytest.approx(1 / 60) and cfg.segmenter_features == "robot+objects"
+    assert cfg.action_delta_indices == list(range(250)) == cfg.observation_delta_indices
+    assert cfg.reward_delta_indices is None
+    assert cfg.segmenter_input_dim == 9 + 21 and cfg.primitive_input_dim == 60 and cfg.hierarchy_input_dim == 9 + 21 + 9
+    assert MaseilConfig(**FEATURES, segmenter_features="robot").segmenter_input_dim == 9
+    assert MaseilConfig(**FEATURES, segmenter_features="all").segmenter_input_dim == 60
+    opt = cfg.get_optimizer_preset()
+    assert isinstance(opt, AdamWConfig) and opt.lr == 1e-3 and opt.grad_clip_norm == 10.0
+    assert cfg.get_scheduler_preset() is None
+    assert not hasattr(cfg, "delta")  # the E-step feedback term has zero gradient: deliberately absent
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("n_skills", 0),
+        ("chunk_size", 0),
+        ("n_phi", 0),
+        ("segmenter_features", "goal"),
+        ("segmentation_rule", "magic"),
+        ("hazard", 0.0),
+        ("hazard", 1.0),
+        ("max_run_length", 1),
+        ("changepoint_threshold", 1.0),
+        ("map_drop_zeta", 100),
+        ("min_segment_length", 0),
+        ("segmenter_hidden_dims", [16, 0]),
+        ("head_init_std", 0.0),
+        ("alpaca_noise_var", 0.0),
+        ("n_obs_steps", 2),
+        ("n_object_dims", -1),
+    ],
+)
+def test_invalid_values_raise_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        MaseilConfig(**FEATURES, **{field: value})
+
+
+def test_k_segments_must_cover_the_window():
+    with pytest.raises(ValueError, match="k_segments"):
+        MaseilConfig(**FEATURES, segmentation_rule="k_segments", k_segments=2, max_run_length=100, chunk_size=250)
+    MaseilConfig(**FEATURES, segmentation_rule="k_segments", k_segments=3, max_run_length=100, chunk_size=250)
+
+
+@pytest.mark.parametrize(
+    ("missing", "field"), [(OBS_STATE, "input_features"), (OBS_ENV_STATE, "input_features"), (ACTION, "output_features")]
+)
+def test_validate_features_names_what_is_missing(missing, field):
+    inputs = {k: v for k, v in FEATURES["input_features"].items() if k != missing}
+    outputs = {k: v for k, v in FEATURES["output_features"].items() if k != missing}
+    with pytest.raises(ValueError, match=field):
+        MaseilConfig(input_features=inputs, output_features=outputs).validate_features()
+    with pytest.raises(ValueError, match="n_object_dims"):
+        MaseilConfig(**FEATURES, n_object_dims=52).validate_features()
+
+
+def test_lerobot_finds_config_policy_and_processors():
+    assert PreTrainedConfig.get_choice_class("maseil") is MaseilConfig
+    assert get_policy_class("maseil") is MaseilPolicy
+    cfg = MaseilConfig(**FEATURES, device="cpu")
+    stats = {
+        OBS_STATE: {"mean": torch.full((9,), 2.0), "std": torch.full((9,), 4.0)},
+        OBS_ENV_STATE: {"mean": torch.zeros(51), "std": torch.ones(51)},
+        ACTION: {"mean": torch.ones(9), "std": torch.full((9,), 2.0)},
+    }
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+    out = pre({OBS_STATE: torch.full((9,), 6.0), OBS_ENV_STATE: torch.zeros(51), ACTION: torch.full((9,), 3.0)})
+    assert out[OBS_STATE].shape == (1, 9)  # batch dim added
+    torch.testing.assert_close(out[OBS_STATE], torch.ones(1, 9))  # (6 - 2) / 4
+    torch.testing.assert_close(out[ACTION], torch.ones(1, 9))  # (3 - 1) / 2
+    torch.testing.assert_close(post(torch.zeros(1, 9)), torch.ones(1, 9))  # unnormalised to the mean

@@ -1,0 +1,248 @@
+"""MaseilPolicy: the training loss (Algorithm 1) on synthetic windows, segment gathering, adapt/select_action."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+from lerobot_maseil.bayes import alpaca, pcoc
+from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, adapt, gather_segments
+from lerobot_maseil.policy.modeling_maseil import Segments
+
+B, T, DS, DE, DA = 3, 24, 9, 51, 9
+LOG_KEYS = {"e_nll", "reconstruction", "kl", "segments_per_window", "skill_usage_entropy"}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_config(**overrides) -> MaseilConfig:
+    kwargs = dict(
+        input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (DS,)), OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (DE,))},
+        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (DA,))},
+        device="cpu", chunk_size=T, max_run_length=12, n_skills=3, n_phi=6, segmenter_hidden_dims=[16],
+        primitive_hidden_dims=[16], lstm_hidden_dim=8, lstm_n_layers=2, embedding_dim=4, min_segment_length=3,
+        changepoint_threshold=0.3,
+    )  # fmt: skip
+    kwargs.update(overrides)
+    return MaseilConfig(**kwargs)
+
+
+def make_policy(seed: int = 0, **overrides) -> MaseilPolicy:
+    torch.manual_seed(seed)
+    return MaseilPolicy(make_config(**overrides))
+
+
+def make_batch(seed: int = 1, pad_from: dict[int, int] | None = None) -> dict[str, torch.Tensor]:
+    """Windows whose action law switches at step 8 and 16 (so there is something to segment)."""
+    g = torch.Generator().manual_seed(seed)
+    state = torch.randn(B, T, DS, generator=g)
+    env = torch.randn(B, T, DE, generator=g)
+    weights = torch.randn(3, DS, DA, generator=g)
+    regime = torch.arange(T) // 8
+    action = torch.einsum("btd,tda->bta", state, weights[regime]) + 0.05 * torch.randn(B, T, DA, generator=g)
+    is_pad = torch.zeros(B, T, dtype=torch.bool)
+    for row, start in (pad_from or {}).items():
+        is_pad[row, start:] = True
+    return {OBS_STATE: state, OBS_ENV_STATE: env, ACTION: action, "action_is_pad": is_pad}
+
+
+def test_forward_is_finite_logs_its_parts_and_reaches_every_parameter():
+    policy = make_policy(learn_hazard=True)
+    loss, info = policy.forward(make_batch(pad_from={1: 15}))
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert set(info) == LOG_KEYS and all(isinstance(v, float) and math.isfinite(v) for v in info.values())
+    assert info["segments_per_window"] >= 1 and 0 <= info["skill_usage_entropy"] <= math.log(3) + 1e-6
+    loss.backward()
+    no_grad = [n for n, p in policy.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
+    assert not no_grad, f"no gradient reaches {no_grad}"
+    for module in ("segmenter.backbone", "segmenter.prior", "segmenter.hazard_logit", "primitive_backbone",
+                   "primitive_prior", "lstm", "projection", "pcoc"):  # fmt: skip
+        assert any(n.startswith(f"model.{module}") for n, _ in policy.named_parameters()), module
+
+
+def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration():
+    """Recompute the M-step from its definition with a Python loop over segments and skills."""
+    policy = make_policy()
+    batch = make_batch(pad_from={0: 20})
+    loss, info = policy.forward(batch)
+    model = policy.model
+    mask = ~batch["action_is_pad"]
+    ll = model.segmenter.log_predictive(model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask)
+    from lerobot_maseil.bayes import moca
+
+    filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
+    changepoints = model.segment(ll, filtered, mask)
+    n_steps = int(mask.sum())
+    prior, pcoc_stats = model.primitive_prior(), model.pcoc()
+    nelbo = 0.0
+    n_segments = 0
+    for b in range(B):
+        length = int(mask[b].sum())
+        cuts = [0] + [t for t in range(1, length) if changepoints[b, t]] + [length]
+        for s, e in zip(cuts[:-1], cuts[1:]):
+            x = torch.cat([batch[OBS_STATE][b, s:e], batch[OBS_ENV_STATE][b, s:e]], -1)
+            a = batch[ACTION][b, s:e]
+            phi = model.primitive_backbone(x)
+            log_lik = torch.stack([alpaca.segment_log_evidence(prior.head(z), phi, a) for z in range(3)])
+            _, (h, _) = model.lstm(torch.cat([batch[OBS_STATE][b, s:e], batch[OBS_ENV_STATE][b, s:e, :21], a], -1)[None])
+            log_q = pcoc.class_log_posterior(pcoc_stats, model.pcoc.noise_var, model.projection(h[-1, 0]))
+            q = log_q.exp()
+            nelbo = nelbo - (q * log_lik).sum() + (q * (log_q - math.log(1 / 3))).sum()
+            n_segments += 1
+    e_nll = filtered.nll.sum() / n_steps
+    torch.testing.assert_close(loss, e_nll + nelbo / n_steps, rtol=1e-4, atol=1e-4)
+    assert info["segments_per_window"] == pytest.approx(n_segments / B)
+    assert n_segments > B  # some window was actually cut, so the gathering is exercised
+    assert info["e_nll"] == pytest.approx(float(e_nll.detach()), rel=1e-5)
+
+
+def test_padded_steps_are_masked():
+    policy = make_policy()
+    batch = make_batch(pad_from={0: 10, 2: 17})
+    loss, info = policy.forward(batch)
+    garbage = {k: v.clone() for k, v in batch.items()}
+    pad = batch["action_is_pad"]
+    for key in (OBS_STATE, OBS_ENV_STATE, ACTION):
+        noise = 1e3 * torch.randn_like(garbage[key])
+        noise[pad.nonzero(as_tuple=True)[0][:1], pad.nonzero(as_tuple=True)[1][:1]] = float("nan")
+        garbage[key] = torch.where(pad[..., None], noise, garbage[key])
+    loss_g, info_g = policy.forward(garbage)
+    torch.testing.assert_close(loss_g, loss)
+    assert info_g == pytest.approx(info)
+    # a padded window gets exactly the loss it gets alone, cut to its length
+    padded_loss, padded_info = policy.forward({k: v[:1] for k, v in garbage.items()})
+    alone_loss, alone_info = policy.forward({k: v[:1, :10] for k, v in batch.items()})
+    torch.testing.assert_close(padded_loss, alone_loss)
+    assert padded_info == pytest.approx(alone_info)
+
+
+def test_ground_truth_columns_are_never_read():
+    policy = make_policy()
+    batch = make_batch(pad_from={1: 12})
+    g = torch.Generator().manual_seed(5)
+    labelled = {
+        **batch,
+        "subtask_index": torch.randint(0, 7, (B, T), generator=g),
+        "subtask_boundary": torch.rand(B, T, generator=g) < 0.1,
+    }
+    relabelled = {**labelled, "subtask_index": torch.randint(0, 7, (B, T), generator=g)}
+    losses = [policy.forward(b)[0] for b in (batch, labelled, relabelled)]
+    torch.testing.assert_close(losses[1], losses[0], rtol=0, atol=0)
+    torch.testing.assert_close(losses[2], losses[0], rtol=0, atol=0)
+
+
+def reference_gather(values, changepoints, mask):
+    segments = []
+    for b in range(values.shape[0]):
+        length = int(mask[b].sum())
+        cuts = [0] + [t for t in range(1, length) if changepoints[b, t]] + [length]
+        segments += [(b, s, values[b, s:e]) for s, e in zip(cuts[:-1], cuts[1:])]
+    return segments
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_gather_segments_matches_a_simple_reference(seed):
+    g = torch.Generator().manual_seed(seed)
+    batch, steps = 4, 13
+    values = torch.randn(batch, steps, 3, generator=g, requires_grad=True)
+    lengths = torch.randint(1, steps + 1, (batch,), generator=g)
+    mask = torch.arange(steps)[None] < lengths[:, None]
+    changepoints = (torch.rand(batch, steps, generator=g) < 0.3) & mask
+    out = gather_segments(values, changepoints, mask)
+    ref = reference_gather(values, changepoints, mask)
+    assert out.values.shape[0] == len(ref) and out.values.shape[1] == max(len(v) for *_, v in ref)
+    for j, (b, start, seg) in enumerate(ref):
+        n = len(seg)
+        assert int(out.lengths[j]) == n and int(out.window[j]) == b and int(out.start[j]) == start
+        torch.testing.assert_close(out.values[j, :n], seg)
+        assert bool(out.mask[j, :n].all()) and not bool(out.mask[j, n:].any())
+        assert bool((out.values[j, n:] == 0).all())
+    out.values.sum().backward()  # every real step is in exactly one segment
+    torch.testing.assert_close(values.grad, mask[..., None].float().expand_as(values))
+
+
+@pytest.mark.parametrize("rule", ["map_drop", "k_segments"])
+def test_other_segmentation_rules_train(rule):
+    policy = make_policy(segmentation_rule=rule, k_segments=3, map_drop_zeta=3)
+    loss, info = policy.forward(make_batch(pad_from={0: 5, 1: 14}))  # window 0 too short for 3 segments of 3
+    assert torch.isfinite(loss)
+    if rule == "k_segments":
+        assert info["segments_per_window"] == pytest.approx((1 + 3 + 3) / 3)
+    loss.backward()
+
+
+def test_select_action_needs_a_plan():
+    policy = make_policy()
+    obs = {OBS_STATE: torch.randn(2, DS), OBS_ENV_STATE: torch.randn(2, DE)}
+    with pytest.raises(RuntimeError, match="adapt"):
+        policy.select_action(obs)
+
+
+def test_adapt_then_select_action_runs_each_conditioned_skill_for_r_max_steps():
+    policy = make_policy(segmentation_rule="k_segments", k_segments=3)
+    demo = make_batch(seed=3)
+    observations = {OBS_STATE: demo[OBS_STATE][0], OBS_ENV_STATE: demo[OBS_ENV_STATE][0]}
+    plan = adapt(policy, observations, demo[ACTION][0])
+    assert len(plan.skills) == 3 and int(plan.r_max.sum()) == T
+    assert policy.plan is plan and not policy.training
+    # the conditioned heads are the conjugate posteriors of the chosen heads on their demo segments
+    x = torch.cat([observations[OBS_STATE], observations[OBS_ENV_STATE]], -1)
+    with torch.no_grad():
+        phi = policy.model.primitive_backbone(x)
+        prior = policy.model.primitive_prior()
+    ends = plan.r_max.cumsum(0).tolist()
+    starts = [0] + ends[:-1]
+    for k, (s, e) in enumerate(zip(starts, ends)):
+        head = prior.head(int(plan.skills[k]))
+        stats = alpaca.batch_posterior(head, phi[s:e], demo[ACTION][0, s:e])
+        torch.testing.assert_close(plan.natural_mean[k], stats.natural_mean, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(plan.cov[k], stats.cov, rtol=1e-4, atol=1e-4)
+    # executing: step i uses the skill whose r_max window contains i, the last one runs on past the end
+    g = torch.Generator().manual_seed(9)
+    policy.reset()
+    for step in range(T + 3):
+        obs = {OBS_STATE: torch.randn(2, DS, generator=g), OBS_ENV_STATE: torch.randn(2, DE, generator=g)}
+        k = min(sum(step >= e for e in ends), 2)
+        with torch.no_grad():
+            phi_obs = policy.model.primitive_backbone(torch.cat([obs[OBS_STATE], obs[OBS_ENV_STATE]], -1))
+        expected, _ = alpaca.predictive(alpaca.Stats(plan.cov[k], plan.natural_mean[k]), plan.noise_var[k], phi_obs)
+        assert policy.predict_action_chunk(obs).shape == (2, 1, DA)
+        torch.testing.assert_close(policy.select_action(obs), expected)
+    policy.reset()
+    assert policy._active_skill() == 0
+
+
+def test_save_and_reload_gives_the_same_loss(tmp_path):
+    policy = make_policy()
+    batch = make_batch()
+    policy.save_pretrained(tmp_path)
+    reloaded = MaseilPolicy.from_pretrained(tmp_path)
+    assert reloaded.config.n_skills == 3 and reloaded.config.type == "maseil"
+    policy.eval(), reloaded.eval()
+    torch.testing.assert_close(reloaded.forward(batch)[0], policy.forward(batch)[0])
+
+
+@pytest.mark.parametrize("features", ["robot", "robot+objects", "all"])
+def test_segmenter_feature_choices_change_what_the_e_step_sees(features):
+    policy = make_policy(segmenter_features=features)
+    batch = make_batch()
+    expected = {"robot": DS, "robot+objects": DS + 21, "all": DS + DE}[features]
+    assert policy.model.segmenter.backbone[0].in_features == expected
+    loss, _ = policy.forward(batch)
+    goal_changed = {**batch, OBS_ENV_STATE: batch[OBS_ENV_STATE].clone()}
+    goal_changed[OBS_ENV_STATE][..., 21:] += 1.0  # only the goal part
+    e_nll = policy.forward(goal_changed)[1]["e_nll"]
+    if features != "all":  # the E-step never sees the goal unless asked to
+        assert e_nll == pytest.approx(policy.forward(batch)[1]["e_nll"], rel=1e-6)
+    else:
+        assert e_nll != pytest.approx(policy.forward(batch)[1]["e_nll"], rel=1e-6)
