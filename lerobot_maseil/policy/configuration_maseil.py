@@ -10,6 +10,10 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
 SEGMENTATION_RULES = ("smoothed", "map_drop", "k_segments")
+SWITCHING_RULES = ("fixed", "closed_loop")
+HEAD_CONDITIONING_RULES = ("segment", "skill")
+SWITCH_FEATURES = ("robot+objects", "robot")
+MAX_ADAPT_DEMOS = 10
 
 
 @PreTrainedConfig.register_subclass("maseil")
@@ -64,6 +68,23 @@ class MaseilConfig(PreTrainedConfig):
         min_segment_length: Minimum segment length of the "smoothed" and "k_segments" rules.
         map_drop_zeta: zeta of the "map_drop" rule.
         k_segments: Number of segments per window of the "k_segments" rule.
+        head_conditioning: Which demo segments condition the head of plan step k at adaptation: "segment"
+            (the segments at position k of the demos when all demos have the same number of segments, else
+            the first demo's k-th segment; one demo: exactly its k-th segment) or "skill" (every segment of
+            every demo classified as step k's skill: one conjugate update over their union, so repeated skills
+            share one conditioned head).
+        switching: How `select_action` moves from one skill of the adapted plan to the next: "fixed" (the
+            paper: skill k runs for exactly r_max_k steps, its demo segment's length) or "closed_loop" (switch
+            as soon as the current normalised robot + object state is within `switch_threshold` of the end
+            state of the skill's demo segment, with `switch_timeout` x r_max_k steps as a time-out).
+        switch_threshold: Root-mean-square distance per dimension, in normalised robot + object state, below
+            which the closed-loop rule considers the skill done.
+        switch_timeout: Time-out of the closed-loop rule as a multiple of r_max (> 0).
+        switch_features: What the closed-loop rule compares: "robot+objects" (normalised robot + object state)
+            or "robot" (normalised robot state only: on the kitchen human demos, object joints with a standard
+            deviation of 3e-4 or 0 turn sensor noise into normalised distances of ~0.7 per step, which swamp the
+            robot + object distance; the robot state alone goes from ~1.4 at a segment's start to ~0.3 one step
+            before its end, medians over 80 labelled subtask segments).
         optimizer_lr: AdamW learning rate.
         optimizer_weight_decay: AdamW weight decay.
         optimizer_grad_clip_norm: Gradient clipping norm.
@@ -108,6 +129,13 @@ class MaseilConfig(PreTrainedConfig):
     min_segment_length: int = 5
     map_drop_zeta: int = 5
     k_segments: int = 4
+
+    # Test time: switching between the skills of the adapted plan.
+    head_conditioning: str = "segment"
+    switching: str = "fixed"
+    switch_threshold: float = 0.3
+    switch_timeout: float = 1.0
+    switch_features: str = "robot+objects"
 
     # Training preset.
     optimizer_lr: float = 1e-3
@@ -162,6 +190,17 @@ class MaseilConfig(PreTrainedConfig):
                     f"k_segments: {self.k_segments} segments of at most max_run_length = {self.max_run_length} "
                     f"steps cannot cover chunk_size = {self.chunk_size}"
                 )
+        if self.head_conditioning not in HEAD_CONDITIONING_RULES:
+            raise ValueError(
+                f"head_conditioning: expected one of {HEAD_CONDITIONING_RULES}, got {self.head_conditioning!r}"
+            )
+        if self.switching not in SWITCHING_RULES:
+            raise ValueError(f"switching: expected one of {SWITCHING_RULES}, got {self.switching!r}")
+        if self.switch_features not in SWITCH_FEATURES:
+            raise ValueError(f"switch_features: expected one of {SWITCH_FEATURES}, got {self.switch_features!r}")
+        for name in ("switch_threshold", "switch_timeout"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
         for name in ("alpaca_prior_var", "alpaca_noise_var", "optimizer_lr"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
@@ -212,6 +251,11 @@ class MaseilConfig(PreTrainedConfig):
         return robot + self.env_state_feature.shape[0]
 
     @property
+    def switch_state_dim(self) -> int:
+        """Size of the state the closed-loop switching rule compares: robot state + object state."""
+        return self.robot_state_feature.shape[0] + self.n_object_dims
+
+    @property
     def primitive_input_dim(self) -> int:
         return self.robot_state_feature.shape[0] + self.env_state_feature.shape[0]
 
@@ -232,4 +276,4 @@ class MaseilConfig(PreTrainedConfig):
         return None
 
 
-__all__ = ["MaseilConfig", "SEGMENTATION_RULES", "SEGMENTER_FEATURES"]
+__all__ = ["HEAD_CONDITIONING_RULES", "SWITCH_FEATURES", "MAX_ADAPT_DEMOS", "MaseilConfig", "SEGMENTATION_RULES", "SEGMENTER_FEATURES", "SWITCHING_RULES"]

@@ -8,15 +8,18 @@ Training (`forward`) is Algorithm 1 of maths.md on one window per sample:
              head in one `score_heads` call: log pi_a(segment_j | z), (S, N); q(z | h_j) from PCOC on the
              LSTM embedding of the segment; NELBO_j = -sum_z q log pi_a + KL(q || Uniform(N)).
 
-Test time: `adapt` turns one demo into a `SkillPlan` (segments -> skill ids -> heads conditioned on their
-segment by conjugate update, r_max = segment length), and `select_action` executes the plan's skills in
-order, each for its fixed r_max steps (the paper's open-loop switching), acting with the predictive mean.
+Test time: `adapt` turns 1-10 demos into a `SkillPlan` (segments -> skill ids -> heads conditioned on their
+segments by conjugate update, r_max = segment length, end state of each segment), stored as buffers of the
+policy (saved with the weights, moved by .to()), and `select_action` executes the plan's skills in order,
+each for its fixed r_max steps (the paper's open-loop switching) or until the state reaches the end of the
+skill's demo segment (closed loop, r_max as time-out), acting with the predictive mean.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import Tensor, nn
@@ -27,7 +30,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import alpaca, moca, pcoc, segmentation
 from lerobot_maseil.networks import mlp
-from lerobot_maseil.policy.configuration_maseil import MaseilConfig
+from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilConfig
 
 ACTION_IS_PAD = f"{ACTION}_is_pad"
 
@@ -208,35 +211,113 @@ class Maseil(nn.Module):
 
 @dataclass(frozen=True)
 class SkillPlan:
-    """What `adapt` extracts from one demo: the skills to run in order and their conditioned heads."""
+    """What `adapt` extracts from the demos of a new task: the skills to run in order and their conditioned heads."""
 
-    skills: Tensor  # skill id of each demo segment, in order, (K,) long
-    cov: Tensor  # P of each conditioned head, (K, n_phi, n_phi)
-    natural_mean: Tensor  # Q of each conditioned head, (K, n_phi, n_y)
-    noise_var: Tensor  # Sigma_eps of each head's skill, (K, n_y)
+    skills: Tensor  # skill id of each step of the plan, in order, (K,) long
+    cov: Tensor  # P of each step's conditioned head, (K, n_phi, n_phi)
+    natural_mean: Tensor  # Q of each step's conditioned head, (K, n_phi, n_y)
+    noise_var: Tensor  # Sigma_eps of each step's skill, (K, n_y)
     r_max: Tensor  # steps each skill runs for (its demo segment's length), (K,) long
+    end_state: Tensor  # normalised robot + object state at the end of each step's demo segment, (K, ds + n_obj)
+
+
+PLAN_FIELDS = tuple(SkillPlan.__dataclass_fields__)
+
+
+class PlanBuffers(nn.Module):
+    """The adapted plan as buffers, so that it is saved in model.safetensors, reloaded and moved by .to().
+
+    A trained, not yet adapted policy holds an empty plan (K = 0). Loading resizes every buffer to the
+    stored shape first, since K is known only from the checkpoint.
+    """
+
+    def __init__(self, n_phi: int, n_y: int, n_state: int):
+        super().__init__()
+        empty = {
+            "skills": torch.zeros(0, dtype=torch.long),
+            "cov": torch.zeros(0, n_phi, n_phi),
+            "natural_mean": torch.zeros(0, n_phi, n_y),
+            "noise_var": torch.zeros(0, n_y),
+            "r_max": torch.zeros(0, dtype=torch.long),
+            "end_state": torch.zeros(0, n_state),
+        }
+        for name in PLAN_FIELDS:
+            self.register_buffer(name, empty[name])
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name in PLAN_FIELDS:
+            stored = state_dict.get(prefix + name)
+            if stored is not None:
+                current = self._buffers[name]
+                if stored.shape[1:] != current.shape[1:]:
+                    raise ValueError(
+                        f"{prefix}{name}: stored plan has shape {tuple(stored.shape)}, this policy expects "
+                        f"(K, {', '.join(map(str, current.shape[1:]))})"
+                    )
+                self._buffers[name] = torch.empty_like(stored, device=current.device)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+NO_PLAN_MESSAGE = (
+    "MaseilPolicy has no skill plan: this checkpoint is trained but not adapted to a task. Adapt it on "
+    "1-10 demos of the task first: `lerobot-maseil-adapt --policy.path=<checkpoint> --dataset.root=<demos> "
+    "--episodes=0 --output_dir=<adapted>` and evaluate <adapted>, or in Python "
+    "lerobot_maseil.policy.adapt(policy, observations, actions)"
+)
 
 
 class MaseilPolicy(PreTrainedPolicy):
-    """LeRobot face of MASEIL; `forward` trains on windows, `select_action` runs an adapted `SkillPlan`."""
+    """LeRobot face of MASEIL; `forward` trains on windows, `select_action` runs the adapted `SkillPlan`."""
 
     config_class = MaseilConfig
     name = "maseil"
 
     def __init__(self, config: MaseilConfig, **kwargs):
+        if not isinstance(config, MaseilConfig):
+            kind = getattr(config, "type", type(config).__name__)
+            raise ValueError(f"config: this is a checkpoint of policy type {kind!r}, not 'maseil' (MaseilPolicy)")
         super().__init__(config)
         config.validate_features()
         self.config = config
         self.model = Maseil(config)
-        self._plan: SkillPlan | None = None
-        self._step = 0
+        self.plan_buffers = PlanBuffers(config.n_phi, config.action_dim, config.switch_state_dim)
+        self._plan_view: SkillPlan | None = None
+        self._skill: Tensor | None = None  # active plan step of each environment, (B,) long
+        self._steps: Tensor | None = None  # steps the active skill has run in each environment, (B,) long
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *, config: MaseilConfig | None = None, **kwargs):
+        """`PreTrainedPolicy.from_pretrained` (local directory or hub id, cache and HF_HUB_OFFLINE respected),
+        with errors that say which file of which checkpoint is missing."""
+        from huggingface_hub import try_to_load_from_cache
+        from huggingface_hub.errors import EntryNotFoundError, HfHubHTTPError, HFValidationError, OfflineModeIsEnabled
+
+        def cached(repo_id: str, filename: str) -> bool:
+            try:
+                return isinstance(try_to_load_from_cache(repo_id, filename, cache_dir=kwargs.get("cache_dir")), str)
+            except HFValidationError:  # not a valid hub id either
+                return False
+
+        try:
+            return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        except (FileNotFoundError, EntryNotFoundError, HfHubHTTPError, HFValidationError, OfflineModeIsEnabled) as e:
+            where = str(pretrained_name_or_path)
+            files = ("config.json", "model.safetensors")
+            if Path(where).is_dir():
+                missing, hint = [f for f in files if not (Path(where) / f).is_file()], ""
+            else:
+                missing = [f for f in files if not cached(where, f)]
+                hint = " (a hub id, looked up in the Hugging Face cache and, unless HF_HUB_OFFLINE=1, on the hub)"
+            reason = f"missing {', '.join(missing)}" if missing else str(e).strip().splitlines()[0]
+            raise FileNotFoundError(f"cannot load a MASEIL checkpoint from {where!r}{hint}: {reason}") from e
 
     def get_optim_params(self) -> dict:
         return self.parameters()
 
     def reset(self):
-        """Restart the plan from its first skill (called at every environment reset)."""
-        self._step = 0
+        """Restart the plan from its first skill in every environment (called at every environment reset)."""
+        self._skill = None
+        self._steps = None
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Training loss of a batch of windows; reads only state, environment state, action and action_is_pad."""
@@ -249,64 +330,181 @@ class MaseilPolicy(PreTrainedPolicy):
 
     # --- test time ----------------------------------------------------------------------------------
     def set_plan(self, plan: SkillPlan | None) -> None:
-        self._plan = plan
-        self._step = 0
+        """Store `plan` in the buffers (None: back to the empty plan) and restart execution."""
+        if plan is None:
+            empty = PlanBuffers(self.config.n_phi, self.config.action_dim, self.config.switch_state_dim)
+            plan = SkillPlan(*(getattr(empty, f).to(self.plan_buffers.skills.device) for f in PLAN_FIELDS))
+            self._plan_view = None
+        else:
+            n = len(plan.skills)
+            bad = [f for f in PLAN_FIELDS if getattr(plan, f).shape[:1] != (n,)]
+            if n == 0 or bad:
+                raise ValueError(f"plan: expected K >= 1 steps in every field, got K = {n}, mismatched {bad}")
+            self._plan_view = plan
+        for name in PLAN_FIELDS:
+            self.plan_buffers._buffers[name] = getattr(plan, name)
+        self.reset()
 
     @property
     def plan(self) -> SkillPlan | None:
-        return self._plan
+        """The stored plan (None when not adapted); the same object `set_plan` got, until the buffers move."""
+        buffers = self.plan_buffers
+        if len(buffers.skills) == 0:
+            return None
+        view = self._plan_view
+        if view is None or any(getattr(view, f) is not getattr(buffers, f) for f in PLAN_FIELDS):
+            view = self._plan_view = SkillPlan(*(getattr(buffers, f) for f in PLAN_FIELDS))
+        return view
 
     def _active_skill(self) -> int:
-        plan = self._plan
-        ends = plan.r_max.cumsum(0)
-        return min(int((ends <= self._step).sum()), len(plan.skills) - 1)  # the last skill runs on
+        """Active plan step of the first environment (0 before the first action)."""
+        return 0 if self._skill is None else int(self._skill[0])
+
+    def _switch(self, plan: SkillPlan, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """(active step (B,), steps run in it (B,)) once the switching rule has looked at the current
+        observation; each environment moves on at most one skill per step, the last skill runs on."""
+        n_envs = batch[OBS_STATE].shape[0]
+        device = plan.skills.device
+        if self._skill is None:
+            zeros = torch.zeros(n_envs, dtype=torch.long, device=device)
+            return zeros, zeros.clone()
+        if self._skill.shape[0] != n_envs:
+            raise ValueError(f"batch size changed from {self._skill.shape[0]} to {n_envs} without policy.reset()")
+        skill, steps = self._skill, self._steps
+        r_max = plan.r_max[skill]  # (B,)
+        if self.config.switching == "fixed":
+            done = steps >= r_max
+        else:
+            cfg = self.config
+            x = torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE][..., : cfg.n_object_dims]], -1)
+            end = plan.end_state[skill]  # (B, ds + n_obj)
+            if cfg.switch_features == "robot":
+                x, end = x[..., : batch[OBS_STATE].shape[-1]], end[..., : batch[OBS_STATE].shape[-1]]
+            distance = (x - end).square().mean(-1).sqrt()  # RMS per dimension, (B,)
+            timeout = torch.ceil(cfg.switch_timeout * r_max.to(x.dtype))
+            done = (distance < cfg.switch_threshold) | (steps >= timeout)
+        done = done & (skill < len(plan.skills) - 1)
+        return skill + done.long(), torch.where(done, torch.zeros_like(steps), steps)
+
+    def _act(self, plan: SkillPlan, batch: dict[str, Tensor], skill: Tensor) -> Tensor:
+        """Predictive mean of each environment's active conditioned head, (B, da)."""
+        x = torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE]], -1)
+        phi = self.model.primitive_backbone(x)  # (B, n_phi)
+        stats = alpaca.Stats(plan.cov[skill], plan.natural_mean[skill])  # (B, n_phi, ...)
+        mean, _ = alpaca.predictive(stats, plan.noise_var[skill], phi)
+        return mean
+
+    def _require_plan(self) -> SkillPlan:
+        plan = self.plan
+        if plan is None:
+            raise RuntimeError(NO_PLAN_MESSAGE)
+        return plan
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """The active skill's predictive-mean action for the current observation, as a chunk of one: (B, 1, da)."""
+        """The active skill's predictive-mean action for the current observation, as a chunk of one: (B, 1, da).
+        Does not advance the plan (select_action does)."""
         self.eval()
-        if self._plan is None:
-            raise RuntimeError(
-                "MaseilPolicy has no skill plan: call lerobot_maseil.policy.adapt(policy, observations, actions) "
-                "on a demonstration of the task first, then policy.set_plan(plan)"
-            )
-        k = self._active_skill()
-        plan = self._plan
-        x = torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE]], -1)
-        phi = self.model.primitive_backbone(x)
-        stats = alpaca.Stats(plan.cov[k], plan.natural_mean[k])
-        mean, _ = alpaca.predictive(stats, plan.noise_var[k], phi)
-        return mean[:, None]
+        plan = self._require_plan()
+        skill, _ = self._switch(plan, batch)
+        return self._act(plan, batch, skill)[:, None]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        """One action (B, da) from the active skill; skills switch after their fixed r_max steps."""
-        action = self.predict_action_chunk(batch)[:, 0]
-        self._step += 1
+        """One action (B, da) from each environment's active skill, then one step on its clock. Skills switch
+        after r_max steps ("fixed") or when the state reaches the skill's demo end state ("closed_loop")."""
+        self.eval()
+        plan = self._require_plan()
+        skill, steps = self._switch(plan, batch)
+        action = self._act(plan, batch, skill)
+        self._skill, self._steps = skill, steps + 1
         return action
 
 
-@torch.no_grad()
-def adapt(policy: MaseilPolicy, observations: dict[str, Tensor], actions: Tensor) -> SkillPlan:
-    """Few-shot adaptation to one demo, in the policy's normalised space (the preprocessor's output).
+Demo = dict[str, Tensor]
 
-    observations: {observation.state: (T, ds), observation.environment_state: (T, de)}; actions (T, da).
-    Segments the demo with the E-step and the configured rule, classifies each segment by PCOC (MAP skill),
-    conditions that skill's head on the segment by the conjugate update Lambda = Lambda0 + Phi^T Phi,
-    Q = Q0 + Phi^T A, and sets r_max of each step of the plan to the segment's length.
+
+def _demo_batch(observations: Demo | list[Demo], actions: Tensor | list[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Pad 1-10 demos into (state (B, T, ds), env_state (B, T, de), action (B, T, da), mask (B, T))."""
+    if isinstance(actions, Tensor):
+        observations, actions = [observations], [actions]
+    if not 1 <= len(actions) <= MAX_ADAPT_DEMOS or len(observations) != len(actions):
+        raise ValueError(
+            f"demos: expected 1 to {MAX_ADAPT_DEMOS} demos with as many observation dicts, got "
+            f"{len(actions)} actions and {len(observations)} observations"
+        )
+    lengths = [len(a) for a in actions]
+    for i, (obs, a) in enumerate(zip(observations, actions)):
+        if a.ndim != 2 or len(a) < 1 or any(obs[k].shape[0] != len(a) for k in (OBS_STATE, OBS_ENV_STATE)):
+            raise ValueError(f"demo {i}: expected (T, d) tensors of one length T >= 1 for state, environment state and action")
+    longest = max(lengths)
+
+    def pad(x: Tensor) -> Tensor:
+        return torch.cat([x, x.new_zeros(longest - len(x), *x.shape[1:])])
+
+    state = torch.stack([pad(o[OBS_STATE]) for o in observations])
+    env_state = torch.stack([pad(o[OBS_ENV_STATE]) for o in observations])
+    action = torch.stack([pad(a) for a in actions])
+    mask = torch.arange(longest, device=action.device)[None] < torch.tensor(lengths, device=action.device)[:, None]
+    return state, env_state, action, mask
+
+
+@torch.no_grad()
+def adapt(policy: MaseilPolicy, observations: Demo | list[Demo], actions: Tensor | list[Tensor]) -> SkillPlan:
+    """Few-shot adaptation to 1-10 demos, in the policy's normalised space (the preprocessor's output).
+
+    observations: {observation.state: (T, ds), observation.environment_state: (T, de)} and actions (T, da),
+    or lists of those (one per demo, any lengths). All demos are segmented in one padded batch (E-step and
+    the configured rule), every segment is classified by PCOC (MAP skill). The plan: when all demos have the
+    same number K of segments, step k's skill is the majority over the demos of their k-th skill (ties: the
+    first demo's), r_max_k the rounded mean of their k-th segment lengths and the end state the mean of their
+    k-th end states; otherwise the first demo's segments. Each step's head is the prior of its skill
+    conditioned by one conjugate update Lambda = Lambda0 + Phi^T Phi, Q = Q0 + Phi^T A over the union of
+    the segments `config.head_conditioning` assigns to it.
     """
-    model = policy.model
+    model, cfg = policy.model, policy.config
     policy.eval()
-    state, env_state = observations[OBS_STATE][None], observations[OBS_ENV_STATE][None]
-    action = actions[None]
-    mask = torch.ones(action.shape[:2], dtype=torch.bool, device=action.device)
+    state, env_state, action, mask = _demo_batch(observations, actions)
+    n_demos = state.shape[0]
     ll = model.segmenter.log_predictive(model.segmenter_inputs(state, env_state), action, mask)
     filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
     changepoints = model.segment(ll, filtered, mask)
     segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
-    skills = model.skill_log_posterior(hier).argmax(-1)  # MAP skill of each demo segment, (K,)
-    heads = model.primitive_prior().head(skills)  # one prior per segment, (K, ...)
-    stats = alpaca.batch_posterior(heads, seg_phi, seg_action, segments.mask)
-    plan = SkillPlan(skills, stats.cov, stats.natural_mean, heads.noise_var, segments.lengths)
+    skills = model.skill_log_posterior(hier).argmax(-1)  # MAP skill of each segment, (S,)
+    n_segments = skills.shape[0]
+    last = (segments.lengths - 1).clamp(min=0)
+    end_state = hier.values[torch.arange(n_segments), last, : cfg.switch_state_dim]  # (S, ds + n_obj)
+
+    # Segments are ordered by demo, then by time: position of each within its demo.
+    per_demo = torch.bincount(segments.window, minlength=n_demos)  # (B,)
+    first = per_demo.cumsum(0) - per_demo
+    position = torch.arange(n_segments, device=skills.device) - first[segments.window]  # (S,)
+    n_steps = int(per_demo[0])
+    if bool((per_demo == n_steps).all()):
+        by_demo = skills.view(n_demos, n_steps)  # (B, K)
+        votes = nn.functional.one_hot(by_demo, cfg.n_skills).sum(0)  # (K, N)
+        first_votes = votes.gather(1, by_demo[:1].T)[:, 0]  # votes for the first demo's skill, (K,)
+        plan_skills = torch.where(first_votes == votes.max(-1).values, by_demo[0], votes.argmax(-1))
+        r_max = segments.lengths.view(n_demos, n_steps).to(end_state.dtype).mean(0).round().long()
+        plan_end = end_state.view(n_demos, n_steps, -1).mean(0)
+        step_of_segment = position
+    else:
+        plan_skills, r_max, plan_end = skills[:n_steps], segments.lengths[:n_steps], end_state[:n_steps]
+        step_of_segment = torch.where(segments.window == 0, position, torch.full_like(position, -1))
+
+    # Which segments condition the head of each plan step, (K, S); then which demo steps, (K, n_points).
+    if cfg.head_conditioning == "skill":
+        uses = skills[None, :] == plan_skills[:, None]
+    else:
+        uses = step_of_segment[None, :] == torch.arange(n_steps, device=skills.device)[:, None]
+    segment_of_point = torch.nonzero(segments.mask)[:, 0]  # (n_points,)
+    phi, y = seg_phi[segments.mask], seg_action[segments.mask]  # every real demo step once, (n_points, ...)
+    point_mask = uses[:, segment_of_point]  # (K, n_points)
+    heads = model.primitive_prior().head(plan_skills)  # the prior of each step's skill, (K, ...)
+    stats = alpaca.batch_posterior(
+        heads, phi.expand(n_steps, *phi.shape), y.expand(n_steps, *y.shape), point_mask
+    )
+    fields = (plan_skills, stats.cov, stats.natural_mean, heads.noise_var, r_max, plan_end)
+    plan = SkillPlan(*(x.detach().clone().contiguous() for x in fields))  # own storage each: safetensors-safe
     policy.set_plan(plan)
     return plan

@@ -11,7 +11,6 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import alpaca, pcoc
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, adapt, gather_segments
-from lerobot_maseil.policy.modeling_maseil import Segments
 
 B, T, DS, DE, DA = 3, 24, 9, 51, 9
 LOG_KEYS = {"e_nll", "reconstruction", "kl", "segments_per_window", "skill_usage_entropy"}

@@ -1,0 +1,198 @@
+"""Adapt a trained MASEIL policy to a new task from 1-10 demos and write an adapted LeRobot checkpoint.
+
+    lerobot-maseil-adapt --policy.path=<pretrained_model dir or hub id> --dataset.root=<LeRobotDataset> \
+        --episodes=0,3,5 --output_dir=<dir> [--overwrite] [--policy.switching=closed_loop] [--policy.device=cpu]
+
+Loads the policy and its processors, reads the episodes through the preprocessor (so the demos are
+normalised exactly as at training time), runs `adapt` (segmentation + classification + conditioning, timed)
+and writes config.json, model.safetensors (weights and plan buffers), the processors and adaptation.json
+into a temporary sibling directory, renamed into place at the end. The result is a normal LeRobot checkpoint:
+`lerobot-eval --policy.path=<dir>` or `MaseilPolicy.from_pretrained(<dir>)` run the plan.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import time
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+import lerobot_maseil.plugin  # noqa: F401  (registers --policy.type=maseil for PreTrainedConfig)
+from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilConfig
+from lerobot_maseil.policy.modeling_maseil import MaseilPolicy, SkillPlan, adapt
+
+ADAPTATION_FILE = "adaptation.json"
+CONFIG_OVERRIDES = ("switching", "switch_threshold", "switch_timeout", "switch_features", "head_conditioning", "device")
+
+
+@dataclass(frozen=True)
+class AdaptResult:
+    output_dir: Path
+    plan: SkillPlan
+    wall_time_s: float  # segmentation + classification + conditioning, not loading or writing
+    episode_lengths: list[int]
+
+
+def load_trained(policy_path: str | Path, **overrides):
+    """(policy, preprocessor, postprocessor) of a MASEIL checkpoint (local directory or hub id).
+
+    `overrides` are config fields from CONFIG_OVERRIDES (validated by the config)."""
+    from huggingface_hub.errors import HFValidationError
+
+    path = str(policy_path)
+    try:
+        config = PreTrainedConfig.from_pretrained(path)
+    except (FileNotFoundError, HFValidationError) as e:
+        raise FileNotFoundError(f"--policy.path={path}: no config.json (not a local checkpoint directory, not in the "
+                                f"Hugging Face cache or on the hub): {str(e).strip().splitlines()[0]}") from e  # fmt: skip
+    if not isinstance(config, MaseilConfig):
+        raise ValueError(f"--policy.path={path}: a checkpoint of policy type {config.type!r}, not 'maseil'")
+    unknown = set(overrides) - set(CONFIG_OVERRIDES)
+    if unknown:
+        raise ValueError(f"overrides: only {CONFIG_OVERRIDES} can be changed at adaptation, got {sorted(unknown)}")
+    config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    policy = MaseilPolicy.from_pretrained(path, config=config)
+    try:
+        preprocessor, postprocessor = make_pre_post_processors(
+            config, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": str(config.device)}}
+        )
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"--policy.path={path}: no processors (policy_preprocessor.json / "
+                                f"policy_postprocessor.json, written by lerobot-train): {e}") from e  # fmt: skip
+    return policy, preprocessor, postprocessor
+
+
+def read_episodes(dataset_root: str | Path, episodes: Sequence[int], repo_id: str | None = None) -> list[dict[str, torch.Tensor]]:
+    """The raw (unnormalised) state, environment state and action of each episode, in the given order."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    root = Path(dataset_root)
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"--dataset.root={root}: not a LeRobotDataset (no meta/info.json)")
+    episodes = [int(e) for e in episodes]
+    if not 1 <= len(episodes) <= MAX_ADAPT_DEMOS:
+        raise ValueError(f"--episodes: expected 1 to {MAX_ADAPT_DEMOS} episodes, got {len(episodes)}")
+    if len(set(episodes)) != len(episodes):
+        raise ValueError(f"--episodes: repeated episodes in {episodes}")
+    repo_id = repo_id or f"local/{root.name}"
+    total = LeRobotDatasetMetadata(repo_id, root=root).total_episodes
+    missing = [e for e in episodes if not 0 <= e < total]
+    if missing:
+        raise ValueError(f"--episodes: {missing} not in {root} (it has episodes 0..{total - 1})")
+    data = LeRobotDataset(repo_id, root=root, episodes=sorted(episodes)).hf_dataset
+    for key in (OBS_STATE, OBS_ENV_STATE, ACTION):
+        if key not in data.column_names:
+            raise ValueError(f"--dataset.root={root}: no {key!r} column (MASEIL needs state, environment state, action)")
+    columns = data.with_format("numpy")
+    index = np.asarray(columns["episode_index"])
+    arrays = {key: np.stack(columns[key]).astype(np.float32) for key in (OBS_STATE, OBS_ENV_STATE, ACTION)}
+    return [{key: torch.from_numpy(arrays[key][index == e]) for key in arrays} for e in episodes]
+
+
+def adapt_checkpoint(
+    policy_path: str | Path,
+    dataset_root: str | Path,
+    episodes: Sequence[int],
+    output_dir: str | Path,
+    *,
+    overwrite: bool = False,
+    repo_id: str | None = None,
+    **overrides,
+) -> AdaptResult:
+    """Load, adapt on `episodes` of `dataset_root`, write the adapted checkpoint to `output_dir` (atomically)."""
+    out = Path(output_dir)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"--output_dir={out} already exists; pass --overwrite to replace it")
+    policy, preprocessor, postprocessor = load_trained(policy_path, **overrides)
+    raw = read_episodes(dataset_root, episodes, repo_id)
+    shortest = max(2, policy.config.min_segment_length)
+    short = {e: len(d[ACTION]) for e, d in zip(episodes, raw) if len(d[ACTION]) < shortest}
+    if short:
+        raise ValueError(f"--episodes: episodes {short} (episode: length) are shorter than {shortest} steps")
+    demos = [preprocessor(dict(d)) for d in raw]  # normalised as at training time, on the policy's device
+    observations = [{k: d[k] for k in (OBS_STATE, OBS_ENV_STATE)} for d in demos]
+    actions = [d[ACTION] for d in demos]
+
+    start = time.perf_counter()
+    plan = adapt(policy, observations, actions)
+    if plan.skills.is_cuda:
+        torch.cuda.synchronize()
+    wall_time = time.perf_counter() - start
+
+    lengths = [len(a) for a in actions]
+    record = {
+        "policy_path": str(policy_path),
+        "dataset_root": str(dataset_root),
+        "episodes": [int(e) for e in episodes],
+        "episode_lengths": lengths,
+        "adaptation_wall_time_s": wall_time,
+        "device": str(policy.config.device),
+        "head_conditioning": policy.config.head_conditioning,
+        "switching": policy.config.switching,
+        "plan_skills": plan.skills.tolist(),
+        "plan_r_max": plan.r_max.tolist(),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        policy.save_pretrained(tmp)
+        preprocessor.save_pretrained(tmp)
+        postprocessor.save_pretrained(tmp)
+        (tmp / ADAPTATION_FILE).write_text(json.dumps(record, indent=2))
+        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+        if out.exists():
+            out.rename(old)
+        tmp.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return AdaptResult(out, plan, wall_time, lengths)
+
+
+def parse_episodes(text: str) -> list[int]:
+    try:
+        episodes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected comma-separated episode indices, got {text!r}") from e
+    if not episodes:
+        raise argparse.ArgumentTypeError("expected at least one episode index")
+    return episodes
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy.path", dest="policy_path", required=True, help="trained checkpoint dir or hub id")
+    parser.add_argument("--dataset.root", dest="dataset_root", required=True, type=Path)
+    parser.add_argument("--dataset.repo_id", dest="repo_id", default=None)
+    parser.add_argument("--episodes", required=True, type=parse_episodes, help=f"e.g. 0,3,5 (1 to {MAX_ADAPT_DEMOS})")
+    parser.add_argument("--output_dir", required=True, type=Path)
+    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--policy.device", dest="device", default=None)
+    parser.add_argument("--policy.switching", dest="switching", default=None)
+    parser.add_argument("--policy.switch_threshold", dest="switch_threshold", type=float, default=None)
+    parser.add_argument("--policy.switch_timeout", dest="switch_timeout", type=float, default=None)
+    parser.add_argument("--policy.switch_features", dest="switch_features", default=None)
+    parser.add_argument("--policy.head_conditioning", dest="head_conditioning", default=None)
+    args = parser.parse_args(argv)
+    overrides = {k: getattr(args, k) for k in CONFIG_OVERRIDES}
+    result = adapt_checkpoint(args.policy_path, args.dataset_root, args.episodes, args.output_dir,
+                              overwrite=args.overwrite, repo_id=args.repo_id, **overrides)  # fmt: skip
+    print(f"plan: skills {result.plan.skills.tolist()}, r_max {result.plan.r_max.tolist()}")
+    print(f"adaptation wall time: {result.wall_time_s:.3f} s on {sum(result.episode_lengths)} steps "
+          f"({len(result.episode_lengths)} demos)")  # fmt: skip
+    print(f"wrote {result.output_dir}")
+
+
+if __name__ == "__main__":
+    main()

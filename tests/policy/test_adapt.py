@@ -1,0 +1,345 @@
+"""Adaptation to 1-10 demos, the plan as checkpoint buffers, fixed and closed-loop switching, `adapt_checkpoint`."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+from lerobot_maseil.bayes import alpaca, moca
+from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, SkillPlan, adapt
+from lerobot_maseil.policy.adapt_command import adapt_checkpoint, main
+
+DS, DE, DA, N_OBJ = 9, 51, 9, 21
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def make_policy(seed: int = 0, **overrides) -> MaseilPolicy:
+    kwargs = dict(
+        input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (DS,)), OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (DE,))},
+        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (DA,))},
+        device="cpu", chunk_size=24, max_run_length=12, n_skills=3, n_phi=6, segmenter_hidden_dims=[16],
+        primitive_hidden_dims=[16], lstm_hidden_dim=8, lstm_n_layers=1, embedding_dim=4, min_segment_length=3,
+        changepoint_threshold=0.3, segmentation_rule="k_segments", k_segments=3,
+    )  # fmt: skip
+    kwargs.update(overrides)
+    torch.manual_seed(seed)
+    return MaseilPolicy(MaseilConfig(**kwargs))
+
+
+def make_demo(seed: int, length: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    state, env = torch.randn(length, DS, generator=g), torch.randn(length, DE, generator=g)
+    weights = torch.randn(3, DS, DA, generator=g)
+    regime = (torch.arange(length) * 3) // length
+    action = torch.einsum("td,tda->ta", state, weights[regime]) + 0.05 * torch.randn(length, DA, generator=g)
+    return {OBS_STATE: state, OBS_ENV_STATE: env}, action
+
+
+def reference_segments(policy: MaseilPolicy, obs: dict, action: torch.Tensor) -> list[tuple[int, int, int]]:
+    """(start, end, MAP skill) of each segment of one demo, segmented alone (no padding) step by step."""
+    model = policy.model
+    state, env, a = obs[OBS_STATE][None], obs[OBS_ENV_STATE][None], action[None]
+    mask = torch.ones(a.shape[:2], dtype=torch.bool)
+    with torch.no_grad():
+        ll = model.segmenter.log_predictive(model.segmenter_inputs(state, env), a, mask)
+        cps = model.segment(ll, moca.run_length_filter(ll, model.segmenter.hazard_logit, mask), mask)[0]
+        cuts = [0] + [t for t in range(1, len(action)) if cps[t]] + [len(action)]
+        out = []
+        for s, e in zip(cuts[:-1], cuts[1:]):
+            seq = model.hierarchy_inputs(obs[OBS_STATE][s:e], obs[OBS_ENV_STATE][s:e], action[s:e])[None]
+            _, (h, _) = model.lstm(seq)
+            log_q = model.pcoc.forward()
+            from lerobot_maseil.bayes import pcoc
+
+            z = int(pcoc.class_log_posterior(log_q, model.pcoc.noise_var, model.projection(h[-1, 0])).argmax())
+            out.append((s, e, z))
+    return out
+
+
+def conditioned(policy: MaseilPolicy, skill: int, pieces: list[tuple[dict, torch.Tensor, int, int]]) -> alpaca.Stats:
+    """Head `skill` conditioned on the concatenation of demo pieces (obs, action, start, end)."""
+    with torch.no_grad():
+        phi = torch.cat([policy.model.primitive_backbone(torch.cat([o[OBS_STATE][s:e], o[OBS_ENV_STATE][s:e]], -1))
+                         for o, _, s, e in pieces])  # fmt: skip
+        y = torch.cat([a[s:e] for _, a, s, e in pieces])
+        return alpaca.batch_posterior(policy.model.primitive_prior().head(skill), phi, y)
+
+
+@pytest.mark.parametrize("conditioning", ["segment", "skill"])
+def test_multi_demo_plan_matches_a_per_demo_loop(conditioning):
+    policy = make_policy(head_conditioning=conditioning)
+    demos = [make_demo(seed, length) for seed, length in ((1, 24), (2, 30), (3, 18))]
+    plan = adapt(policy, [o for o, _ in demos], [a for _, a in demos])
+    refs = [reference_segments(policy, o, a) for o, a in demos]
+    assert all(len(r) == 3 for r in refs)  # k_segments: the same K in every demo, so majority + aligned segments
+    for k in range(3):
+        labels = [r[k][2] for r in refs]
+        counts = {z: labels.count(z) for z in labels}
+        best = max(counts.values())
+        expected = labels[0] if counts[labels[0]] == best else max(counts, key=counts.get)
+        assert int(plan.skills[k]) == expected
+        assert int(plan.r_max[k]) == round(sum(r[k][1] - r[k][0] for r in refs) / 3)
+        ends = [torch.cat([o[OBS_STATE][r[k][1] - 1], o[OBS_ENV_STATE][r[k][1] - 1, :N_OBJ]]) for (o, _), r in zip(demos, refs)]
+        torch.testing.assert_close(plan.end_state[k], torch.stack(ends).mean(0))
+        if conditioning == "segment":
+            pieces = [(o, a, r[k][0], r[k][1]) for (o, a), r in zip(demos, refs)]
+        else:
+            pieces = [(o, a, s, e) for (o, a), r in zip(demos, refs) for s, e, z in r if z == expected]
+        stats = conditioned(policy, expected, pieces)
+        torch.testing.assert_close(plan.natural_mean[k], stats.natural_mean, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(plan.cov[k], stats.cov, rtol=1e-4, atol=1e-4)
+
+
+def test_majority_vote_tie_break_and_demos_of_different_segment_counts(monkeypatch):
+    policy = make_policy(n_skills=3)
+    demos = [make_demo(seed, 24) for seed in (1, 2, 3)]
+    labels = torch.tensor([0, 1, 2, 0, 2, 2, 1, 2, 0])  # per demo (3 segments each): majority [0, 2, x]
+    monkeypatch.setattr(policy.model, "skill_log_posterior", lambda seg: torch.log(torch.nn.functional.one_hot(labels, 3) + 1e-9))
+    plan = adapt(policy, [o for o, _ in demos], [a for _, a in demos])
+    assert plan.skills.tolist() == [0, 2, 2]  # position 2: 2, 2, 0 -> 2
+    labels = torch.tensor([0, 1, 2, 1, 0, 0])  # two demos disagree everywhere but at nothing: first demo wins ties
+    plan = adapt(policy, [o for o, _ in demos[:2]], [a for _, a in demos[:2]])
+    assert plan.skills.tolist() == [0, 1, 2]
+    # a demo of 7 steps gets only 2 segments (7 // min_segment_length): the plan is the first demo's
+    short_obs, short_action = make_demo(4, 7)
+    labels = torch.tensor([2, 1, 0, 0, 0])
+    plan = adapt(policy, [demos[0][0], short_obs], [demos[0][1], short_action])
+    ref = reference_segments(policy, *demos[0])
+    assert plan.skills.tolist() == [2, 1, 0] and plan.r_max.tolist() == [e - s for s, e, _ in ref]
+
+
+def test_demo_count_and_shape_errors():
+    policy = make_policy()
+    obs, action = make_demo(1, 24)
+    with pytest.raises(ValueError, match="1 to 10 demos"):
+        adapt(policy, [obs] * 11, [action] * 11)
+    with pytest.raises(ValueError, match="demo 1"):
+        adapt(policy, [obs, obs], [action, action[:10]])
+
+
+def test_plan_is_saved_reloaded_and_moved_with_the_policy(tmp_path):
+    policy = make_policy(switching="closed_loop", switch_threshold=0.5)
+    obs, action = make_demo(1, 24)
+    plan = adapt(policy, obs, action)
+    assert policy.plan is plan
+    policy.save_pretrained(tmp_path)
+    reloaded = MaseilPolicy.from_pretrained(tmp_path)
+    assert reloaded.config.switching == "closed_loop" and reloaded.config.switch_threshold == 0.5
+    for name in SkillPlan.__dataclass_fields__:
+        torch.testing.assert_close(getattr(reloaded.plan, name), getattr(plan, name), rtol=0, atol=0)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(30):
+        batch = {OBS_STATE: torch.randn(2, DS, generator=g), OBS_ENV_STATE: torch.randn(2, DE, generator=g)}
+        torch.testing.assert_close(reloaded.select_action(batch), policy.select_action(batch))
+    moved = reloaded.to(torch.float64)  # .to() moves (here: casts) the plan with the weights
+    assert moved.plan.cov.dtype == torch.float64 and moved.plan.skills.dtype == torch.long
+    assert moved.plan.cov is moved.plan_buffers.cov
+    # a trained, not adapted checkpoint reloads with an empty plan and says what to do
+    fresh = make_policy()
+    fresh.save_pretrained(tmp_path / "trained")
+    trained = MaseilPolicy.from_pretrained(tmp_path / "trained")
+    assert trained.plan is None
+    with pytest.raises(RuntimeError, match="lerobot-maseil-adapt"):
+        trained.select_action({OBS_STATE: torch.zeros(1, DS), OBS_ENV_STATE: torch.zeros(1, DE)})
+
+
+def hand_made_plan(policy: MaseilPolicy) -> SkillPlan:
+    g = torch.Generator().manual_seed(7)
+    n_phi, k = policy.config.n_phi, 3
+    factor = torch.randn(k, n_phi, n_phi, generator=g) * 0.3
+    return SkillPlan(
+        skills=torch.tensor([2, 0, 1]),
+        cov=factor @ factor.transpose(-1, -2) + torch.eye(n_phi),
+        natural_mean=torch.randn(k, n_phi, DA, generator=g),
+        noise_var=torch.rand(k, DA, generator=g) + 0.1,
+        r_max=torch.tensor([4, 3, 5]),
+        end_state=torch.stack([torch.full((DS + N_OBJ,), v) for v in (1.0, 2.0, 3.0)]),
+    )
+
+
+def expected_action(policy: MaseilPolicy, plan: SkillPlan, batch: dict, steps: list[int]) -> torch.Tensor:
+    with torch.no_grad():
+        phi = policy.model.primitive_backbone(torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE]], -1))
+    rows = []
+    for b, k in enumerate(steps):
+        mean, _ = alpaca.predictive(alpaca.Stats(plan.cov[k], plan.natural_mean[k]), plan.noise_var[k], phi[b])
+        rows.append(mean)
+    return torch.stack(rows)
+
+
+def observation(values: list[float], g: torch.Generator) -> dict[str, torch.Tensor]:
+    """A batch whose robot + object state sits at `values` (one per environment) plus small noise; the goal part
+    of the environment state is random (the rule must ignore it)."""
+    v = torch.tensor(values)[:, None]
+    state = v + 0.01 * torch.randn(len(values), DS, generator=g)
+    env = torch.cat([v + 0.01 * torch.randn(len(values), N_OBJ, generator=g), 5 * torch.randn(len(values), DE - N_OBJ, generator=g)], -1)
+    return {OBS_STATE: state, OBS_ENV_STATE: env}
+
+
+def test_fixed_switching_runs_each_skill_r_max_steps_in_every_environment():
+    policy = make_policy(switching="fixed")
+    plan = hand_made_plan(policy)
+    policy.set_plan(plan)
+    g = torch.Generator().manual_seed(1)
+    schedule = [0] * 4 + [1] * 3 + [2] * 8  # 4 + 3 steps, then the last skill runs on
+    for k in schedule:
+        batch = observation([1.0, 3.0], g)  # the state does not matter to the fixed rule
+        torch.testing.assert_close(policy.select_action(batch), expected_action(policy, plan, batch, [k, k]))
+    policy.reset()
+    batch = observation([0.0, 0.0], g)
+    torch.testing.assert_close(policy.select_action(batch), expected_action(policy, plan, batch, [0, 0]))
+
+
+def test_closed_loop_switches_when_the_segment_end_is_reached_or_on_time_out():
+    policy = make_policy(switching="closed_loop", switch_threshold=0.1, switch_timeout=2.0)
+    plan = hand_made_plan(policy)
+    policy.set_plan(plan)
+    g = torch.Generator().manual_seed(2)
+    # env 0 observes skill 0's end state (1.0) at step 1 and skill 1's (2.0) at step 3: it acts with the next
+    # skill from that step on. Env 1 never reaches anything: time-outs after 2 x r_max = 8, then 6 steps.
+    trajectory_0 = [0.0, 1.0, 0.0, 2.0, 0.0, 0.0, 0.0]
+    expected_0 = [0, 1, 1, 2, 2, 2, 2]
+    expected_1 = [0] * 8 + [1] * 6 + [2] * 3
+    for t, k1 in enumerate(expected_1):
+        x0 = trajectory_0[t] if t < len(trajectory_0) else 0.0
+        k0 = expected_0[t] if t < len(expected_0) else 2
+        batch = observation([x0, -5.0], g)
+        chunk = policy.predict_action_chunk(batch)  # looks, does not advance
+        action = policy.select_action(batch)
+        torch.testing.assert_close(action, expected_action(policy, plan, batch, [k0, k1]))
+        torch.testing.assert_close(chunk[:, 0], action)
+    with pytest.raises(ValueError, match="batch size changed"):
+        policy.select_action(observation([0.0], g))
+
+
+@pytest.mark.parametrize("features", ["robot+objects", "robot"])
+def test_closed_loop_on_robot_state_only_ignores_the_objects(features):
+    policy = make_policy(switching="closed_loop", switch_threshold=0.1, switch_features=features)
+    plan = hand_made_plan(policy)
+    policy.set_plan(plan)
+    g = torch.Generator().manual_seed(3)
+    policy.select_action(observation([0.0], g))
+    batch = observation([1.0], g)  # the robot at skill 0's end state, the objects far from it
+    batch[OBS_ENV_STATE][:, :N_OBJ] = 9.0
+    expected = 1 if features == "robot" else 0
+    torch.testing.assert_close(policy.select_action(batch), expected_action(policy, plan, batch, [expected]))
+
+
+def test_switching_config_is_validated():
+    for field, value in (("switching", "sometimes"), ("switch_threshold", 0.0), ("switch_timeout", -1.0),
+                         ("head_conditioning", "demo"), ("switch_features", "goal")):  # fmt: skip
+        with pytest.raises(ValueError, match=field):
+            make_policy(**{field: value})
+
+
+# --- adapt_checkpoint: a saved trained checkpoint + a tiny LeRobotDataset -------------------------------
+
+
+@pytest.fixture(scope="module")
+def kitchen_like(tmp_path_factory):
+    """A 3-episode LeRobotDataset of random kitchen-shaped episodes (12, 40, 3 steps) and a trained-style
+    checkpoint (config, weights, processors normalising with the dataset's stats)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_maseil.kitchen.dataset import write_kitchen_dataset
+    from lerobot_maseil.kitchen.tasks import KitchenEpisode
+    from lerobot_maseil.policy import make_maseil_pre_post_processors
+
+    rng = np.random.default_rng(0)
+    episodes = [KitchenEpisode(rng.normal(size=(n, 30)).astype(np.float32), rng.uniform(-1, 1, (n, 9)).astype(np.float32),
+                               ("microwave", "kettle", "light switch", "slide cabinet"), "scripted") for n in (12, 40, 3)]  # fmt: skip
+    base = tmp_path_factory.mktemp("adapt")
+    root = write_kitchen_dataset(episodes, base / "ds", "local/ds")
+    meta = LeRobotDataset("local/ds", root=root).meta
+    features = dataset_to_policy_features(meta.features)
+    torch.manual_seed(0)
+    config = MaseilConfig(
+        input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE)}, output_features={ACTION: features[ACTION]},
+        device="cpu", chunk_size=16, max_run_length=8, n_skills=3, n_phi=6, segmenter_hidden_dims=[8],
+        primitive_hidden_dims=[8], lstm_hidden_dim=8, lstm_n_layers=1, embedding_dim=4, min_segment_length=4,
+    )  # fmt: skip
+    policy = MaseilPolicy(config)
+    checkpoint = base / "trained"
+    policy.save_pretrained(checkpoint)
+    pre, post = make_maseil_pre_post_processors(config, meta.stats)
+    pre.save_pretrained(checkpoint), post.save_pretrained(checkpoint)
+    return root, checkpoint, meta.stats, episodes
+
+
+def test_adapt_checkpoint_normalises_adapts_and_writes_a_loadable_checkpoint(tmp_path, kitchen_like, capsys):
+    root, checkpoint, stats, episodes = kitchen_like
+    out = tmp_path / "adapted"
+    main([f"--policy.path={checkpoint}", f"--dataset.root={root}", "--episodes=1,0", f"--output_dir={out}",
+          "--policy.switching=closed_loop"])  # fmt: skip
+    printed = capsys.readouterr().out
+    assert "adaptation wall time:" in printed and f"wrote {out}" in printed
+    record = json.loads((out / "adaptation.json").read_text())
+    assert record["episodes"] == [1, 0] and record["episode_lengths"] == [40, 12]
+    assert record["adaptation_wall_time_s"] > 0 and record["switching"] == "closed_loop"
+    assert not list(tmp_path.glob(".adapted.*"))  # no temporary directory left behind
+    adapted = MaseilPolicy.from_pretrained(out)
+    assert adapted.config.switching == "closed_loop" and adapted.plan is not None
+
+    # the same plan from the raw episodes normalised by hand with the dataset's mean / std
+    reference = MaseilPolicy.from_pretrained(checkpoint)
+
+    def norm(key, x):  # in float32 as the processor: the constant goal dims (std 0) amplify rounding by 1e8
+        mean, std = (torch.as_tensor(stats[key][s], dtype=torch.float32) for s in ("mean", "std"))
+        return (torch.as_tensor(x, dtype=torch.float32) - mean) / (std + 1e-8)
+
+    from lerobot_maseil.kitchen.dataset import episode_frames
+
+    frames = [episode_frames(ep) for ep in (episodes[1], episodes[0])]
+    obs = [{k: norm(k, f[k]).float() for k in (OBS_STATE, OBS_ENV_STATE)} for f in frames]
+    acts = [norm(ACTION, f[ACTION]).float() for f in frames]
+    plan = adapt(reference, obs, acts)
+    assert adapted.plan.skills.tolist() == plan.skills.tolist() == record["plan_skills"]
+    for name in SkillPlan.__dataclass_fields__:
+        torch.testing.assert_close(getattr(adapted.plan, name), getattr(plan, name), rtol=1e-4, atol=1e-4)
+
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        adapt_checkpoint(checkpoint, root, [0], out)
+    adapt_checkpoint(checkpoint, root, [0], out, overwrite=True)
+    assert json.loads((out / "adaptation.json").read_text())["episodes"] == [0]
+
+
+def test_adapt_checkpoint_errors(tmp_path, kitchen_like):
+    root, checkpoint, _, _ = kitchen_like
+    with pytest.raises(ValueError, match=r"\[7\] not in"):
+        adapt_checkpoint(checkpoint, root, [0, 7], tmp_path / "a")
+    with pytest.raises(ValueError, match=r"\{2: 3\}.*shorter than 4"):
+        adapt_checkpoint(checkpoint, root, [0, 2], tmp_path / "a")
+    with pytest.raises(ValueError, match="1 to 10"):
+        adapt_checkpoint(checkpoint, root, list(range(11)), tmp_path / "a")
+    no_weights = tmp_path / "no_weights"
+    shutil.copytree(checkpoint, no_weights)
+    (no_weights / "model.safetensors").unlink()
+    with pytest.raises(FileNotFoundError, match="missing model.safetensors"):
+        adapt_checkpoint(no_weights, root, [0], tmp_path / "a")
+    from lerobot.policies.act.configuration_act import ACTConfig
+
+    act = tmp_path / "act"
+    act.mkdir()
+    ACTConfig(input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (9,))},
+              output_features={ACTION: PolicyFeature(FeatureType.ACTION, (9,))})._save_pretrained(act)  # fmt: skip
+    with pytest.raises(ValueError, match="policy type 'act', not 'maseil'"):
+        adapt_checkpoint(act, root, [0], tmp_path / "a")
+    with pytest.raises(FileNotFoundError, match="no config.json"):
+        adapt_checkpoint(tmp_path / "nowhere", root, [0], tmp_path / "a")
+    with pytest.raises(FileNotFoundError, match="not a LeRobotDataset"):
+        adapt_checkpoint(checkpoint, tmp_path, [0], tmp_path / "a")
+    assert not (tmp_path / "a").exists()

@@ -1,0 +1,69 @@
+"""End to end through the real CLIs: convert -> lerobot-train maseil -> lerobot-maseil-adapt -> lerobot-eval."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lerobot_maseil.kitchen.dataset import default_demos_path
+from tests.policy.test_cli_e2e import TINY_POLICY
+
+BIN = Path(sys.executable).parent
+EVAL = ["--policy.device=cpu", "--env.type=franka_kitchen", "--env.task_order=MBLS", "--env.episode_length=15",
+        "--env.init_state=d4rl", "--eval.n_episodes=2", "--eval.batch_size=2"]  # fmt: skip
+
+
+def run(args: list[str], cwd: Path, ok: bool = True, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(cwd / "hf_lerobot"), "WANDB_MODE": "disabled",
+           "OMP_NUM_THREADS": "1"}  # fmt: skip
+    result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    if ok:
+        assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-5000:]}"
+    return result
+
+
+@pytest.fixture(scope="module")
+def demos_path():
+    path = default_demos_path()
+    if not path.is_dir() or not any(path.glob("*.npz")):
+        pytest.skip(f"shared kitchen demos not found at {path} (set MASEIL_KITCHEN_DEMOS to run this test)")
+    return path
+
+
+@pytest.mark.slow
+def test_train_adapt_and_eval_a_maseil_checkpoint_in_kitchen(tmp_path, demos_path):
+    data = tmp_path / "kitchen_ds"
+    run([str(BIN / "lerobot-maseil-kitchen-convert"), "--out", str(data), "--demos", str(demos_path),
+         "--orders", "MBLS", "--max-episodes-per-order", "2"], tmp_path)  # fmt: skip
+    train_dir = tmp_path / "train"
+    run([str(BIN / "lerobot-train"), "--dataset.repo_id=local/kitchen", f"--dataset.root={data}", *TINY_POLICY,
+         "--steps=2", "--batch_size=2", "--save_freq=2", "--num_workers=0", "--wandb.enable=false",
+         f"--output_dir={train_dir}"], tmp_path)  # fmt: skip
+    trained = train_dir / "checkpoints" / "000002" / "pretrained_model"
+
+    adapted = tmp_path / "adapted"
+    result = run([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={trained}", f"--dataset.root={data}",
+                  "--episodes=0,1", f"--output_dir={adapted}", "--policy.switching=closed_loop"], tmp_path)  # fmt: skip
+    assert "adaptation wall time:" in result.stdout
+    record = json.loads((adapted / "adaptation.json").read_text())
+    assert len(record["plan_skills"]) >= 1 and record["switching"] == "closed_loop"
+
+    eval_dir = tmp_path / "eval"
+    run([str(BIN / "lerobot-eval"), f"--policy.path={adapted}", *EVAL, f"--output_dir={eval_dir}"], tmp_path)
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    overall = info["overall"]
+    assert overall["n_episodes"] == 2 and 0.0 <= overall["avg_sum_reward"] <= 4.0
+    assert len(info["per_task"][0]["metrics"]["sum_rewards"]) == 2
+
+    # The trained checkpoint has no plan: lerobot-eval stops with a message that says how to adapt it.
+    short = [*EVAL[:3], "--env.episode_length=2", "--env.init_state=d4rl", "--eval.n_episodes=1", "--eval.batch_size=1"]
+    result = run([str(BIN / "lerobot-eval"), f"--policy.path={trained}", *short, f"--output_dir={tmp_path / 'e2'}"],
+                 tmp_path, ok=False)  # fmt: skip
+    assert result.returncode != 0
+    assert "MaseilPolicy has no skill plan" in result.stderr and "lerobot-maseil-adapt" in result.stderr
+    assert not (tmp_path / "e2" / "eval_info.json").exists()
