@@ -49,7 +49,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from tqdm import tqdm
 
 from lerobot_maseil.bayes import moca, segmentation
-from lerobot_maseil.io_utils import write_json_atomic
+from lerobot_maseil.io_utils import replaced_directory, write_json_atomic
 from lerobot_maseil.plotting import plot_run_length_belief
 
 SEGMENT_INDEX = "segment_index"
@@ -412,57 +412,50 @@ def segment_dataset(
     summary["episodes"] = per_episode
 
     # The new dataset: built in a temporary sibling, renamed into place at the end.
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tag = uuid.uuid4().hex[:8]
-    tmp, subset_tmp = out.parent / f".{out.name}.tmp-{tag}", out.parent / f".{out.name}.subset-{tag}"
+    subset_tmp = out.parent / f".{out.name}.subset-{uuid.uuid4().hex[:8]}"
     plot_paths: list[Path] = []
     try:
-        base = source
-        if len(selected) < n_total:
-            drop = [e for e in range(n_total) if e not in set(selected)]
-            base = dataset_tools.delete_episodes(source, drop, output_dir=subset_tmp, repo_id=output_repo_id)
-        # add_features takes values in the concatenated parquet-row order of `base`.
-        base_frames = _read_frames(Path(base.root))
-        base_episode = base_frames["episode_index"].to_numpy()
-        base_frame = base_frames["frame_index"].to_numpy()
-        new_columns = {key: np.empty(len(base_frames), dtype=NEW_FEATURES[key]["dtype"]) for key in NEW_FEATURES}
-        for new_index, seg in enumerate(segs):  # base holds the selected episodes, re-indexed 0.. in order
-            where = np.flatnonzero(base_episode == new_index)
-            t = base_frame[where]
-            new_columns[SEGMENT_INDEX][where] = seg.segment_index[t]
-            new_columns[SEGMENT_BOUNDARY][where] = seg.segment_boundary[t]
-            new_columns[SKILL_INDEX][where] = seg.skill_index[t]
-            new_columns[CHANGEPOINT_PROB][where] = seg.changepoint_prob[t]
-        dataset_tools.add_features(
-            base,
-            {key: (new_columns[key], dict(info)) for key, info in NEW_FEATURES.items()},
-            output_dir=tmp,
-            repo_id=output_repo_id,
-        )
-        for i in range(min(plots, len(selected))):
-            seg, item = segs[i], per_episode[i]
-            plot_paths.append(
-                plot_run_length_belief(
-                    tmp / SUMMARY_DIR / "plots" / f"episode_{i:06d}.png",
-                    seg.log_posterior,
-                    changepoint_prob=seg.changepoint_prob,
-                    true_changepoints=truths[i],
-                    detected_changepoints=item["changepoints"],
-                    title=(
-                        f"episode {i} (source {item['source_episode_index']}): {item['n_segments']} segments, "
-                        f"rule {rule_params['rule']}" + (f", F1 {item['f1']:.2f}" if has_truth else "")
-                    ),
-                )
+        with replaced_directory(out) as tmp:
+            base = source
+            if len(selected) < n_total:
+                drop = [e for e in range(n_total) if e not in set(selected)]
+                base = dataset_tools.delete_episodes(source, drop, output_dir=subset_tmp, repo_id=output_repo_id)
+            # add_features takes values in the concatenated parquet-row order of `base`.
+            base_frames = _read_frames(Path(base.root))
+            base_episode = base_frames["episode_index"].to_numpy()
+            base_frame = base_frames["frame_index"].to_numpy()
+            new_columns = {key: np.empty(len(base_frames), dtype=NEW_FEATURES[key]["dtype"]) for key in NEW_FEATURES}
+            for new_index, seg in enumerate(segs):  # base holds the selected episodes, re-indexed 0.. in order
+                where = np.flatnonzero(base_episode == new_index)
+                t = base_frame[where]
+                new_columns[SEGMENT_INDEX][where] = seg.segment_index[t]
+                new_columns[SEGMENT_BOUNDARY][where] = seg.segment_boundary[t]
+                new_columns[SKILL_INDEX][where] = seg.skill_index[t]
+                new_columns[CHANGEPOINT_PROB][where] = seg.changepoint_prob[t]
+            dataset_tools.add_features(
+                base,
+                {key: (new_columns[key], dict(info)) for key, info in NEW_FEATURES.items()},
+                output_dir=tmp,
+                repo_id=output_repo_id,
             )
-        summary["seconds_total"] = time.perf_counter() - began
-        write_json_atomic(tmp / SUMMARY_DIR / "summary.json", summary)
-        old = out.parent / f".{out.name}.old-{tag}"
-        if out.exists():
-            out.rename(old)
-        tmp.rename(out)
-        shutil.rmtree(old, ignore_errors=True)
+            for i in range(min(plots, len(selected))):
+                seg, item = segs[i], per_episode[i]
+                plot_paths.append(
+                    plot_run_length_belief(
+                        tmp / SUMMARY_DIR / "plots" / f"episode_{i:06d}.png",
+                        seg.log_posterior,
+                        changepoint_prob=seg.changepoint_prob,
+                        true_changepoints=truths[i],
+                        detected_changepoints=item["changepoints"],
+                        title=(
+                            f"episode {i} (source {item['source_episode_index']}): {item['n_segments']} segments, "
+                            f"rule {rule_params['rule']}" + (f", F1 {item['f1']:.2f}" if has_truth else "")
+                        ),
+                    )
+                )
+            summary["seconds_total"] = time.perf_counter() - began
+            write_json_atomic(tmp / SUMMARY_DIR / "summary.json", summary)
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
         shutil.rmtree(subset_tmp, ignore_errors=True)
     plot_paths = [out / p.relative_to(tmp) for p in plot_paths]
     return SegmentDatasetResult(out, output_repo_id, summary, plot_paths)

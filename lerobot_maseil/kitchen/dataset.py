@@ -18,8 +18,6 @@ pipeline after recording and drops them at record time.
 from __future__ import annotations
 
 import os
-import shutil
-import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -27,6 +25,7 @@ import numpy as np
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from lerobot_maseil.io_utils import replaced_directory
 from lerobot_maseil.kitchen.tasks import (
     OBJECT_QPOS_DIM,
     ROBOT_QPOS_DIM,
@@ -143,9 +142,7 @@ def write_kitchen_dataset(
         raise ValueError(f"episodes: items {bad[:5]} are not KitchenEpisode")
     if root.exists() and not overwrite:
         raise FileExistsError(f"root: {root} already exists; pass overwrite=True to replace it")
-    root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = root.parent / f".{root.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
+    with replaced_directory(root) as tmp:
         dataset = LeRobotDataset.create(
             repo_id=repo_id, fps=fps, features=KITCHEN_FEATURES, root=tmp, robot_type="franka_kitchen",
             use_videos=False,
@@ -166,13 +163,6 @@ def write_kitchen_dataset(
                 }
             )
         dataset.finalize()
-        old = root.parent / f".{root.name}.old-{uuid.uuid4().hex[:8]}"
-        if root.exists():
-            root.rename(old)
-        tmp.rename(root)
-        shutil.rmtree(old, ignore_errors=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return root
 
 

@@ -15,9 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import shutil
 import time
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +26,7 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from lerobot_maseil.io_utils import replaced_directory
 import lerobot_maseil.plugin  # noqa: F401  (registers --policy.type=maseil for PreTrainedConfig)
 from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilConfig
 from lerobot_maseil.policy.modeling_maseil import MaseilPolicy, SkillPlan, adapt
@@ -143,20 +142,11 @@ def adapt_checkpoint(
         "plan_skills": plan.skills.tolist(),
         "plan_r_max": plan.r_max.tolist(),
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{uuid.uuid4().hex[:8]}"
-    try:
+    with replaced_directory(out) as tmp:
         policy.save_pretrained(tmp)
         preprocessor.save_pretrained(tmp)
         postprocessor.save_pretrained(tmp)
         (tmp / ADAPTATION_FILE).write_text(json.dumps(record, indent=2))
-        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-        if out.exists():
-            out.rename(old)
-        tmp.rename(out)
-        shutil.rmtree(old, ignore_errors=True)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return AdaptResult(out, plan, wall_time, lengths)
 
 
