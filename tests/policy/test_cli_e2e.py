@@ -72,3 +72,24 @@ def test_lerobot_train_maseil_checkpoint_resume_and_reload(tmp_path, demos_path)
     policy = MaseilPolicy.from_pretrained(train_dir / "checkpoints" / "000005" / "pretrained_model")
     assert policy.config.type == "maseil" and policy.config.max_run_length == 16
     assert policy.model.primitive_prior.mean.shape == (3, 8, 9)
+
+
+@pytest.mark.slow
+def test_lerobot_train_maseil_with_two_cpu_processes(tmp_path, demos_path, monkeypatch):
+    """Data-parallel training on CPU: lerobot-train's Accelerator under torchrun, 2 processes, gloo.
+
+    (`accelerate launch --cpu --num_processes 2` starts a single process: its CPU launcher needs mpirun.)
+    """
+    data = tmp_path / "kitchen_ds"
+    run([str(BIN / "lerobot-maseil-kitchen-convert"), "--out", str(data), "--demos", str(demos_path),
+         "--orders", "MBLS", "--max-episodes-per-order", "2"], tmp_path)  # fmt: skip
+    train_dir = tmp_path / "train"
+    monkeypatch.setenv("ACCELERATE_USE_CPU", "true")  # inherited by run(): no CUDA probing in the workers
+    result = run([str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", str(BIN / "lerobot-train"),
+                  "--dataset.repo_id=local/kitchen", f"--dataset.root={data}", *TINY_POLICY,
+                  "--steps=3", "--batch_size=2", "--save_freq=3", "--log_freq=1", "--num_workers=0",
+                  "--wandb.enable=false", f"--output_dir={train_dir}"], tmp_path)  # fmt: skip
+    log = result.stdout + result.stderr
+    assert "Effective batch size: 2 x 2 = 4" in log, log[-3000:]
+    assert "step:3 smpl:12 " in log  # samples counted over both processes
+    assert (train_dir / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").exists()
