@@ -75,7 +75,7 @@ def time_to_window(ll_time: Tensor) -> Tensor:
     return torch.where(t < steps, picked, torch.zeros((), dtype=ll_time.dtype))
 
 
-def _segment_chain_rule(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int) -> Tensor:
+def _segment_chain_rule(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int) -> Tensor | None:
     """Banded form, window index: out[b, d, i] = log p(y_{d+i} | x_{d+i}, points d..d+i-1), (B, T, R)."""
     batch, steps, _ = phi.shape
     runs = max_run_length
@@ -88,7 +88,9 @@ def _segment_chain_rule(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_len
     index = torch.arange(steps, device=phi.device)[:, None] + torch.arange(runs, device=phi.device)[None, :]
     window_gram = gram[:, index[:, :, None], index[:, None, :]]  # (B, T, R, R): segment from d, points d..d+R-1
     eye = torch.eye(runs, dtype=phi.dtype, device=phi.device)
-    chol = torch.linalg.cholesky(window_gram + eye)  # L, (B, T, R, R)
+    chol, info = torch.linalg.cholesky_ex(window_gram + eye)  # L, (B, T, R, R)
+    if bool(info.any()):
+        return None  # not positive definite in this precision: the caller retries in float64
     window_residual = residual[:, index]  # (B, T, R, n_y)
     innovation = torch.linalg.solve_triangular(chol, window_residual, upper=False)  # standardised, (B, T, R, n_y)
     log_scale = chol.diagonal(dim1=-2, dim2=-1).log()  # log L_ii = 0.5 log s, (B, T, R)
@@ -120,7 +122,7 @@ def _recursive_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_r
     return torch.where(reachable, ll, torch.zeros((), dtype=ll.dtype))
 
 
-def _blocked_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, block: int) -> Tensor:
+def _blocked_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, block: int) -> Tensor | None:
     """Blocked form, time index: out[b, t, r] = log p(y_t | x_t, the r points before t), (B, T, R)."""
     batch, steps, n_phi = phi.shape
     n_y = y.shape[-1]
@@ -168,7 +170,9 @@ def _blocked_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run
         )  # (Phi K_d)^T, (B, H, n_y, C)
         phi_vis = visible[None, :, :, None] * phi_blk_t.transpose(1, 2)[:, None]  # Phi_d, (B, H, C, n_phi)
         block_cov = eye + phi_vis @ cov_phi  # I + Phi_d P_d Phi_d^T, (B, H, C, C)
-        chol = torch.linalg.cholesky(block_cov)  # L, (B, H, C, C)
+        chol, info = torch.linalg.cholesky_ex(block_cov)  # L, (B, H, C, C)
+        if bool(info.any()):
+            return None  # not positive definite in this precision: the caller retries in float64
         chol_inv = torch.linalg.solve_triangular(chol, eye, upper=False)  # L^{-1}
         residual_t = visible[None, :, None, :] * (y_blk_t[:, None] - predicted_t)  # E_d^T, (B, H, n_y, C)
         innovation_t = residual_t @ chol_inv.transpose(-1, -2)  # u^T = (L^{-1} E)^T, (B, H, n_y, C)
@@ -189,6 +193,19 @@ def _blocked_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run
     return torch.where(reachable, ll, torch.zeros((), dtype=dtype))
 
 
+def _banded_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, _block: int) -> Tensor | None:
+    window = _segment_chain_rule(prior, phi, y, max_run_length)
+    return None if window is None else window_to_time(window)
+
+
+# Each form returns ll (B, T, R), or None where a factorisation fails in the input's precision.
+_FORMS = {
+    "blocked": _blocked_log_predictive,
+    "banded": _banded_log_predictive,
+    "recursive": lambda prior, phi, y, runs, _block: _recursive_log_predictive(prior, phi, y, runs),
+}
+
+
 def run_length_log_predictive(
     prior: alpaca.Prior,
     phi: Tensor,
@@ -203,21 +220,30 @@ def run_length_log_predictive(
 
     phi: (B, T, n_phi), y: (B, T, n_y), mask: (B, T) bool, padding at the end. Entries with r > t are 0
     (unreachable). Padded steps are zeroed before use, so whatever they hold never reaches a real step.
+    float32 inputs whose statistics are too ill-conditioned for float32 (huge features under a broad prior)
+    are recomputed in float64 and returned in float32.
     """
     alpaca._check_prior(prior)
     _check_sequence(prior, phi, y, max_run_length)
     mask = check_prefix_mask("mask", mask, phi.shape[:2])
     if mask is not None:
         phi, y = phi * mask[..., None], y * mask[..., None]
-    if method == "blocked":
-        if block_size < 1:
-            raise ValueError(f"block_size: expected >= 1, got {block_size}")
-        return _blocked_log_predictive(prior, phi, y, max_run_length, block_size)
-    if method == "banded":
-        return window_to_time(_segment_chain_rule(prior, phi, y, max_run_length))
-    if method == "recursive":
-        return _recursive_log_predictive(prior, phi, y, max_run_length)
-    raise ValueError(f"method: expected 'blocked', 'banded' or 'recursive', got {method!r}")
+    if method not in _FORMS:
+        raise ValueError(f"method: expected 'blocked', 'banded' or 'recursive', got {method!r}")
+    if block_size < 1:
+        raise ValueError(f"block_size: expected >= 1, got {block_size}")
+    form = _FORMS[method]
+    ll = form(prior, phi, y, max_run_length, block_size)
+    if ll is not None and bool(torch.isfinite(ll).all()):
+        return ll
+    if phi.dtype != torch.float64:
+        # Covariance-form statistics cannot hold the spread of scales that huge features under a broad prior
+        # produce in float32 (a downdate loses positive-definiteness): redo the batch in float64.
+        prior64 = alpaca.Prior(prior.mean.double(), prior.cov.double(), prior.noise_var.double())
+        ll = form(prior64, phi.double(), y.double(), max_run_length, block_size)
+        if ll is not None and bool(torch.isfinite(ll).all()):
+            return ll.to(phi.dtype)
+    raise ValueError("phi: the run-length predictive is numerically singular even in float64; rescale the features")
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from lerobot_maseil.bayes import moca
@@ -132,6 +132,9 @@ def test_learnable_hazard_gets_a_gradient_and_fixed_one_does_not():
     method=st.sampled_from(METHODS),
     dtype=st.sampled_from([torch.float32, torch.float64]),
 )
+# Found by CI: huge features under a broad prior make float32 covariance downdates indefinite.
+@example(steps=4, runs=2, log10_scale=2.5, hazard_logit=0.0, log10_prior_var=2.0, method="blocked", dtype=torch.float32)
+@example(steps=12, runs=8, log10_scale=2.5, hazard_logit=0.0, log10_prior_var=2.0, method="recursive", dtype=torch.float32)
 def test_beliefs_are_normalised_and_finite_for_extreme_but_valid_inputs(
     steps, runs, log10_scale, hazard_logit, log10_prior_var, method, dtype
 ):
@@ -150,6 +153,21 @@ def test_beliefs_are_normalised_and_finite_for_extreme_but_valid_inputs(
     for log_p in (out.log_belief, out.log_posterior, smoothed.log_marginal):
         assert torch.allclose(torch.logsumexp(log_p, -1), torch.zeros((), dtype=dtype), atol=tol)
     assert bool(((smoothed.changepoint_prob >= 0) & (smoothed.changepoint_prob <= 1 + tol)).all())
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_float32_inputs_too_ill_conditioned_for_float32_get_the_float64_answer(method):
+    from lerobot_maseil.bayes import alpaca
+
+    prior = alpaca.AlpacaPrior(3, 2, prior_var=100.0)()
+    g = torch.Generator().manual_seed(0)
+    phi, y = 10**2.5 * torch.randn(2, 12, 3, generator=g), torch.randn(2, 12, 2, generator=g)
+    with torch.no_grad():
+        got = moca.run_length_log_predictive(prior, phi, y, 8, method=method)
+        prior64 = alpaca.Prior(prior.mean.double(), prior.cov.double(), prior.noise_var.double())
+        want = moca.run_length_log_predictive(prior64, phi.double(), y.double(), 8, method=method)
+    assert got.dtype == torch.float32
+    assert torch.allclose(got.double(), want, rtol=1e-5, atol=1e-3)
 
 
 @pytest.mark.parametrize(
