@@ -87,9 +87,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs/demo"))
     parser.add_argument("--iterations", type=int, default=300, help="meta-training iterations on sinusoids")
     parser.add_argument("--seed", type=int, default=0)
+    # The per-step tensors here are tiny: with several threads OpenMP spin-waits, and on a loaded 2-core
+    # machine one meta-training iteration took 2.4-8.5 s against 0.7-0.9 s with one thread (measured).
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: fastest here)")
     args = parser.parse_args(argv)
     if args.iterations < 1:
         parser.error("--iterations must be >= 1")
+    if args.threads < 1:
+        parser.error("--threads must be >= 1")
+    torch.set_num_threads(args.threads)
     run(args.out, args.iterations, args.seed)
 
 
