@@ -32,14 +32,6 @@ ORIGINAL_COLUMNS = [OBS_STATE, OBS_ENV_STATE, ACTION, "subtask_index", "subtask_
 NEW_COLUMNS = ["segment_index", "segment_boundary", "skill_index", "changepoint_prob"]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     path = default_demos_path()
@@ -54,10 +46,14 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def checkpoint(dataset, tmp_path_factory):
-    import lerobot_maseil.plugin  # noqa: F401
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, make_maseil_pre_post_processors
+    import lerobot_maseil.plugin  # noqa: F401
+    from lerobot_maseil.policy import (
+        MaseilConfig,
+        MaseilPolicy,
+        make_maseil_pre_post_processors,
+    )
 
     meta = LeRobotDatasetMetadata(REPO_ID, root=dataset)
     config = MaseilConfig(
@@ -169,7 +165,13 @@ def test_segment_dataset_writes_a_consistent_new_dataset(dataset, checkpoint, tm
 
 
 def test_batched_padded_episodes_match_one_at_a_time(dataset, checkpoint):
-    from lerobot_maseil.segment_dataset import _column, _read_frames, configure_rule, load_segmenter, segment_episodes
+    from lerobot_maseil.segment_dataset import (
+        _column,
+        _read_frames,
+        configure_rule,
+        load_segmenter,
+        segment_episodes,
+    )
 
     policy, pre = load_segmenter(checkpoint)
     configure_rule(policy.config, "smoothed")

@@ -1,20 +1,12 @@
-"""Shared fixtures of the kitchen tests: the shared human demos (skipped when absent) and a tiny dataset."""
+"""Fixtures of the kitchen tests: the human demos as episodes and as raw arrays, and a tiny dataset."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from lerobot_maseil.kitchen.dataset import default_demos_path, load_human_demos, write_kitchen_dataset
+from lerobot_maseil.kitchen.dataset import load_human_demos, write_kitchen_dataset
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
-
-
-@pytest.fixture(scope="session")
-def demos_path():
-    path = default_demos_path()
-    if not path.is_dir() or not any(path.glob("*.npz")):
-        pytest.skip(f"shared kitchen demos not found at {path} (set MASEIL_KITCHEN_DEMOS to run these tests)")
-    return path
 
 
 @pytest.fixture(scope="session")

@@ -18,14 +18,6 @@ from lerobot_maseil.policy.adapt_command import adapt_checkpoint, main
 DS, DE, DA, N_OBJ = 9, 51, 9, 21
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def make_policy(seed: int = 0, **overrides) -> MaseilPolicy:
     kwargs = dict(
         input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (DS,)), OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (DE,))},

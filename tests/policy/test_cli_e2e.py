@@ -3,43 +3,18 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
-from lerobot_maseil.kitchen.dataset import default_demos_path
+from tests.cli import BIN
+from tests.cli import run_cli as run
 
-BIN = Path(sys.executable).parent
 TINY_POLICY = [
     "--policy.type=maseil", "--policy.device=cpu", "--policy.push_to_hub=false", "--policy.chunk_size=32",
     "--policy.max_run_length=16", "--policy.n_skills=3", "--policy.n_phi=8", "--policy.segmenter_hidden_dims=[16]",
     "--policy.primitive_hidden_dims=[16]", "--policy.lstm_hidden_dim=16", "--policy.lstm_n_layers=1",
     "--policy.embedding_dim=4",
 ]  # fmt: skip
-
-
-def run(args: list[str], cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
-    env = {
-        **os.environ,
-        "HF_HUB_OFFLINE": "1",
-        "HF_LEROBOT_HOME": str(cwd / "hf_lerobot"),
-        "WANDB_MODE": "disabled",
-        "OMP_NUM_THREADS": "1",  # tiny ops: more threads on a loaded machine are ~30x slower
-    }
-    result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
-    assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-5000:]}"
-    return result
-
-
-@pytest.fixture(scope="module")
-def demos_path():
-    path = default_demos_path()
-    if not path.is_dir() or not any(path.glob("*.npz")):
-        pytest.skip(f"shared kitchen demos not found at {path} (set MASEIL_KITCHEN_DEMOS to run this test)")
-    return path
 
 
 @pytest.mark.slow

@@ -3,36 +3,15 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
 
-from lerobot_maseil.kitchen.dataset import default_demos_path
+from tests.cli import BIN
+from tests.cli import run_cli as run
 from tests.policy.test_cli_e2e import TINY_POLICY
 
-BIN = Path(sys.executable).parent
 EVAL = ["--policy.device=cpu", "--env.type=franka_kitchen", "--env.task_order=MBLS", "--env.episode_length=15",
         "--env.init_state=d4rl", "--eval.n_episodes=2", "--eval.batch_size=2"]  # fmt: skip
-
-
-def run(args: list[str], cwd: Path, ok: bool = True, timeout: int = 300) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(cwd / "hf_lerobot"), "WANDB_MODE": "disabled",
-           "OMP_NUM_THREADS": "1"}  # fmt: skip
-    result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
-    if ok:
-        assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-5000:]}"
-    return result
-
-
-@pytest.fixture(scope="module")
-def demos_path():
-    path = default_demos_path()
-    if not path.is_dir() or not any(path.glob("*.npz")):
-        pytest.skip(f"shared kitchen demos not found at {path} (set MASEIL_KITCHEN_DEMOS to run this test)")
-    return path
 
 
 @pytest.mark.slow

@@ -16,14 +16,6 @@ B, T, DS, DE, DA = 3, 24, 9, 51, 9
 LOG_KEYS = {"e_nll", "reconstruction", "kl", "segments_per_window", "skill_usage_entropy"}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def make_config(**overrides) -> MaseilConfig:
     kwargs = dict(
         input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (DS,)), OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (DE,))},

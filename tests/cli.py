@@ -1,0 +1,25 @@
+"""Running the real command-line tools in tests: offline, one thread, in the test's own folders."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent  # the venv's console scripts (lerobot-train, lerobot-maseil-*, ...)
+
+
+def run_cli(args: list[str], cwd: Path, ok: bool = True, timeout: int = 300) -> subprocess.CompletedProcess:
+    """Run a command with the hub offline and LeRobot's cache under `cwd`; with `ok`, assert it succeeded."""
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_LEROBOT_HOME": str(cwd / "hf_lerobot"),
+        "WANDB_MODE": "disabled",
+        "OMP_NUM_THREADS": "1",  # tiny ops: more threads on a loaded machine are ~30x slower
+    }
+    result = subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    if ok:
+        assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-5000:]}"
+    return result
