@@ -219,7 +219,7 @@ def test_console_script_k_segments_on_chosen_episodes(dataset, checkpoint, tmp_p
         np.testing.assert_array_equal(np.stack(x[ACTION].to_numpy()), np.stack(y[ACTION].to_numpy()))
     summary = json.loads((out / "segmentation" / "summary.json").read_text())
     assert [e["source_episode_index"] for e in summary["episodes"]] == [0, 2]
-    assert summary["segmentation"] == {"rule": "k_segments", "k_segments": 4, "min_segment_length": 5}
+    assert summary["segmentation"] == {"rule": "k_segments", "k_segments": 4, "min_segment_length": 15}  # config default
     assert len(list((out / "segmentation" / "plots").glob("*.png"))) == 1
 
 

@@ -64,8 +64,8 @@ class MaseilConfig(PreTrainedConfig):
             posterior above `changepoint_threshold`, `min_segment_length` apart), "map_drop" (the paper's
             rule: the MAP run length falls below `map_drop_zeta`), "k_segments" (exact MAP split into
             `k_segments` segments; windows too short for that get fewer).
-        changepoint_threshold: Threshold of the "smoothed" rule.
-        min_segment_length: Minimum segment length of the "smoothed" and "k_segments" rules.
+        changepoint_threshold: Threshold of the "smoothed" rule (0.97: measured, see the field's comment).
+        min_segment_length: Minimum segment length of the "smoothed" and "k_segments" rules (15: measured).
         map_drop_zeta: zeta of the "map_drop" rule.
         k_segments: Number of segments per window of the "k_segments" rule.
         head_conditioning: Which demo segments condition the head of plan step k at adaptation: "segment"
@@ -125,8 +125,11 @@ class MaseilConfig(PreTrainedConfig):
 
     # Segmentation of each window (no gradients).
     segmentation_rule: str = "smoothed"
-    changepoint_threshold: float = 0.5
-    min_segment_length: int = 5
+    # Measured on 12 held-out human kitchen demos (36 boundaries, +-10 steps; values chosen on the training
+    # episodes): F1 0.52 / 0.53 / 0.56 after 150 / 300 / 600 training steps, against 0.30 / 0.36 / 0.38 with
+    # threshold 0.5 and minimum length 5, which cut each subtask at its reach/grasp/pull phases.
+    changepoint_threshold: float = 0.97
+    min_segment_length: int = 15
     map_drop_zeta: int = 5
     k_segments: int = 4
 
