@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import resource
 import statistics
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> None:
     name = "moca_quick" if args.quick else "moca"
     payload = {
         "shape": shape,
-        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": __import__("os").cpu_count()},
+        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count()},
         "reference": REFERENCE,
         "targets": TARGETS,
         "results": results,

@@ -23,3 +23,11 @@ def run_cli(args: list[str], cwd: Path, ok: bool = True, timeout: int = 300) -> 
     if ok:
         assert result.returncode == 0, f"{args[0]} failed:\n{result.stdout[-3000:]}\n{result.stderr[-5000:]}"
     return result
+
+
+def convert_tiny_kitchen(tmp_path: Path, demos_path: Path) -> Path:
+    """Convert 2 MBLS human episodes with the real converter CLI; returns the dataset root."""
+    data = tmp_path / "kitchen_ds"
+    run_cli([str(BIN / "lerobot-maseil-kitchen-convert"), "--out", str(data), "--demos", str(demos_path),
+             "--orders", "MBLS", "--max-episodes-per-order", "2"], tmp_path)  # fmt: skip
+    return data

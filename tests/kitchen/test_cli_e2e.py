@@ -6,15 +6,13 @@ import json
 
 import pytest
 
-from tests.cli import BIN
+from tests.cli import BIN, convert_tiny_kitchen
 from tests.cli import run_cli as run
 
 
 @pytest.mark.slow
 def test_convert_train_act_and_eval_in_kitchen(tmp_path, demos_path):
-    data = tmp_path / "kitchen_ds"
-    run([str(BIN / "lerobot-maseil-kitchen-convert"), "--out", str(data), "--demos", str(demos_path),
-         "--orders", "MBLS", "--max-episodes-per-order", "2"], tmp_path)  # fmt: skip
+    data = convert_tiny_kitchen(tmp_path, demos_path)
     assert (data / "meta" / "info.json").exists()
 
     train_dir = tmp_path / "train"

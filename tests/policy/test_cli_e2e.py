@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from tests.cli import BIN
+from tests.cli import BIN, convert_tiny_kitchen
 from tests.cli import run_cli as run
 
 TINY_POLICY = [
@@ -19,9 +19,7 @@ TINY_POLICY = [
 
 @pytest.mark.slow
 def test_lerobot_train_maseil_checkpoint_resume_and_reload(tmp_path, demos_path):
-    data = tmp_path / "kitchen_ds"
-    run([str(BIN / "lerobot-maseil-kitchen-convert"), "--out", str(data), "--demos", str(demos_path),
-         "--orders", "MBLS", "--max-episodes-per-order", "2"], tmp_path)  # fmt: skip
+    data = convert_tiny_kitchen(tmp_path, demos_path)
 
     train_dir = tmp_path / "train"
     result = run([str(BIN / "lerobot-train"), "--dataset.repo_id=local/kitchen", f"--dataset.root={data}", *TINY_POLICY,
@@ -55,9 +53,7 @@ def test_lerobot_train_maseil_with_two_cpu_processes(tmp_path, demos_path, monke
 
     (`accelerate launch --cpu --num_processes 2` starts a single process: its CPU launcher needs mpirun.)
     """
-    data = tmp_path / "kitchen_ds"
-    run([str(BIN / "lerobot-maseil-kitchen-convert"), "--out", str(data), "--demos", str(demos_path),
-         "--orders", "MBLS", "--max-episodes-per-order", "2"], tmp_path)  # fmt: skip
+    data = convert_tiny_kitchen(tmp_path, demos_path)
     train_dir = tmp_path / "train"
     monkeypatch.setenv("ACCELERATE_USE_CPU", "true")  # inherited by run(): no CUDA probing in the workers
     result = run([str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", str(BIN / "lerobot-train"),

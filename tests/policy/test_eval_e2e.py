@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from tests.cli import BIN
+from tests.cli import BIN, convert_tiny_kitchen
 from tests.cli import run_cli as run
 from tests.policy.test_cli_e2e import TINY_POLICY
 
@@ -16,9 +16,7 @@ EVAL = ["--policy.device=cpu", "--env.type=franka_kitchen", "--env.task_order=MB
 
 @pytest.mark.slow
 def test_train_adapt_and_eval_a_maseil_checkpoint_in_kitchen(tmp_path, demos_path):
-    data = tmp_path / "kitchen_ds"
-    run([str(BIN / "lerobot-maseil-kitchen-convert"), "--out", str(data), "--demos", str(demos_path),
-         "--orders", "MBLS", "--max-episodes-per-order", "2"], tmp_path)  # fmt: skip
+    data = convert_tiny_kitchen(tmp_path, demos_path)
     train_dir = tmp_path / "train"
     run([str(BIN / "lerobot-train"), "--dataset.repo_id=local/kitchen", f"--dataset.root={data}", *TINY_POLICY,
          "--steps=2", "--batch_size=2", "--save_freq=2", "--num_workers=0", "--wandb.enable=false",
