@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
@@ -127,6 +128,7 @@ def write_kitchen_dataset(
     *,
     overwrite: bool = False,
     fps: float = KITCHEN_FPS,
+    progress: bool = True,
 ) -> Path:
     """Write `episodes` (human or scripted, any mix of orders) as a local LeRobotDataset v3 at `root`.
 
@@ -147,7 +149,7 @@ def write_kitchen_dataset(
             repo_id=repo_id, fps=fps, features=KITCHEN_FEATURES, root=tmp, robot_type="franka_kitchen",
             use_videos=False,
         )  # fmt: skip
-        for index, episode in enumerate(episodes):
+        for index, episode in enumerate(tqdm(episodes, desc=f"writing {root.name}", unit="episode", disable=not progress)):
             frames = episode_frames(episode)
             T = len(episode.actions)
             dataset.save_episode(
