@@ -140,10 +140,22 @@ def batch_posterior(prior: Prior, phi: Tensor, y: Tensor, mask: Tensor | None = 
     mask = check_mask("mask", mask, phi.shape[:-1])
     if mask is not None:
         phi, y = phi * mask[..., None], y * mask[..., None]
+    # One solve per call (no gradient path needs speed here), so it runs in float64: a long demo's Gram
+    # matrix of large, nearly collinear float32 features loses its small directions to rounding and stops
+    # being positive definite (a 200-step kitchen demo did).
+    dtype = phi.dtype
+    prior = Prior(prior.mean.double(), prior.cov.double(), prior.noise_var.double())
+    phi, y = phi.double(), y.double()
     eta0 = prior_stats(prior)
-    precision = torch.cholesky_inverse(prior.cov_cholesky) + phi.transpose(-1, -2) @ phi  # Lambda_n
     natural_mean = eta0.natural_mean + phi.transpose(-1, -2) @ y  # Q_n
-    return Stats(torch.cholesky_inverse(torch.linalg.cholesky(precision)), natural_mean)
+    # P_n = (Lambda0 + Phi^T Phi)^{-1} in whitened form, P0 = C C^T: P_n = C (I + C^T Phi^T Phi C)^{-1} C^T;
+    # the matrix factorised is >= I, where the direct form inverts Lambda0 first.
+    chol = prior.cov_cholesky  # C, (..., n_phi, n_phi)
+    psi = phi @ chol  # whitened features, (..., L, n_phi)
+    eye = torch.eye(n_phi, dtype=phi.dtype, device=phi.device)
+    a_chol = torch.linalg.cholesky(eye + psi.transpose(-1, -2) @ psi)  # L_A, (..., n_phi, n_phi)
+    root = torch.linalg.solve_triangular(a_chol, chol.transpose(-1, -2), upper=False)  # L_A^{-1} C^T
+    return Stats((root.transpose(-1, -2) @ root).to(dtype), natural_mean.to(dtype))
 
 
 def recursive_update(stats: Stats, phi: Tensor, y: Tensor) -> Stats:

@@ -57,6 +57,26 @@ def test_recursive_updates_equal_batch_posterior(prior64):
     assert torch.allclose(batch.mean, direct, atol=1e-10)
 
 
+def test_batch_posterior_stays_positive_definite_in_float32_on_long_collinear_demos():
+    """A 200-step demo of large, nearly collinear features (what a barely trained ReLU backbone gives) made
+    the direct form Lambda0^{-1}-then-add-Gram fail its Cholesky in float32; the whitened form must not."""
+    prior64 = random_prior(32, 9, seed=3)
+    g = torch.Generator().manual_seed(0)
+    base = torch.randn(200, 1, generator=g, dtype=torch.float64) * 300.0
+    phi64 = base * torch.ones(1, 32, dtype=torch.float64) + 1e-3 * torch.randn(200, 32, generator=g, dtype=torch.float64)
+    y64 = torch.randn(200, 9, generator=g, dtype=torch.float64)
+    prior32 = alpaca.Prior(prior64.mean.float(), prior64.cov.float(), prior64.noise_var.float())
+    stats32 = alpaca.batch_posterior(prior32, phi64.float(), y64.float())
+    # The reference sees the same float32-rounded inputs, so only the computation's precision differs.
+    stats64 = alpaca.batch_posterior(
+        alpaca.Prior(*(t.double() for t in (prior32.mean, prior32.cov, prior32.noise_var))),
+        phi64.float().double(), y64.float().double(),
+    )  # fmt: skip
+    assert bool(torch.isfinite(stats32.cov).all())
+    assert bool((torch.linalg.eigvalsh(stats32.cov.double()) > -1e-6).all())
+    torch.testing.assert_close(stats32.cov.double(), stats64.cov, rtol=0, atol=1e-6)
+
+
 def test_prior_natural_mean_is_precision_times_mean(prior64):
     """Q0 = Lambda0 K0 (maths.md), not the paper's Lambda0^{-1} K0."""
     eta0 = alpaca.prior_stats(prior64)
