@@ -88,6 +88,7 @@ class MaseilConfig(PreTrainedConfig):
         optimizer_lr: AdamW learning rate.
         optimizer_weight_decay: AdamW weight decay.
         optimizer_grad_clip_norm: Gradient clipping norm.
+        normalization_eps: Added to the observations' standard deviations by the normaliser (see the field's comment).
     """
 
     # Input / output structure.
@@ -100,6 +101,13 @@ class MaseilConfig(PreTrainedConfig):
             "ACTION": NormalizationMode.MEAN_STD,
         }
     )
+    # Added to the standard deviation of every observation feature by the MEAN_STD normaliser (LeRobot's
+    # default is 1e-8; the action keeps it, see processor_maseil). Kitchen
+    # training sets hold dimensions that barely move (the goal of an object every training order includes,
+    # objects no training order touches): with 1e-8 a new order's goal normalised to 7.5e7 and broke the
+    # adaptation's Cholesky. 0.05 is small against a subtask's joint travel (0.3-1.6) and large against
+    # the sensor noise (3e-4).
+    normalization_eps: float = 0.05
     n_skills: int = 7
     segmenter_features: str = "robot+objects"
     n_object_dims: int = 21
@@ -160,6 +168,8 @@ class MaseilConfig(PreTrainedConfig):
         for name, value in positive_ints.items():
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
+        if not self.normalization_eps > 0:
+            raise ValueError(f"normalization_eps: expected > 0, got {self.normalization_eps}")
         if self.n_obs_steps != 1:
             raise ValueError(f"n_obs_steps: MASEIL reads windows of chunk_size steps, expected 1, got {self.n_obs_steps}")
         if self.segmenter_features not in SEGMENTER_FEATURES:

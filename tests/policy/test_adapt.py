@@ -289,9 +289,10 @@ def test_adapt_checkpoint_normalises_adapts_and_writes_a_loadable_checkpoint(tmp
     # the same plan from the raw episodes normalised by hand with the dataset's mean / std
     reference = MaseilPolicy.from_pretrained(checkpoint)
 
-    def norm(key, x):  # in float32 as the processor: the constant goal dims (std 0) amplify rounding by 1e8
+    def norm(key, x):  # in float32 as the processor; observations with the policy's eps, the action LeRobot's
         mean, std = (torch.as_tensor(stats[key][s], dtype=torch.float32) for s in ("mean", "std"))
-        return (torch.as_tensor(x, dtype=torch.float32) - mean) / (std + 1e-8)
+        eps = 1e-8 if key == ACTION else reference.config.normalization_eps
+        return (torch.as_tensor(x, dtype=torch.float32) - mean) / (std + eps)
 
     from lerobot_maseil.kitchen.dataset import episode_frames
 

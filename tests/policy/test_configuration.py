@@ -58,6 +58,7 @@ def test_defaults_follow_the_paper_and_windows_are_chunk_size_long():
         ("alpaca_noise_var", 0.0),
         ("n_obs_steps", 2),
         ("n_object_dims", -1),
+        ("normalization_eps", 0.0),
     ],
 )
 def test_invalid_values_raise_naming_the_field(field, value):
@@ -95,6 +96,21 @@ def test_lerobot_finds_config_policy_and_processors():
     pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
     out = pre({OBS_STATE: torch.full((9,), 6.0), OBS_ENV_STATE: torch.zeros(51), ACTION: torch.full((9,), 3.0)})
     assert out[OBS_STATE].shape == (1, 9)  # batch dim added
-    torch.testing.assert_close(out[OBS_STATE], torch.ones(1, 9))  # (6 - 2) / 4
-    torch.testing.assert_close(out[ACTION], torch.ones(1, 9))  # (3 - 1) / 2
+    eps = cfg.normalization_eps
+    torch.testing.assert_close(out[OBS_STATE], torch.full((1, 9), 4 / (4 + eps)))  # (6 - 2) / (4 + eps)
+    torch.testing.assert_close(out[ACTION], torch.ones(1, 9))  # (3 - 1) / 2: LeRobot's eps on the action
     torch.testing.assert_close(post(torch.zeros(1, 9)), torch.ones(1, 9))  # unnormalised to the mean
+    torch.testing.assert_close(post(out[ACTION]), torch.full((1, 9), 3.0))  # the action round-trips exactly
+
+
+def test_a_dimension_constant_in_training_stays_bounded_when_it_moves():
+    """A goal entry every training order shares has std 0; a new order's goal must not normalise to ~1e8."""
+    cfg = MaseilConfig(**FEATURES, device="cpu")
+    stats = {
+        OBS_STATE: {"mean": torch.zeros(9), "std": torch.ones(9)},
+        OBS_ENV_STATE: {"mean": torch.full((51,), 0.75), "std": torch.zeros(51)},
+        ACTION: {"mean": torch.zeros(9), "std": torch.ones(9)},
+    }
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=stats)
+    out = pre({OBS_STATE: torch.zeros(9), OBS_ENV_STATE: torch.zeros(51), ACTION: torch.zeros(9)})
+    torch.testing.assert_close(out[OBS_ENV_STATE], torch.full((1, 51), -0.75 / cfg.normalization_eps))
