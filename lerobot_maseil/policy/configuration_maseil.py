@@ -42,11 +42,13 @@ class MaseilConfig(PreTrainedConfig):
             (plus the object part of observation.environment_state), "all" (plus the goal). A backbone that
             sees state and goal can predict a whole demo without any changepoint (maths.md), hence the
             default "robot+objects".
+        primitive_features: What the primitive backbone sees, from the same choices. "all" (state, objects and
+            goal) lets one head imitate every subtask, since the goal names the task; "robot+objects" leaves
+            the subtask to the skill z.
         n_object_dims: Number of leading entries of observation.environment_state that are object state
             (the rest is the goal); 21 for the kitchen datasets.
         segmenter_hidden_dims: Hidden sizes of the E-step MLP backbone.
-        primitive_hidden_dims: Hidden sizes of the primitive MLP backbone (input: state + environment
-            state, goal included).
+        primitive_hidden_dims: Hidden sizes of the primitive MLP backbone (input: `primitive_features`).
         n_phi: Feature size of both ALPaCA backbones.
         alpaca_prior_var: Initial prior variance scale of the ALPaCA last layers (P0 ~ prior_var I).
         alpaca_noise_var: Initial observation noise variance of the ALPaCA models (normalised actions).
@@ -110,6 +112,7 @@ class MaseilConfig(PreTrainedConfig):
     normalization_eps: float = 0.05
     n_skills: int = 7
     segmenter_features: str = "robot+objects"
+    primitive_features: str = "all"
     n_object_dims: int = 21
 
     # Architecture: backbones (MLP -> n_phi features for ALPaCA last layers).
@@ -172,8 +175,9 @@ class MaseilConfig(PreTrainedConfig):
             raise ValueError(f"normalization_eps: expected > 0, got {self.normalization_eps}")
         if self.n_obs_steps != 1:
             raise ValueError(f"n_obs_steps: MASEIL reads windows of chunk_size steps, expected 1, got {self.n_obs_steps}")
-        if self.segmenter_features not in SEGMENTER_FEATURES:
-            raise ValueError(f"segmenter_features: expected one of {SEGMENTER_FEATURES}, got {self.segmenter_features!r}")
+        for name in ("segmenter_features", "primitive_features"):
+            if getattr(self, name) not in SEGMENTER_FEATURES:
+                raise ValueError(f"{name}: expected one of {SEGMENTER_FEATURES}, got {getattr(self, name)!r}")
         if self.segmentation_rule not in SEGMENTATION_RULES:
             raise ValueError(f"segmentation_rule: expected one of {SEGMENTATION_RULES}, got {self.segmentation_rule!r}")
         if self.n_object_dims < 0:
@@ -254,14 +258,18 @@ class MaseilConfig(PreTrainedConfig):
     def action_dim(self) -> int:
         return self.action_feature.shape[0]
 
-    @property
-    def segmenter_input_dim(self) -> int:
+    def features_dim(self, rule: str) -> int:
+        """Size of the per-step input a feature rule ("robot", "robot+objects", "all") selects."""
         robot = self.robot_state_feature.shape[0]
-        if self.segmenter_features == "robot":
+        if rule == "robot":
             return robot
-        if self.segmenter_features == "robot+objects":
+        if rule == "robot+objects":
             return robot + self.n_object_dims
         return robot + self.env_state_feature.shape[0]
+
+    @property
+    def segmenter_input_dim(self) -> int:
+        return self.features_dim(self.segmenter_features)
 
     @property
     def switch_state_dim(self) -> int:
@@ -270,7 +278,7 @@ class MaseilConfig(PreTrainedConfig):
 
     @property
     def primitive_input_dim(self) -> int:
-        return self.robot_state_feature.shape[0] + self.env_state_feature.shape[0]
+        return self.features_dim(self.primitive_features)
 
     @property
     def hierarchy_input_dim(self) -> int:

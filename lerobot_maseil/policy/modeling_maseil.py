@@ -105,13 +105,20 @@ class Maseil(nn.Module):
         self.pcoc = pcoc.PcocPrior(config.n_skills, config.embedding_dim, mean_init_std=config.pcoc_init_std)
 
     # --- inputs -------------------------------------------------------------------------------------
-    def segmenter_inputs(self, state: Tensor, env_state: Tensor) -> Tensor:
-        rule = self.config.segmenter_features
+    def select_features(self, rule: str, state: Tensor, env_state: Tensor) -> Tensor:
+        """The per-step input of a feature rule: "robot", "robot+objects" or "all" (objects and goal)."""
         if rule == "robot":
             return state
         if rule == "robot+objects":
             return torch.cat([state, env_state[..., : self.config.n_object_dims]], -1)
         return torch.cat([state, env_state], -1)
+
+    def segmenter_inputs(self, state: Tensor, env_state: Tensor) -> Tensor:
+        return self.select_features(self.config.segmenter_features, state, env_state)
+
+    def primitive_features(self, state: Tensor, env_state: Tensor) -> Tensor:
+        """phi of the primitive's backbone, (..., n_phi)."""
+        return self.primitive_backbone(self.select_features(self.config.primitive_features, state, env_state))
 
     def hierarchy_inputs(self, state: Tensor, env_state: Tensor, action: Tensor) -> Tensor:
         """What the LSTM reads per step: robot state, object state and action; not the goal, which is constant
@@ -153,7 +160,7 @@ class Maseil(nn.Module):
     ) -> tuple[Segments, Tensor, Tensor, Segments]:
         """Cut the windows into segments: (segments, primitive features phi (S, L, n_phi), actions (S, L, da),
         the hierarchy's input segments). One gather of the concatenated per-step tensors."""
-        phi = self.primitive_backbone(torch.cat([state, env_state], -1))  # (B, T, n_phi)
+        phi = self.primitive_features(state, env_state)  # (B, T, n_phi)
         hier_in = self.hierarchy_inputs(state, env_state, action)
         n_phi, n_y = phi.shape[-1], action.shape[-1]
         segments = gather_segments(torch.cat([phi, action, hier_in], -1), changepoints, mask)
@@ -388,8 +395,7 @@ class MaseilPolicy(PreTrainedPolicy):
 
     def _act(self, plan: SkillPlan, batch: dict[str, Tensor], skill: Tensor) -> Tensor:
         """Predictive mean of each environment's active conditioned head, (B, da)."""
-        x = torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE]], -1)
-        phi = self.model.primitive_backbone(x)  # (B, n_phi)
+        phi = self.model.primitive_features(batch[OBS_STATE], batch[OBS_ENV_STATE])  # (B, n_phi)
         stats = alpaca.Stats(plan.cov[skill], plan.natural_mean[skill])  # (B, n_phi, ...)
         mean, _ = alpaca.predictive(stats, plan.noise_var[skill], phi)
         return mean

@@ -237,3 +237,22 @@ def test_segmenter_feature_choices_change_what_the_e_step_sees(features):
         assert e_nll == pytest.approx(policy.forward(batch)[1]["e_nll"], rel=1e-6)
     else:
         assert e_nll != pytest.approx(policy.forward(batch)[1]["e_nll"], rel=1e-6)
+
+
+@pytest.mark.parametrize("features", ["robot+objects", "all"])
+def test_primitive_feature_choices_change_what_the_skills_see(features):
+    """A goal-blind primitive gives the same loss and the same actions for any goal; one that sees it does not."""
+    policy = make_policy(primitive_features=features, segmentation_rule="k_segments", k_segments=2)
+    assert policy.model.primitive_backbone[0].in_features == {"robot+objects": DS + 21, "all": DS + DE}[features]
+    batch = make_batch()
+    goal_changed = {**batch, OBS_ENV_STATE: batch[OBS_ENV_STATE].clone()}
+    goal_changed[OBS_ENV_STATE][..., 21:] += 1.0  # only the goal part
+    obs = {k: batch[k][0] for k in (OBS_STATE, OBS_ENV_STATE)}
+    adapt(policy, obs, batch[ACTION][0])
+    step = {k: v[:, 0] for k, v in batch.items() if k.startswith("observation.")}
+    step_changed = {k: v[:, 0] for k, v in goal_changed.items() if k.startswith("observation.")}
+    actions = [policy.predict_action_chunk(x) for x in (step, step_changed)]
+    reconstructions = [policy.forward(x)[1]["reconstruction"] for x in (batch, goal_changed)]
+    same = features != "all"
+    assert torch.allclose(*actions) == same
+    assert (reconstructions[0] == pytest.approx(reconstructions[1], rel=1e-6)) == same
