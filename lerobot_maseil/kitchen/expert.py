@@ -335,6 +335,8 @@ class ScriptedExpert:
                 pos, rot = phase.goal(self, False)
                 qdot = self.joint_velocity(pos, rot, phase.speed)
             action = self._action_from_qdot(obs_q, qdot, phase.gripper)
+        # The action the expert means, before the exploration noise: the label of DART-style recordings.
+        self.clean_action = np.clip(action, -1.0, 1.0).astype(np.float32)
         if self.action_noise > 0:
             action = action + self.rng.normal(0.0, self.action_noise, size=action.shape)
         self._phase_steps += 1
@@ -599,16 +601,24 @@ def make_env(task_order: Sequence[str], max_steps: int):
                     max_episode_steps=max_steps)
 
 
+ACTION_LABELS = ("applied", "clean")
+
+
 def rollout_expert(task_order: Sequence[str], seed: int = 0, action_noise: float = 0.0, max_steps: int = 500,
-                   env=None, stop_when_done: bool = True):
+                   env=None, stop_when_done: bool = True, action_label: str = "applied"):
     """Roll the expert out once; returns (KitchenEpisode(source="scripted"), info).
 
-    states[t] = model qpos[0:30] before actions[t]; actions are what was applied (noise included, clipped).
+    states[t] = model qpos[0:30] before actions[t]; actions[t] is what was applied (noise included, clipped)
+    with action_label="applied", or what the expert meant before the noise with "clean" (DART, Laskey et al.
+    2017: the noise pushes the robot off the nominal path and the label shows how the expert recovers, so a
+    cloned policy learns to correct its own drift instead of copying the noise).
     info: success, score, completion_steps, length, phase (where the expert was when the episode ended).
     """
     order = validate_task_order(task_order)
     if max_steps < 2:
         raise ValueError(f"max_steps: expected >= 2, got {max_steps}")
+    if action_label not in ACTION_LABELS:
+        raise ValueError(f"action_label: expected one of {ACTION_LABELS}, got {action_label!r}")
     own_env = env is None
     if own_env:
         env = make_env(order, max_steps + 1)
@@ -622,7 +632,7 @@ def rollout_expert(task_order: Sequence[str], seed: int = 0, action_noise: float
         for _ in range(max_steps):
             states.append(u.data.qpos[:STATE_DIM].astype(np.float32))
             action = expert.act(obs)
-            actions.append(action)
+            actions.append(expert.clean_action if action_label == "clean" else action)
             if finished:
                 break  # the stored episode ends on the state that completed the order (plus its action)
             obs, *_ = env.step(action)

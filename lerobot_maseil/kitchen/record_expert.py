@@ -19,7 +19,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lerobot_maseil.kitchen.dataset import write_kitchen_dataset
-from lerobot_maseil.kitchen.expert import infeasible_reason, make_env, rollout_expert, sample_feasible_orders
+from lerobot_maseil.kitchen.expert import ACTION_LABELS, infeasible_reason, make_env, rollout_expert, sample_feasible_orders
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, KitchenEpisode, resolve_task_order
 
 DEFAULT_MAX_STEPS = 600  # 4-subtask episodes take ~250-400 steps
@@ -42,6 +42,7 @@ def record(
     *,
     episodes_per_order: int = 1,
     action_noise: float = 0.05,
+    action_label: str = "applied",
     seed: int = 0,
     max_steps: int = DEFAULT_MAX_STEPS,
     repo_id: str = "local/kitchen_scripted",
@@ -73,8 +74,8 @@ def record(
             envs[key] = make_env(order, max_steps + 1)
         for k in range(episodes_per_order):
             ep_seed = seed + 1000 * i + k
-            episode, info = rollout_expert(order, seed=ep_seed, action_noise=action_noise, max_steps=max_steps,
-                                           env=envs[key])
+            episode, info = rollout_expert(order, seed=ep_seed, action_noise=action_noise, action_label=action_label,
+                                           max_steps=max_steps, env=envs[key])
             rollouts.append({"order": list(order), "seed": ep_seed, **info})
             if info["success"]:
                 kept.append(episode)
@@ -88,6 +89,7 @@ def record(
         "successful": len(kept),
         "failed": [{k: r[k] for k in ("order", "seed", "score", "phase")} for r in rollouts if not r["success"]],
         "action_noise": action_noise,
+        "action_label": action_label,
         "out": str(out),
         "written": False,
     }
@@ -107,6 +109,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="order sampling and rollout seed")
     parser.add_argument("--episodes-per-order", type=int, default=1)
     parser.add_argument("--action-noise", type=float, default=0.05)
+    parser.add_argument("--action-label", choices=ACTION_LABELS, default="applied",
+                        help="record the applied (noisy) action or the expert's clean one (DART)")
     parser.add_argument("--max-steps", type=int, default=DEFAULT_MAX_STEPS)
     parser.add_argument("--repo-id", type=str, default="local/kitchen_scripted")
     parser.add_argument("--overwrite", action="store_true")
@@ -116,7 +120,7 @@ def main(argv=None) -> dict:
     else:
         orders = sample_feasible_orders(args.random_orders, args.seed)
     summary = record(orders, args.out, episodes_per_order=args.episodes_per_order, action_noise=args.action_noise,
-                     seed=args.seed, max_steps=args.max_steps, repo_id=args.repo_id, overwrite=args.overwrite)
+                     action_label=args.action_label, seed=args.seed, max_steps=args.max_steps, repo_id=args.repo_id, overwrite=args.overwrite)
     print(f"{summary['successful']}/{summary['rollouts']} successful episodes"
           + (f" written to {args.out}" if summary["written"] else " (nothing written)"))
     for f in summary["failed"]:

@@ -68,3 +68,19 @@ def test_record_writes_successful_episodes(tmp_path):
     assert (tmp_path / "ds" / "meta" / "info.json").is_file()
     with pytest.raises(ValueError, match="not feasible"):
         main(["--out", str(tmp_path / "bad"), "--task-orders", "hinge cabinet,slide cabinet"])
+
+
+def test_clean_labels_record_the_expert_action_while_the_noisy_one_is_applied():
+    """DART recording: same seed, same noise, so the same states; only the stored labels differ."""
+    order = ("microwave",)
+    applied, info_a = rollout_expert(order, seed=3, action_noise=0.1, max_steps=150)
+    clean, info_c = rollout_expert(order, seed=3, action_noise=0.1, max_steps=150, action_label="clean")
+    assert info_a["success"] and info_c["success"]
+    np.testing.assert_array_equal(applied.states, clean.states)
+    assert np.abs(applied.actions - clean.actions).std() > 0.05  # the noise is in the applied actions only
+    quiet, _ = rollout_expert(order, seed=3, action_noise=0.0, max_steps=150)
+    # With no noise the expert's own action is the applied one.
+    quiet_clean, _ = rollout_expert(order, seed=3, action_noise=0.0, max_steps=150, action_label="clean")
+    np.testing.assert_array_equal(quiet.actions, quiet_clean.actions)
+    with pytest.raises(ValueError, match="action_label"):
+        rollout_expert(order, seed=0, max_steps=10, action_label="noisy")
