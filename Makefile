@@ -7,9 +7,10 @@ PYTHON312 ?= $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python
 	command -v $$p >/dev/null 2>&1 && $$p -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null \
 	&& { command -v $$p; break; }; done)
 OUT ?= outputs/demo
+DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
 
-.PHONY: venv test demo bench clean
+.PHONY: venv test demo demo-synthetic bench clean
 
 venv: $(STAMP)
 
@@ -23,8 +24,13 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
+# Scripted kitchen data -> lerobot-train maseil -> lerobot-maseil-adapt -> lerobot-eval -> report (~25 min).
 demo: $(STAMP)
-	$(PY) -m lerobot_maseil.demos.changepoint --out $(OUT)
+	$(PY) -m lerobot_maseil.kitchen.protocol --source scripted --targets MBLS --out $(OUT) --train-steps $(DEMO_STEPS)
+
+# MOCA alone on synthetic switching streams (a few minutes).
+demo-synthetic: $(STAMP)
+	$(PY) -m lerobot_maseil.demos.changepoint --out $(OUT)/synthetic
 
 # Writes JSON + markdown tables to benchmarks/results/ (minutes; not part of `make test`).
 bench: $(STAMP)

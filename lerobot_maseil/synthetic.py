@@ -1,6 +1,6 @@
 """Synthetic switching streams with known changepoints, and MOCA meta-training on them.
 
-Used by the tests, `make demo` and the benchmarks to check changepoint recovery where the truth is known:
+Used by the tests, `make demo-synthetic` and the benchmarks to check changepoint recovery where the truth is known:
 - switching linear maps: y = W_k^T x + eps, a fresh W_k ~ N(0, I) per segment (the ALPaCA prior K0 = 0,
   P0 = I is then the true prior, with phi = x);
 - switching sinusoids (as in the MOCA paper): y = A_k sin(x - p_k) + eps, which needs a learned backbone.

@@ -1,1 +1,1 @@
-"""Runnable demonstrations (`make demo`)."""
+"""Runnable demonstrations (`make demo-synthetic`; `make demo` runs `lerobot_maseil.kitchen.protocol`)."""

@@ -1,4 +1,4 @@
-"""`make demo` (until the policy lands): MOCA changepoint recovery on synthetic switching streams.
+"""`make demo-synthetic`: MOCA changepoint recovery on synthetic switching streams.
 
 1. Switching random linear maps seen through their true features: the ALPaCA prior is the true prior.
 2. Switching sinusoids: an MLP backbone and the ALPaCA prior meta-trained by minimising the MOCA NLL

@@ -1,0 +1,421 @@
+"""The few-shot kitchen protocol, end to end through the real CLIs, and its report.
+
+    python -m lerobot_maseil.kitchen.protocol --source scripted --targets MBLS --out outputs/demo
+    python -m lerobot_maseil.kitchen.protocol --source human --targets MBLS,MKSH,MKTL --train-steps 1200
+
+For each target order (configs/eval_maseil_kitchen.md):
+
+    data      human: the other orders' demos (training) and the target's demos (adaptation + held-out
+              segmentation); scripted: the expert on `play_orders` random feasible orders other than the
+              target (training) and `target_episodes` rollouts of the target.
+    train     `lerobot-train --config_path=configs/train_maseil_kitchen.json` on the training data (wall time
+              recorded).
+    adapt     `lerobot-maseil-adapt` on the first `adapt_demos` target demos (no gradient step; timed).
+    evaluate  `lerobot-eval --env.type=franka_kitchen` on the adapted checkpoint, once per switching rule.
+    segment   `lerobot-maseil-segment` on every target demo (none of them trained on): boundary F1 within
+              +-10 steps against the ground-truth subtask boundaries, and run-length plots.
+    latency   `select_action` of the adapted policy on CPU, one environment (median and p99).
+
+Each stage writes its result beside its output and is skipped when that result exists, so an interrupted
+run resumes where it stopped. The report (`report.json`, `report.md`, `scores.png`) is rebuilt from those
+results at the end; its numbers are never typed anywhere else.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
+from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, resolve_task_order
+
+SOURCES = ("human", "scripted")
+SWITCHING = ("fixed", "closed_loop")
+DEFAULT_TRAIN_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "train_maseil_kitchen.json"
+BIN = Path(sys.executable).parent  # console scripts of this environment (lerobot-train, lerobot-eval, ...)
+RESULT = "result.json"  # what a finished stage leaves in its directory
+
+
+@dataclass
+class ProtocolSettings:
+    """Everything that decides a protocol run; stored in the report so that it can be re-run."""
+
+    source: str = "scripted"
+    targets: tuple[str, ...] = ("MBLS",)
+    out: Path = Path("outputs/kitchen_protocol")
+    # Data.
+    demos_path: Path | None = None  # human demos (default: ../shared/data/kitchen_demos or MASEIL_KITCHEN_DEMOS)
+    play_orders: int = 40  # scripted: random feasible orders (target excluded), one rollout each
+    target_episodes: int = 10  # scripted: rollouts of the target (adaptation + segmentation F1)
+    # Scripted expert: exploration noise on the applied action, and which action is recorded ("clean": the
+    # expert's own, DART-style, so that the clone learns recoveries; "applied": the noisy one).
+    action_noise: float = 0.1
+    action_label: str = "clean"
+    # Training.
+    train_config: Path = DEFAULT_TRAIN_CONFIG
+    train_steps: int = 1200
+    batch_size: int = 8
+    policy_overrides: tuple[str, ...] = ()  # extra lerobot-train arguments, e.g. "--policy.n_skills=4"
+    # Adaptation and evaluation.
+    adapt_demos: int = 1
+    n_eval_episodes: int = 10
+    eval_batch_size: int = 10
+    episode_length: int = 280
+    switching: tuple[str, ...] = SWITCHING
+    closed_loop_args: tuple[str, ...] = ("--policy.switch_features=robot", "--policy.switch_threshold=0.5")
+    seed: int = 0
+    threads: int = 1  # OMP / torch threads of every stage (1: measured 1.5 vs 1.3 training steps/s with 2)
+
+    def __post_init__(self):
+        from lerobot_maseil.kitchen.expert import ACTION_LABELS
+
+        if self.action_label not in ACTION_LABELS:
+            raise ValueError(f"action_label: expected one of {ACTION_LABELS}, got {self.action_label!r}")
+        if self.source not in SOURCES:
+            raise ValueError(f"source: expected one of {SOURCES}, got {self.source!r}")
+        self.targets = tuple(self.targets)
+        for t in self.targets:
+            if t not in NAMED_TASK_ORDERS:
+                raise ValueError(f"targets: {t!r} is not a named order ({sorted(NAMED_TASK_ORDERS)})")
+        self.switching = tuple(self.switching)
+        bad = [s for s in self.switching if s not in SWITCHING]
+        if bad or not self.switching:
+            raise ValueError(f"switching: expected a non-empty subset of {SWITCHING}, got {self.switching}")
+        positive = ("play_orders", "target_episodes", "train_steps", "batch_size", "adapt_demos",
+                    "n_eval_episodes", "eval_batch_size", "episode_length", "threads")  # fmt: skip
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if not 1 <= self.adapt_demos <= 10:
+            raise ValueError(f"adapt_demos: expected 1..10 (few-shot), got {self.adapt_demos}")
+        if self.source == "scripted" and self.adapt_demos > self.target_episodes:
+            raise ValueError(f"adapt_demos ({self.adapt_demos}) > target_episodes ({self.target_episodes})")
+        self.out = Path(self.out).resolve()
+        self.train_config = Path(self.train_config)
+        if not self.train_config.is_file():
+            raise FileNotFoundError(f"train_config: no such file {self.train_config}")
+
+    def eval_init_state(self) -> str:
+        """Human demos start from D4RL's pose, the scripted expert from v1's default reset."""
+        return "d4rl" if self.source == "human" else "v1_default"
+
+
+# --- running the CLIs -------------------------------------------------------------------------------------
+def _env(threads: int) -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+
+
+def _run(args: list[str], log: Path, threads: int) -> float:
+    """Run a CLI with its output in `log`; returns its wall time; raises with the log's tail on failure."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    with log.open("w") as f:
+        code = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, env=_env(threads)).returncode
+    wall = time.perf_counter() - start
+    if code != 0:
+        tail = log.read_text()[-3000:]
+        raise RuntimeError(f"{Path(args[0]).name} failed (exit {code}); log {log}:\n{tail}")
+    return wall
+
+
+def _done(stage_dir: Path) -> dict | None:
+    path = stage_dir / RESULT
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _finish(stage_dir: Path, result: dict) -> dict:
+    write_json_atomic(stage_dir / RESULT, result)
+    return result
+
+
+# --- stages -------------------------------------------------------------------------------------------------
+def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
+    """Training data without the target order, and the target's demos, as two LeRobotDatasets."""
+    stage = root / "data"
+    if (result := _done(stage)) is not None:
+        return result
+    train, demos = stage / "train", stage / "target"
+    start = time.perf_counter()
+    if s.source == "human":
+        from lerobot_maseil.kitchen.convert import convert_human_demos
+
+        others = [o for o in NAMED_TASK_ORDERS if o != target]
+        convert_human_demos(train, s.demos_path, others, overwrite=True)
+        convert_human_demos(demos, s.demos_path, [target], overwrite=True)
+        description = {"train_orders": others}
+    else:
+        from lerobot_maseil.kitchen.expert import sample_feasible_orders
+        from lerobot_maseil.kitchen.record_expert import record
+
+        target_order = resolve_task_order(target)
+        # A few spare draws, so that the target itself can be dropped and `play_orders` remain.
+        pool = sample_feasible_orders(s.play_orders + 1, seed=s.seed)
+        play = [o for o in pool if o != target_order][: s.play_orders]
+        summaries = [
+            record(play, train, seed=s.seed, action_noise=s.action_noise, action_label=s.action_label, overwrite=True),
+            record([target_order], demos, episodes_per_order=s.target_episodes, seed=s.seed + 500_000,
+                   action_noise=s.action_noise, action_label=s.action_label, overwrite=True),
+        ]  # fmt: skip
+        if not all(x["written"] for x in summaries):
+            raise RuntimeError(f"scripted expert wrote no episodes: {summaries}")
+        description = {"train_orders": [list(o) for o in play],
+                       "expert_success": [f"{x['successful']}/{x['rollouts']}" for x in summaries]}  # fmt: skip
+    return _finish(stage, {"train": str(train), "target": str(demos), "wall_s": time.perf_counter() - start,
+                           **description})  # fmt: skip
+
+
+def stage_train(s: ProtocolSettings, root: Path, data: dict) -> dict:
+    stage = root / "train"
+    if (result := _done(stage)) is not None:
+        return result
+    run_dir = stage / "run"
+    if run_dir.exists():  # an interrupted earlier run of this stage: start it again
+        shutil.rmtree(run_dir)
+    args = [str(BIN / "lerobot-train"), f"--config_path={s.train_config}", f"--dataset.root={data['train']}",
+            f"--output_dir={run_dir}", f"--steps={s.train_steps}", f"--batch_size={s.batch_size}",
+            f"--save_freq={s.train_steps}", f"--log_freq={max(1, s.train_steps // 10)}", f"--seed={s.seed}",
+            "--num_workers=1", *s.policy_overrides]  # fmt: skip
+    wall = _run(args, stage / "train.log", s.threads)
+    checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
+    return _finish(stage, {"checkpoint": str(checkpoint), "steps": s.train_steps, "batch_size": s.batch_size,
+                           "wall_s": wall, "last_log": _last_train_log(stage / "train.log")})  # fmt: skip
+
+
+def _last_train_log(log: Path) -> dict[str, float]:
+    """The loss parts of lerobot-train's last logged step (`key:value` pairs of its INFO line)."""
+    lines = [line for line in log.read_text().splitlines() if " step:" in line and "loss:" in line]
+    if not lines:
+        return {}
+    pairs = re.findall(r"([\w/]+):(-?[\d.]+(?:e[-+]?\d+)?)\b", "step:" + lines[-1].split(" step:", 1)[1])
+    return {k: float(v) for k, v in pairs}
+
+
+def stage_adapt(s: ProtocolSettings, root: Path, data: dict, train: dict) -> dict:
+    stage = root / "adapt"
+    if (result := _done(stage)) is not None:
+        return result
+    adapted = stage / "checkpoint"
+    episodes = ",".join(str(i) for i in range(s.adapt_demos))
+    _run([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={train['checkpoint']}", f"--dataset.root={data['target']}",
+          f"--episodes={episodes}", f"--output_dir={adapted}", "--overwrite"], stage / "adapt.log", s.threads)  # fmt: skip
+    record = json.loads((adapted / "adaptation.json").read_text())
+    return _finish(stage, {"checkpoint": str(adapted), **record})
+
+
+def stage_evaluate(s: ProtocolSettings, target: str, root: Path, adapted: dict, switching: str) -> dict:
+    stage = root / f"eval_{switching}"
+    if (result := _done(stage)) is not None:
+        return result
+    run_dir = stage / "run"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    extra = list(s.closed_loop_args) if switching == "closed_loop" else []
+    args = [str(BIN / "lerobot-eval"), f"--policy.path={adapted['checkpoint']}", "--policy.device=cpu",
+            f"--policy.switching={switching}", *extra, "--env.type=franka_kitchen", f"--env.task_order={target}",
+            f"--env.init_state={s.eval_init_state()}", f"--env.episode_length={s.episode_length}",
+            f"--eval.n_episodes={s.n_eval_episodes}", f"--eval.batch_size={min(s.eval_batch_size, s.n_eval_episodes)}",
+            f"--seed={s.seed}", f"--output_dir={run_dir}"]  # fmt: skip
+    wall = _run(args, stage / "eval.log", s.threads)
+    info = json.loads((run_dir / "eval_info.json").read_text())
+    scores = [float(x) for x in info["per_task"][0]["metrics"]["sum_rewards"]]
+    return _finish(stage, {"switching": switching, "args": args[1:], "wall_s": wall, **score_summary(scores)})
+
+
+def score_summary(scores: Sequence[float], n_subtasks: int = 4) -> dict:
+    """Mean +- std of the ordered scores and, per position k of the order, the share of episodes that got
+    its first k + 1 subtasks done (the ordered score credits a prefix, so these rates only fall)."""
+    x = np.asarray(scores, dtype=np.float64)
+    return {
+        "scores": x.tolist(),
+        "mean": float(x.mean()),
+        "std": float(x.std()),
+        "success_rate": float((x >= n_subtasks).mean()),
+        "prefix_rates": [float((x >= k + 1).mean()) for k in range(n_subtasks)],
+    }
+
+
+def stage_segment(s: ProtocolSettings, root: Path, data: dict, train: dict) -> dict:
+    stage = root / "segment"
+    if (result := _done(stage)) is not None:
+        return result
+    out = stage / "dataset"
+    _run([str(BIN / "lerobot-maseil-segment"), f"--policy.path={train['checkpoint']}", f"--dataset.root={data['target']}",
+          f"--output_dir={out}", "--plots=2", "--overwrite"], stage / "segment.log", s.threads)  # fmt: skip
+    summary = json.loads((out / "segmentation" / "summary.json").read_text())
+    plots = sorted(str(p) for p in (out / "segmentation" / "plots").glob("*.png"))
+    if not summary["ground_truth"]:
+        raise RuntimeError(f"{data['target']}: no subtask_boundary column, so no segmentation F1")
+    return _finish(stage, {**summary["boundary_score"], "rule": summary["segmentation"],
+                           "tolerance": summary["tolerance"], "episodes": summary["n_episodes"],
+                           "seconds_per_episode": summary["seconds_per_episode"], "plots": plots})  # fmt: skip
+
+
+def stage_latency(s: ProtocolSettings, root: Path, data: dict, adapted: dict, n_calls: int = 300) -> dict:
+    """select_action of the adapted policy, one environment, CPU, `threads` threads; first 20 calls are warm-up."""
+    stage = root / "latency"
+    if (result := _done(stage)) is not None:
+        return result
+    import torch
+
+    from lerobot_maseil.policy.adapt_command import load_trained, read_episodes
+
+    torch.set_num_threads(s.threads)
+    policy, preprocessor, _ = load_trained(adapted["checkpoint"], device="cpu")
+    demo = preprocessor(dict(read_episodes(data["target"], [0])[0]))
+    keys = [k for k in demo if k.startswith("observation.")]
+    policy.reset()
+    times = []
+    for i in range(n_calls):
+        t = i % len(demo["action"])
+        batch = {k: demo[k][t : t + 1] for k in keys}
+        start = time.perf_counter()
+        policy.select_action(batch)
+        times.append(time.perf_counter() - start)
+    ms = np.asarray(times[20:]) * 1e3
+    return _finish(stage, {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+                           "calls": len(ms), "threads": s.threads})  # fmt: skip
+
+
+def run_target(s: ProtocolSettings, target: str) -> dict:
+    root = s.out / s.source / target
+    print(f"[{s.source} {target}] data", flush=True)
+    data = stage_data(s, target, root)
+    print(f"[{s.source} {target}] train ({s.train_steps} steps)", flush=True)
+    train = stage_train(s, root, data)
+    print(f"[{s.source} {target}] adapt on {s.adapt_demos} demo(s)", flush=True)
+    adapted = stage_adapt(s, root, data, train)
+    evals = {}
+    for switching in s.switching:
+        print(f"[{s.source} {target}] lerobot-eval, {switching} switching", flush=True)
+        evals[switching] = stage_evaluate(s, target, root, adapted, switching)
+    print(f"[{s.source} {target}] segmentation of the target demos", flush=True)
+    segment = stage_segment(s, root, data, train)
+    latency = stage_latency(s, root, data, adapted)
+    return {"data": data, "train": train, "adapt": adapted, "eval": evals, "segment": segment, "latency": latency}
+
+
+# --- report ---------------------------------------------------------------------------------------------------
+def _relative_paths(value, root: Path):
+    """The report with paths under `root` written relative to it, so that it still reads after a move."""
+    if isinstance(value, dict):
+        return {k: _relative_paths(v, root) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_relative_paths(v, root) for v in value]
+    if isinstance(value, str) and value.startswith(str(root.resolve()) + os.sep):
+        return str(Path(value).relative_to(root.resolve()))
+    return value
+
+
+def write_report(s: ProtocolSettings, results: dict[str, dict]) -> dict:
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()}
+    report = _relative_paths({"settings": settings, "targets": results}, s.out)
+    write_json_atomic(s.out / "report.json", report)
+    write_text_atomic(s.out / "report.md", markdown_report(s, report["targets"]))
+    plot_scores(s.out / "scores.png", s, results)
+    return report
+
+
+def markdown_report(s: ProtocolSettings, results: dict[str, dict]) -> str:
+    lines = [
+        f"# MASEIL few-shot kitchen protocol ({s.source} demos)",
+        "",
+        f"Train {s.train_steps} steps (batch {s.batch_size}, seed {s.seed}) on orders other than the target; adapt "
+        f"on {s.adapt_demos} target demo(s), no gradient step; {s.n_eval_episodes} episodes of {s.episode_length} "
+        f"steps in `--env.type=franka_kitchen` (init state {s.eval_init_state()}). Score: ordered subtasks done (0-4).",
+        "",
+        "| target | switching | score mean +- std | all 4 done | subtask 1 / 2 / 3 / 4 done |",
+        "|---|---|---|---|---|",
+    ]
+    for target, r in results.items():
+        for switching, e in r["eval"].items():
+            rates = " / ".join(f"{x:.0%}" for x in e["prefix_rates"])
+            lines.append(f"| {target} | {switching} | {e['mean']:.2f} +- {e['std']:.2f} | {e['success_rate']:.0%} | {rates} |")
+    lines += ["", "| target | segmentation F1 (+-10) | precision | recall | train wall | adaptation | "
+              "select_action median / p99 |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for target, r in results.items():
+        g, lat = r["segment"], r["latency"]
+        lines.append(
+            f"| {target} | {g['f1']:.2f} ({g['episodes']} demos) | {g['precision']:.2f} | {g['recall']:.2f} | "
+            f"{r['train']['wall_s'] / 60:.1f} min | {r['adapt']['adaptation_wall_time_s'] * 1e3:.0f} ms | "
+            f"{lat['median_ms']:.2f} / {lat['p99_ms']:.2f} ms |"
+        )
+    lines += ["", "Plans (skill ids, r_max per skill):", ""]
+    for target, r in results.items():
+        lines.append(f"- {target}: skills {r['adapt']['plan_skills']}, r_max {r['adapt']['plan_r_max']}")
+    lines += ["", "Run-length plots of the target demos: " + ", ".join(
+        f"`{p}`" for r in results.values() for p in r["segment"]["plots"][:1]), ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def plot_scores(path: Path, s: ProtocolSettings, results: dict[str, dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    targets = list(results)
+    width = 0.8 / len(s.switching)
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(targets), 3.2))
+    for i, switching in enumerate(s.switching):
+        means = [results[t]["eval"][switching]["mean"] for t in targets]
+        stds = [results[t]["eval"][switching]["std"] for t in targets]
+        ax.bar(np.arange(len(targets)) + i * width, means, width, yerr=stds, capsize=3, label=switching)
+    ax.set_xticks(np.arange(len(targets)) + width * (len(s.switching) - 1) / 2, targets)
+    ax.set_ylim(0, 4)
+    ax.set_ylabel("ordered score (of 4)")
+    ax.set_title(f"MASEIL, {s.source} demos, {s.adapt_demos}-shot")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def run_protocol(s: ProtocolSettings) -> dict:
+    began = time.perf_counter()
+    results = {target: run_target(s, target) for target in s.targets}
+    report = write_report(s, results)
+    print(f"protocol done in {(time.perf_counter() - began) / 60:.1f} min: {s.out / 'report.md'}")
+    return report
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    d = ProtocolSettings.__dataclass_fields__
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--source", choices=SOURCES, default=d["source"].default)
+    p.add_argument("--targets", default="MBLS", help="comma-separated named orders, e.g. MBLS,MKSH,MKTL")
+    p.add_argument("--out", type=Path, default=d["out"].default)
+    p.add_argument("--demos", type=Path, default=None, help="human demos directory")
+    ints = ("play_orders", "target_episodes", "train_steps", "batch_size", "adapt_demos", "n_eval_episodes",
+            "eval_batch_size", "episode_length", "seed", "threads")  # fmt: skip
+    for name in ints:
+        p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
+    p.add_argument("--action-noise", type=float, default=d["action_noise"].default)
+    p.add_argument("--action-label", choices=("applied", "clean"), default=d["action_label"].default)
+    p.add_argument("--train-config", type=Path, default=d["train_config"].default)
+    p.add_argument("--switching", default=",".join(SWITCHING))
+    p.add_argument("--policy-override", action="append", default=[], help="extra lerobot-train argument (repeatable)")
+    a = p.parse_args(argv)
+    settings = ProtocolSettings(
+        source=a.source, targets=tuple(t.strip() for t in a.targets.split(",") if t.strip()), out=a.out,
+        demos_path=a.demos, action_noise=a.action_noise, action_label=a.action_label, train_config=a.train_config,
+        switching=tuple(x.strip() for x in a.switching.split(",") if x.strip()),
+        policy_overrides=tuple(a.policy_override), **{k: getattr(a, k) for k in ints},
+    )  # fmt: skip
+    return run_protocol(settings)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""The few-shot kitchen protocol: its score summary, settings checks, and one tiny run through the real CLIs."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from lerobot_maseil.kitchen import protocol
+from lerobot_maseil.kitchen.protocol import ProtocolSettings, score_summary
+
+
+def test_score_summary_gives_mean_std_and_ordered_prefix_rates():
+    summary = score_summary([4, 2, 0, 3])
+    assert summary["mean"] == pytest.approx(2.25)
+    assert summary["std"] == pytest.approx((((4 - 2.25) ** 2 + 0.25**2 + 2.25**2 + 0.75**2) / 4) ** 0.5)
+    assert summary["success_rate"] == 0.25
+    assert summary["prefix_rates"] == [0.75, 0.75, 0.5, 0.25]  # first 1, 2, 3, 4 subtasks done
+
+
+def test_last_train_log_reads_the_loss_parts(tmp_path):
+    log = tmp_path / "train.log"
+    log.write_text(
+        "INFO 2026-12-15 19:14:13 ot_train.py:641 step:20 smpl:160 loss:30.5 e_nll:8.8\n"
+        "INFO 2026-12-15 19:14:29 ot_train.py:641 step:60 smpl:480 ep:2 epch:0.04 loss:13.924 grdn:5.496 "
+        "lr:1.0e-03 e_nll:6.196 skill_usage_entropy:0.003\n"
+    )
+    parts = protocol._last_train_log(log)
+    assert parts["step"] == 60 and parts["loss"] == pytest.approx(13.924) and parts["lr"] == pytest.approx(1e-3)
+    assert parts["skill_usage_entropy"] == pytest.approx(0.003)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("source", "video"), ("targets", ("XYZW",)), ("adapt_demos", 11), ("switching", ("sometimes",)),
+     ("train_steps", 0), ("adapt_demos", 0), ("action_label", "noisy")],
+)  # fmt: skip
+def test_invalid_settings_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        ProtocolSettings(**{field: value})
+
+
+@pytest.mark.slow
+def test_a_tiny_scripted_protocol_runs_every_stage_and_resumes(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
+    out = tmp_path / "protocol"
+    args = ["--source", "scripted", "--targets", "MBLS", "--out", str(out), "--play-orders", "2",
+            "--target-episodes", "2", "--adapt-demos", "2", "--train-steps", "2", "--batch-size", "2",
+            "--n-eval-episodes", "2", "--episode-length", "12", "--policy-override=--policy.chunk_size=40",
+            "--policy-override=--policy.max_run_length=20"]  # fmt: skip
+    report = protocol.main(args)
+    target = report["targets"]["MBLS"]
+    assert set(target["eval"]) == {"fixed", "closed_loop"}
+    for result in target["eval"].values():
+        assert len(result["scores"]) == 2 and 0 <= result["mean"] <= 4
+    assert target["adapt"]["episodes"] == [0, 1] and target["adapt"]["adaptation_wall_time_s"] > 0
+    assert target["train"]["steps"] == 2 and target["train"]["wall_s"] > 0
+    assert 0.0 <= target["segment"]["f1"] <= 1.0 and target["segment"]["episodes"] == 2
+    assert target["latency"]["median_ms"] > 0
+    assert ("microwave", "bottom burner", "light switch", "slide cabinet") not in map(tuple, target["data"]["train_orders"])
+    saved = json.loads((out / "report.json").read_text())
+    plot = saved["targets"]["MBLS"]["segment"]["plots"][0]  # paths relative to the report
+    assert not plot.startswith("/") and (out / plot).is_file()
+    assert saved["targets"]["MBLS"]["eval"]["fixed"]["scores"] == target["eval"]["fixed"]["scores"]
+    table = (out / "report.md").read_text()
+    assert "| MBLS | fixed |" in table and "| MBLS | closed_loop |" in table
+    assert (out / "scores.png").stat().st_size > 0
+
+    # A second run finds every stage's result and redoes nothing.
+    log = out / "scripted" / "MBLS" / "train" / "train.log"
+    before = log.stat().st_mtime_ns
+    again = protocol.main(args)
+    assert log.stat().st_mtime_ns == before
+    assert again["targets"]["MBLS"]["eval"] == target["eval"]
