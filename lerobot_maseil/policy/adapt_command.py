@@ -2,6 +2,7 @@
 
     lerobot-maseil-adapt --policy.path=<pretrained_model dir or hub id> --dataset.root=<LeRobotDataset> \
         --episodes=0,3,5 --output_dir=<dir> [--overwrite] [--policy.switching=closed_loop] [--policy.device=cpu]
+        [--policy.segmentation_rule=k_segments --policy.k_segments=4] [--policy.head_conditioning=skill]
 
 Loads the policy and its processors, reads the episodes through the preprocessor (so the demos are
 normalised exactly as at training time), runs `adapt` (segmentation + classification + conditioning, timed)
@@ -32,7 +33,12 @@ from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilCo
 from lerobot_maseil.policy.modeling_maseil import MaseilPolicy, SkillPlan, adapt
 
 ADAPTATION_FILE = "adaptation.json"
-CONFIG_OVERRIDES = ("switching", "switch_threshold", "switch_timeout", "switch_features", "head_conditioning", "device")
+# What may change between training and test time: how the demos are cut (the number of subtasks of a new
+# task is often known, so `--policy.segmentation_rule=k_segments --policy.k_segments=4`), how the heads are
+# conditioned, how skills switch, and the device.
+SEGMENTATION_OVERRIDES = ("segmentation_rule", "k_segments", "changepoint_threshold", "min_segment_length", "map_drop_zeta")
+CONFIG_OVERRIDES = ("switching", "switch_threshold", "switch_timeout", "switch_features", "head_conditioning", "device",
+                    *SEGMENTATION_OVERRIDES)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -139,6 +145,7 @@ def adapt_checkpoint(
         "device": str(policy.config.device),
         "head_conditioning": policy.config.head_conditioning,
         "switching": policy.config.switching,
+        "segmentation": {k: getattr(policy.config, k) for k in SEGMENTATION_OVERRIDES},
         "plan_skills": plan.skills.tolist(),
         "plan_r_max": plan.r_max.tolist(),
     }
@@ -174,6 +181,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--policy.switch_timeout", dest="switch_timeout", type=float, default=None)
     parser.add_argument("--policy.switch_features", dest="switch_features", default=None)
     parser.add_argument("--policy.head_conditioning", dest="head_conditioning", default=None)
+    parser.add_argument("--policy.segmentation_rule", dest="segmentation_rule", default=None)
+    parser.add_argument("--policy.k_segments", dest="k_segments", type=int, default=None)
+    parser.add_argument("--policy.changepoint_threshold", dest="changepoint_threshold", type=float, default=None)
+    parser.add_argument("--policy.min_segment_length", dest="min_segment_length", type=int, default=None)
+    parser.add_argument("--policy.map_drop_zeta", dest="map_drop_zeta", type=int, default=None)
     args = parser.parse_args(argv)
     overrides = {k: getattr(args, k) for k in CONFIG_OVERRIDES}
     result = adapt_checkpoint(args.policy_path, args.dataset_root, args.episodes, args.output_dir,

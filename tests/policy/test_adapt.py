@@ -336,3 +336,17 @@ def test_adapt_checkpoint_errors(tmp_path, kitchen_like):
     with pytest.raises(FileNotFoundError, match="not a LeRobotDataset"):
         adapt_checkpoint(checkpoint, tmp_path, [0], tmp_path / "a")
     assert not (tmp_path / "a").exists()
+
+
+def test_adaptation_can_cut_the_demos_into_a_known_number_of_subtasks(tmp_path, kitchen_like):
+    """Segmentation settings are test-time choices: a known number K of subtasks gives a K-step plan."""
+    root, checkpoint, _, _ = kitchen_like
+    out = tmp_path / "k4"
+    main([f"--policy.path={checkpoint}", f"--dataset.root={root}", "--episodes=1", f"--output_dir={out}",
+          "--policy.segmentation_rule=k_segments", "--policy.k_segments=5", "--policy.min_segment_length=5"])  # fmt: skip
+    record = json.loads((out / "adaptation.json").read_text())
+    assert record["segmentation"]["segmentation_rule"] == "k_segments" and record["segmentation"]["k_segments"] == 5
+    assert len(record["plan_skills"]) == 5 and sum(record["plan_r_max"]) == 40
+    assert min(record["plan_r_max"]) >= 5
+    with pytest.raises(ValueError, match="segmentation_rule"):
+        adapt_checkpoint(checkpoint, root, [1], tmp_path / "bad", segmentation_rule="magic")
