@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
+from lerobot_maseil.io_utils import replaced_file, write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, resolve_task_order
 
 SOURCES = ("human", "scripted")
@@ -326,9 +326,25 @@ def write_report(s: ProtocolSettings, results: dict[str, dict]) -> dict:
     return report
 
 
+def command_line(s: ProtocolSettings) -> str:
+    """The command that reproduces this run (every setting that differs from the defaults)."""
+    defaults = ProtocolSettings()
+    args = [f"--source {s.source}", f"--targets {','.join(s.targets)}"]
+    for name in ("play_orders", "target_episodes", "action_noise", "action_label", "train_steps", "batch_size",
+                 "adapt_demos", "n_eval_episodes", "eval_batch_size", "episode_length", "seed", "threads"):  # fmt: skip
+        if getattr(s, name) != getattr(defaults, name):
+            args.append(f"--{name.replace('_', '-')} {getattr(s, name)}")
+    if s.switching != defaults.switching:
+        args.append(f"--switching {','.join(s.switching)}")
+    args += [f"--policy-override={x}" for x in s.policy_overrides]
+    return "lerobot-maseil-kitchen-protocol " + " ".join(args)
+
+
 def markdown_report(s: ProtocolSettings, results: dict[str, dict]) -> str:
     lines = [
         f"# MASEIL few-shot kitchen protocol ({s.source} demos)",
+        "",
+        f"`{command_line(s)}`",
         "",
         f"Train {s.train_steps} steps (batch {s.batch_size}, seed {s.seed}) on orders other than the target; adapt "
         f"on {s.adapt_demos} target demo(s), no gradient step; {s.n_eval_episodes} episodes of {s.episode_length} "
@@ -377,10 +393,11 @@ def plot_scores(path: Path, s: ProtocolSettings, results: dict[str, dict]) -> No
     ax.set_title(f"MASEIL, {s.source} demos, {s.adapt_demos}-shot")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with replaced_file(path, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=120)
+    finally:
+        plt.close(fig)
 
 
 def run_protocol(s: ProtocolSettings) -> dict:

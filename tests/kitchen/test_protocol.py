@@ -64,6 +64,7 @@ def test_a_tiny_scripted_protocol_runs_every_stage_and_resumes(tmp_path, monkeyp
     assert saved["targets"]["MBLS"]["eval"]["fixed"]["scores"] == target["eval"]["fixed"]["scores"]
     table = (out / "report.md").read_text()
     assert "| MBLS | fixed |" in table and "| MBLS | closed_loop |" in table
+    assert "lerobot-maseil-kitchen-protocol --source scripted --targets MBLS --play-orders 2" in table
     assert (out / "scores.png").stat().st_size > 0
 
     # A second run finds every stage's result and redoes nothing.
