@@ -197,7 +197,9 @@ def log_predictive_prob(stats: Stats, noise_var: Tensor, phi: Tensor, y: Tensor)
 
 @dataclass(frozen=True)
 class SegmentStats:
-    """Sufficient statistics of segments, shared by every head that scores them."""
+    """Sufficient statistics of segments, shared by every head that scores them; float64 whatever the input
+    (the Gram matrix of a long segment of large float32 features loses its small directions to rounding and
+    can stop being positive semi-definite: a resumed kitchen training run stopped on it)."""
 
     gram: Tensor  # Phi^T Phi, (..., n_phi, n_phi)
     cross: Tensor  # Phi^T Y, (..., n_phi, n_y)
@@ -213,6 +215,7 @@ def segment_statistics(phi: Tensor, y: Tensor, mask: Tensor | None = None) -> Se
     if phi.shape[:-1] != y.shape[:-1]:
         raise ValueError(f"phi and y: leading shapes differ, {tuple(phi.shape)} vs {tuple(y.shape)}")
     mask = check_mask("mask", mask, phi.shape[:-1])
+    phi, y = phi.double(), y.double()
     if mask is None:
         count = torch.full(phi.shape[:-2], phi.shape[-2], dtype=phi.dtype, device=phi.device)
     else:
@@ -237,13 +240,20 @@ def log_evidence(prior: Prior, seg: SegmentStats) -> Tensor:
     n_phi, n_y = _check_prior(prior)
     check_tensor("seg.gram", seg.gram, shape=(n_phi, n_phi))
     check_tensor("seg.cross", seg.cross, shape=(n_phi, n_y))
+    # In float64 (one small Cholesky per segment and head: cheap next to the E-step), returned in the
+    # prior's dtype; gradients flow through the casts.
+    out_dtype = prior.mean.dtype
+    prior = Prior(prior.mean.double(), prior.cov.double(), prior.noise_var.double())
+    seg = SegmentStats(*(x.double() for x in (seg.gram, seg.cross, seg.y_sq, seg.count)))
     chol = prior.cov_cholesky  # C, (..., n_phi, n_phi)
     k0 = prior.mean
     gram_k0 = seg.gram @ k0  # Phi^T Phi K0, (..., n_phi, n_y)
     residual_sq = seg.y_sq - 2 * (k0 * seg.cross).sum(-2) + (k0 * gram_k0).sum(-2)  # diag(E^T E), (..., n_y)
     whitened_cross = chol.transpose(-1, -2) @ (seg.cross - gram_k0)  # C^T Phi^T E, (..., n_phi, n_y)
     eye = torch.eye(n_phi, dtype=chol.dtype, device=chol.device)
-    a_chol = torch.linalg.cholesky(eye + chol.transpose(-1, -2) @ seg.gram @ chol)  # L_A
+    a_chol, info = torch.linalg.cholesky_ex(eye + chol.transpose(-1, -2) @ seg.gram @ chol)  # L_A
+    if bool((info != 0).any()):
+        raise ValueError("seg.gram: I + C^T Phi^T Phi C is not positive definite even in float64; rescale the features")
     explained = torch.linalg.solve_triangular(a_chol, whitened_cross, upper=False).square().sum(-2)  # (..., n_y)
     log_det_ratio = 2 * a_chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # log|Lambda_n| - log|Lambda0|
     n = seg.count
@@ -252,7 +262,7 @@ def log_evidence(prior: Prior, seg: SegmentStats) -> Tensor:
         + n * prior.noise_var.log().sum(-1)
         + n_y * log_det_ratio
         + ((residual_sq - explained) / prior.noise_var).sum(-1)
-    )
+    ).to(out_dtype)
 
 
 def segment_log_evidence(prior: Prior, phi: Tensor, y: Tensor, mask: Tensor | None = None) -> Tensor:

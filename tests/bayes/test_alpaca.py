@@ -154,3 +154,23 @@ def test_bad_inputs_raise_value_errors_that_name_the_argument(prior64, call, mes
     phi, y = _data(6, 3, 2)
     with pytest.raises(ValueError, match=message):
         call(prior64, phi, y)
+
+
+def test_segment_evidence_of_float32_segments_too_ill_conditioned_for_float32_is_recomputed_in_float64():
+    """Large, nearly collinear features under a broad prior: float32 A = I + C^T G C is not positive definite
+    after rounding (a resumed kitchen training run stopped there); the evidence must still come out, equal
+    to the float64 value of the same inputs, with gradients."""
+    prior64 = random_prior(32, 9, seed=3)
+    g = torch.Generator().manual_seed(0)
+    base = torch.randn(200, 1, generator=g, dtype=torch.float64) * 300.0
+    phi = (base * torch.ones(1, 32, dtype=torch.float64) + 1e-3 * torch.randn(200, 32, generator=g, dtype=torch.float64)).float()
+    y = torch.randn(200, 9, generator=g, dtype=torch.float64).float()
+    prior32 = alpaca.Prior(prior64.mean.float().requires_grad_(), prior64.cov.float(), prior64.noise_var.float())
+    value = alpaca.segment_log_evidence(prior32, phi, y)
+    assert value.dtype == torch.float32 and bool(torch.isfinite(value))
+    reference = alpaca.segment_log_evidence(
+        alpaca.Prior(prior32.mean.detach().double(), prior32.cov.double(), prior32.noise_var.double()), phi.double(), y.double()
+    )
+    assert torch.allclose(value.double(), reference, rtol=1e-5)
+    value.backward()
+    assert bool(torch.isfinite(prior32.mean.grad).all())
