@@ -1,9 +1,16 @@
 """Pre/post-processing of the MASEIL policy: LeRobot's standard pipelines (as ACT's in 0.6.1).
 
 Pre: rename -> add batch dim -> device -> normalise (MEAN_STD of state, environment state and action, per
-`MaseilConfig.normalization_mapping`; observations with `MaseilConfig.normalization_eps` added to their
-standard deviations, the action with LeRobot's own eps). Post: unnormalise the action -> cpu. LeRobot's factory finds this
+`MaseilConfig.normalization_mapping`). Post: unnormalise the action -> cpu. LeRobot's factory finds this
 function by naming convention (`make_<type>_pre_post_processors` in the sibling `processor_*` module).
+
+The only MASEIL-specific part is in the statistics: `MaseilConfig.normalization_eps` is added to the
+standard deviation of every observation feature before the standard normaliser gets them (see the config
+field for why). It lives in the stats, not in the step's eps, so that (1) the action is untouched (LeRobot
+unnormalises with x * std + mean, without eps), (2) the pipeline stays LeRobot's own single normaliser,
+which `lerobot-train --resume` re-configures by its registry name, and (3) the saved stats carry it to every
+reload. Fine-tuning from a checkpoint on a new dataset without --resume makes lerobot-train pass that
+dataset's raw stats, which drops the floor (LeRobot's default behaviour).
 """
 
 from __future__ import annotations
@@ -11,13 +18,21 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-import dataclasses
-
-from lerobot.configs.types import FeatureType
-from lerobot.processor import PolicyAction, PolicyProcessorPipeline
-from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_pre_post_processors
 
 from lerobot_maseil.policy.configuration_maseil import MaseilConfig
+
+
+def floor_observation_std(config: MaseilConfig, stats: dict[str, dict[str, Any]] | None) -> dict | None:
+    """A copy of the dataset stats with `normalization_eps` added to the std of every observation feature."""
+    if stats is None:
+        return None
+    out = {key: dict(values) for key, values in stats.items()}
+    for key in config.input_features:
+        if key in out and "std" in out[key]:
+            std = out[key]["std"]
+            out[key]["std"] = (torch.as_tensor(std) + config.normalization_eps).to(torch.as_tensor(std).dtype)
+    return out
 
 
 def make_maseil_pre_post_processors(
@@ -28,19 +43,5 @@ def make_maseil_pre_post_processors(
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
     """The (preprocessor, postprocessor) pair of a MASEIL policy, normalising with `dataset_stats`."""
-    s = make_default_policy_processor_steps(config, dataset_stats, normalizer_device=config.device)
-    # Observations get `normalization_eps`; the action keeps LeRobot's eps, because LeRobot unnormalises with
-    # x * std + mean (no eps), so a larger eps on the action would shrink every executed action. Each step
-    # leaves the other's features alone through its norm_map (a missing type means identity), which is saved
-    # with the pipeline, so a reloaded or stats-overridden pipeline keeps the split.
-    norm_map = s.normalize.norm_map
-    normalize_observations = dataclasses.replace(
-        s.normalize, norm_map={t: m for t, m in norm_map.items() if t != FeatureType.ACTION}, eps=config.normalization_eps
-    )
-    normalize_action = dataclasses.replace(
-        s.normalize, norm_map={t: m for t, m in norm_map.items() if t == FeatureType.ACTION}
-    )
-    return make_policy_processor_pipelines(
-        input_steps=[s.rename_observations, s.add_batch_dim, s.to_device, normalize_observations, normalize_action],
-        output_steps=[s.unnormalize, s.to_cpu],
-    )
+    stats = floor_observation_std(config, dataset_stats)
+    return make_default_pre_post_processors(config, stats, normalizer_device=config.device)

@@ -46,6 +46,25 @@ def test_lerobot_train_maseil_checkpoint_resume_and_reload(tmp_path, demos_path)
     assert policy.config.type == "maseil" and policy.config.max_run_length == 16
     assert policy.model.primitive_prior.mean.shape == (3, 8, 9)
 
+    # The resumed run's processors normalise exactly as the first run's: observations with the config's eps
+    # added to their std, the action once with the dataset's own std (a split into two normaliser steps
+    # once normalised the action twice after --resume, which re-configures steps by registry name).
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.utils.constants import ACTION, OBS_STATE
+
+    stats = LeRobotDatasetMetadata("local/kitchen", root=data).stats
+    for step in ("000003", "000005"):
+        pre, post = make_pre_post_processors(policy.config, pretrained_path=str(train_dir / "checkpoints" / step / "pretrained_model"))
+        x = {OBS_STATE: torch.ones(9), "observation.environment_state": torch.zeros(51), ACTION: torch.ones(9)}
+        out = pre(x)
+        mean, std = (torch.as_tensor(stats[ACTION][k]).float() for k in ("mean", "std"))
+        torch.testing.assert_close(out[ACTION][0], (1 - mean) / (std + 1e-8))
+        mean, std = (torch.as_tensor(stats[OBS_STATE][k]).float() for k in ("mean", "std"))
+        torch.testing.assert_close(out[OBS_STATE][0], (1 - mean) / (std + policy.config.normalization_eps + 1e-8))
+        torch.testing.assert_close(post(out[ACTION]), torch.ones(1, 9))
+
 
 @pytest.mark.slow
 def test_lerobot_train_maseil_with_two_cpu_processes(tmp_path, demos_path, monkeypatch):
