@@ -38,6 +38,10 @@ class Prior:
         """C with P0 = C C^T, (..., n_phi, n_phi) lower triangular."""
         return torch.linalg.cholesky(self.cov)
 
+    def double(self) -> Prior:
+        """The same prior in float64 (where float32 rounding would break a Cholesky); differentiable."""
+        return Prior(self.mean.double(), self.cov.double(), self.noise_var.double())
+
     def head(self, index: int | Tensor) -> Prior:
         """The prior of one head (or a batch of heads) of a multi-head prior."""
         return Prior(self.mean[index], self.cov[index], self.noise_var[index])
@@ -144,7 +148,7 @@ def batch_posterior(prior: Prior, phi: Tensor, y: Tensor, mask: Tensor | None = 
     # matrix of large, nearly collinear float32 features loses its small directions to rounding and stops
     # being positive definite (a 200-step kitchen demo did).
     dtype = phi.dtype
-    prior = Prior(prior.mean.double(), prior.cov.double(), prior.noise_var.double())
+    prior = prior.double()
     phi, y = phi.double(), y.double()
     eta0 = prior_stats(prior)
     natural_mean = eta0.natural_mean + phi.transpose(-1, -2) @ y  # Q_n
@@ -243,7 +247,7 @@ def log_evidence(prior: Prior, seg: SegmentStats) -> Tensor:
     # In float64 (one small Cholesky per segment and head: cheap next to the E-step), returned in the
     # prior's dtype; gradients flow through the casts.
     out_dtype = prior.mean.dtype
-    prior = Prior(prior.mean.double(), prior.cov.double(), prior.noise_var.double())
+    prior = prior.double()
     seg = SegmentStats(*(x.double() for x in (seg.gram, seg.cross, seg.y_sq, seg.count)))
     chol = prior.cov_cholesky  # C, (..., n_phi, n_phi)
     k0 = prior.mean

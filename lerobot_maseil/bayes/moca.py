@@ -239,7 +239,7 @@ def run_length_log_predictive(
     if phi.dtype != torch.float64:
         # Covariance-form statistics cannot hold the spread of scales that huge features under a broad prior
         # produce in float32 (a downdate loses positive-definiteness): redo the batch in float64.
-        prior64 = alpaca.Prior(prior.mean.double(), prior.cov.double(), prior.noise_var.double())
+        prior64 = prior.double()
         ll = form(prior64, phi.double(), y.double(), max_run_length, block_size)
         if ll is not None and bool(torch.isfinite(ll).all()):
             return ll.to(phi.dtype)

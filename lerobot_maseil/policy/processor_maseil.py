@@ -30,8 +30,7 @@ def floor_observation_std(config: MaseilConfig, stats: dict[str, dict[str, Any]]
     out = {key: dict(values) for key, values in stats.items()}
     for key in config.input_features:
         if key in out and "std" in out[key]:
-            std = out[key]["std"]
-            out[key]["std"] = (torch.as_tensor(std) + config.normalization_eps).to(torch.as_tensor(std).dtype)
+            out[key]["std"] = torch.as_tensor(out[key]["std"]) + config.normalization_eps
     return out
 
 
