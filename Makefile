@@ -10,7 +10,7 @@ OUT ?= outputs/demo
 DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
 
-.PHONY: venv test demo demo-synthetic bench clean
+.PHONY: venv test demo demo-synthetic bench bench-kitchen bench-kitchen-quick clean
 
 venv: $(STAMP)
 
@@ -37,6 +37,14 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_moca.py --out benchmarks/results
 	$(PY) benchmarks/bench_kitchen_replay.py
 	$(PY) benchmarks/bench_kitchen_expert.py
+
+# MASEIL vs goal-conditioned BC, ACT and diffusion: 2 sources x 3 orders x 3 seeds (<= 3 h on 2 cores);
+# writes benchmarks/results/kitchen.{json,md} and plots. The quick mode (<= 15 min) writes under outputs/.
+bench-kitchen: $(STAMP)
+	$(PY) -m lerobot_maseil.kitchen.benchmark
+
+bench-kitchen-quick: $(STAMP)
+	$(PY) -m lerobot_maseil.kitchen.benchmark --quick
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

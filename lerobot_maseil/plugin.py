@@ -2,7 +2,9 @@
 
 - `--env.type=franka_kitchen` (lerobot_maseil.kitchen.env.FrankaKitchenEnvConfig)
 - `--policy.type=maseil` (lerobot_maseil.policy.MaseilConfig / MaseilPolicy)
+- `--policy.type=goal_bc` (lerobot_maseil.baselines: the kitchen benchmark's goal-conditioned MLP BC)
 """
 
+from lerobot_maseil.baselines import modeling_goal_bc as _goal_bc_policy  # noqa: F401
 from lerobot_maseil.kitchen import env as _kitchen_env  # noqa: F401
 from lerobot_maseil.policy import modeling_maseil as _maseil_policy  # noqa: F401

@@ -1,7 +1,7 @@
 """Segmentation as a dataset preprocessing stage: a trained MASEIL E-step cuts every episode into skills.
 
     lerobot-maseil-segment --policy.path=CKPT/pretrained_model --dataset.root=IN --output_dir=OUT
-        [--dataset.repo_id=ID] [--rule smoothed|map_drop|k_segments] [--threshold P] [--min-segment-length L]
+        [--dataset.repo_id=ID] [--rule smoothed|filtered|map_drop|k_segments] [--threshold P] [--min-segment-length L]
         [--zeta Z] [--k K] [--episodes 0 3 7] [--plots N] [--batch-size B] [--overwrite]
 
 Reads the LeRobotDataset at IN (never modified) and writes a NEW LeRobotDataset at OUT with all of IN's
@@ -51,6 +51,7 @@ from tqdm import tqdm
 from lerobot_maseil.bayes import moca, segmentation
 from lerobot_maseil.io_utils import replaced_directory, write_json_atomic
 from lerobot_maseil.plotting import plot_run_length_belief
+from lerobot_maseil.policy.configuration_maseil import SEGMENTATION_RULES
 
 SEGMENT_INDEX = "segment_index"
 SEGMENT_BOUNDARY = "segment_boundary"
@@ -154,7 +155,7 @@ def configure_rule(
             setattr(config, name, value)
     config.__post_init__()  # MaseilConfig's checks, with field names in the messages
     params = {"rule": config.segmentation_rule}
-    if config.segmentation_rule == "smoothed":
+    if config.segmentation_rule in ("smoothed", "filtered"):
         params |= {"threshold": config.changepoint_threshold, "min_segment_length": config.min_segment_length}
     elif config.segmentation_rule == "map_drop":
         params |= {"zeta": config.map_drop_zeta}
@@ -470,9 +471,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--dataset.repo_id", dest="repo_id", default=None, help="default: local/<root name>")
     parser.add_argument("--output_dir", "--output-dir", dest="output_dir", required=True, type=Path)
     parser.add_argument("--output_repo_id", dest="output_repo_id", default=None, help="default: <repo_id>_segmented")
-    parser.add_argument("--rule", choices=("smoothed", "map_drop", "k_segments"), default=None,
+    parser.add_argument("--rule", choices=SEGMENTATION_RULES, default=None,
                         help="default: the checkpoint's segmentation_rule")  # fmt: skip
-    parser.add_argument("--threshold", type=float, default=None, help="smoothed rule: changepoint_threshold")
+    parser.add_argument("--threshold", type=float, default=None, help="smoothed / filtered rule: changepoint_threshold")
     parser.add_argument("--min-segment-length", type=int, default=None)
     parser.add_argument("--zeta", type=int, default=None, help="map_drop rule: map_drop_zeta")
     parser.add_argument("--k", dest="k_segments", type=int, default=None, help="k_segments rule: segments per episode")

@@ -116,7 +116,7 @@ def _env(threads: int) -> dict[str, str]:
     return {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
 
 
-def _run(args: list[str], log: Path, threads: int) -> float:
+def run_cli(args: list[str], log: Path, threads: int) -> float:
     """Run a CLI with its output in `log`; returns its wall time; raises with the log's tail on failure."""
     log.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -129,55 +129,72 @@ def _run(args: list[str], log: Path, threads: int) -> float:
     return wall
 
 
-def _done(stage_dir: Path) -> dict | None:
+def stage_result(stage_dir: Path) -> dict | None:
     path = stage_dir / RESULT
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def _finish(stage_dir: Path, result: dict) -> dict:
+def finish_stage(stage_dir: Path, result: dict) -> dict:
     write_json_atomic(stage_dir / RESULT, result)
     return result
 
 
 # --- stages -------------------------------------------------------------------------------------------------
+def write_training_data(out: Path, source: str, excluded: Sequence[str], s: "ProtocolSettings") -> dict:
+    """Training demos without the `excluded` named orders, as one LeRobotDataset at `out`.
+
+    human: every other named order's demos; scripted: the expert on `s.play_orders` random feasible orders,
+    none of them an excluded one (DART labels per `s.action_noise` / `s.action_label`)."""
+    if source == "human":
+        from lerobot_maseil.kitchen.convert import convert_human_demos
+
+        others = [o for o in NAMED_TASK_ORDERS if o not in excluded]
+        convert_human_demos(out, s.demos_path, others, overwrite=True)
+        return {"train": str(out), "train_orders": others}
+    from lerobot_maseil.kitchen.expert import sample_feasible_orders
+    from lerobot_maseil.kitchen.record_expert import record
+
+    banned = {resolve_task_order(o) for o in excluded}
+    # A few spare draws, so that the excluded orders can be dropped and `play_orders` remain.
+    pool = sample_feasible_orders(s.play_orders + len(banned), seed=s.seed)
+    play = [o for o in pool if o not in banned][: s.play_orders]
+    summary = record(play, out, seed=s.seed, action_noise=s.action_noise, action_label=s.action_label, overwrite=True)
+    if not summary["written"]:
+        raise RuntimeError(f"scripted expert wrote no training episodes: {summary}")
+    return {"train": str(out), "train_orders": [list(o) for o in play],
+            "train_expert_success": f"{summary['successful']}/{summary['rollouts']}"}  # fmt: skip
+
+
+def write_target_demos(out: Path, source: str, target: str, s: "ProtocolSettings", episodes: int) -> dict:
+    """The target order's demos at `out`: all human demos of it, or `episodes` scripted rollouts."""
+    if source == "human":
+        from lerobot_maseil.kitchen.convert import convert_human_demos
+
+        convert_human_demos(out, s.demos_path, [target], overwrite=True)
+        return {"target": str(out)}
+    from lerobot_maseil.kitchen.record_expert import record
+
+    summary = record([resolve_task_order(target)], out, episodes_per_order=episodes, seed=s.seed + 500_000,
+                     action_noise=s.action_noise, action_label=s.action_label, overwrite=True)  # fmt: skip
+    if not summary["written"]:
+        raise RuntimeError(f"scripted expert wrote no {target} episodes: {summary}")
+    return {"target": str(out), "target_expert_success": f"{summary['successful']}/{summary['rollouts']}"}
+
+
 def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
     """Training data without the target order, and the target's demos, as two LeRobotDatasets."""
     stage = root / "data"
-    if (result := _done(stage)) is not None:
+    if (result := stage_result(stage)) is not None:
         return result
-    train, demos = stage / "train", stage / "target"
     start = time.perf_counter()
-    if s.source == "human":
-        from lerobot_maseil.kitchen.convert import convert_human_demos
-
-        others = [o for o in NAMED_TASK_ORDERS if o != target]
-        convert_human_demos(train, s.demos_path, others, overwrite=True)
-        convert_human_demos(demos, s.demos_path, [target], overwrite=True)
-        description = {"train_orders": others}
-    else:
-        from lerobot_maseil.kitchen.expert import sample_feasible_orders
-        from lerobot_maseil.kitchen.record_expert import record
-
-        target_order = resolve_task_order(target)
-        # A few spare draws, so that the target itself can be dropped and `play_orders` remain.
-        pool = sample_feasible_orders(s.play_orders + 1, seed=s.seed)
-        play = [o for o in pool if o != target_order][: s.play_orders]
-        summaries = [
-            record(play, train, seed=s.seed, action_noise=s.action_noise, action_label=s.action_label, overwrite=True),
-            record([target_order], demos, episodes_per_order=s.target_episodes, seed=s.seed + 500_000,
-                   action_noise=s.action_noise, action_label=s.action_label, overwrite=True),
-        ]  # fmt: skip
-        if not all(x["written"] for x in summaries):
-            raise RuntimeError(f"scripted expert wrote no episodes: {summaries}")
-        description = {"train_orders": [list(o) for o in play],
-                       "expert_success": [f"{x['successful']}/{x['rollouts']}" for x in summaries]}  # fmt: skip
-    return _finish(stage, {"train": str(train), "target": str(demos), "wall_s": time.perf_counter() - start,
-                           **description})  # fmt: skip
+    train = write_training_data(stage / "train", s.source, [target], s)
+    demos = write_target_demos(stage / "target", s.source, target, s, s.target_episodes)
+    return finish_stage(stage, {**train, **demos, "wall_s": time.perf_counter() - start})
 
 
 def stage_train(s: ProtocolSettings, root: Path, data: dict) -> dict:
     stage = root / "train"
-    if (result := _done(stage)) is not None:
+    if (result := stage_result(stage)) is not None:
         return result
     run_dir = stage / "run"
     if run_dir.exists():  # an interrupted earlier run of this stage: start it again
@@ -186,13 +203,13 @@ def stage_train(s: ProtocolSettings, root: Path, data: dict) -> dict:
             f"--output_dir={run_dir}", f"--steps={s.train_steps}", f"--batch_size={s.batch_size}",
             f"--save_freq={s.train_steps}", f"--log_freq={max(1, s.train_steps // 10)}", f"--seed={s.seed}",
             "--num_workers=1", *s.policy_overrides]  # fmt: skip
-    wall = _run(args, stage / "train.log", s.threads)
+    wall = run_cli(args, stage / "train.log", s.threads)
     checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
-    return _finish(stage, {"checkpoint": str(checkpoint), "steps": s.train_steps, "batch_size": s.batch_size,
-                           "wall_s": wall, "last_log": _last_train_log(stage / "train.log")})  # fmt: skip
+    return finish_stage(stage, {"checkpoint": str(checkpoint), "steps": s.train_steps, "batch_size": s.batch_size,
+                           "wall_s": wall, "last_log": last_train_log(stage / "train.log")})  # fmt: skip
 
 
-def _last_train_log(log: Path) -> dict[str, float]:
+def last_train_log(log: Path) -> dict[str, float]:
     """The loss parts of lerobot-train's last logged step (`key:value` pairs of its INFO line)."""
     lines = [line for line in log.read_text().splitlines() if " step:" in line and "loss:" in line]
     if not lines:
@@ -203,19 +220,19 @@ def _last_train_log(log: Path) -> dict[str, float]:
 
 def stage_adapt(s: ProtocolSettings, root: Path, data: dict, train: dict) -> dict:
     stage = root / "adapt"
-    if (result := _done(stage)) is not None:
+    if (result := stage_result(stage)) is not None:
         return result
     adapted = stage / "checkpoint"
     episodes = ",".join(str(i) for i in range(s.adapt_demos))
-    _run([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={train['checkpoint']}", f"--dataset.root={data['target']}",
+    run_cli([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={train['checkpoint']}", f"--dataset.root={data['target']}",
           f"--episodes={episodes}", f"--output_dir={adapted}", "--overwrite"], stage / "adapt.log", s.threads)  # fmt: skip
     record = json.loads((adapted / "adaptation.json").read_text())
-    return _finish(stage, {"checkpoint": str(adapted), **record})
+    return finish_stage(stage, {"checkpoint": str(adapted), **record})
 
 
 def stage_evaluate(s: ProtocolSettings, target: str, root: Path, adapted: dict, switching: str) -> dict:
     stage = root / f"eval_{switching}"
-    if (result := _done(stage)) is not None:
+    if (result := stage_result(stage)) is not None:
         return result
     run_dir = stage / "run"
     if run_dir.exists():
@@ -226,10 +243,10 @@ def stage_evaluate(s: ProtocolSettings, target: str, root: Path, adapted: dict, 
             f"--env.init_state={s.eval_init_state()}", f"--env.episode_length={s.episode_length}",
             f"--eval.n_episodes={s.n_eval_episodes}", f"--eval.batch_size={min(s.eval_batch_size, s.n_eval_episodes)}",
             f"--seed={s.seed}", f"--output_dir={run_dir}"]  # fmt: skip
-    wall = _run(args, stage / "eval.log", s.threads)
+    wall = run_cli(args, stage / "eval.log", s.threads)
     info = json.loads((run_dir / "eval_info.json").read_text())
     scores = [float(x) for x in info["per_task"][0]["metrics"]["sum_rewards"]]
-    return _finish(stage, {"switching": switching, "args": args[1:], "wall_s": wall, **score_summary(scores)})
+    return finish_stage(stage, {"switching": switching, "args": args[1:], "wall_s": wall, **score_summary(scores)})
 
 
 def score_summary(scores: Sequence[float], n_subtasks: int = 4) -> dict:
@@ -247,16 +264,16 @@ def score_summary(scores: Sequence[float], n_subtasks: int = 4) -> dict:
 
 def stage_segment(s: ProtocolSettings, root: Path, data: dict, train: dict) -> dict:
     stage = root / "segment"
-    if (result := _done(stage)) is not None:
+    if (result := stage_result(stage)) is not None:
         return result
     out = stage / "dataset"
-    _run([str(BIN / "lerobot-maseil-segment"), f"--policy.path={train['checkpoint']}", f"--dataset.root={data['target']}",
+    run_cli([str(BIN / "lerobot-maseil-segment"), f"--policy.path={train['checkpoint']}", f"--dataset.root={data['target']}",
           f"--output_dir={out}", "--plots=2", "--overwrite"], stage / "segment.log", s.threads)  # fmt: skip
     summary = json.loads((out / "segmentation" / "summary.json").read_text())
     plots = sorted(str(p) for p in (out / "segmentation" / "plots").glob("*.png"))
     if not summary["ground_truth"]:
         raise RuntimeError(f"{data['target']}: no subtask_boundary column, so no segmentation F1")
-    return _finish(stage, {**summary["boundary_score"], "rule": summary["segmentation"],
+    return finish_stage(stage, {**summary["boundary_score"], "rule": summary["segmentation"],
                            "tolerance": summary["tolerance"], "episodes": summary["n_episodes"],
                            "seconds_per_episode": summary["seconds_per_episode"], "plots": plots})  # fmt: skip
 
@@ -264,7 +281,7 @@ def stage_segment(s: ProtocolSettings, root: Path, data: dict, train: dict) -> d
 def stage_latency(s: ProtocolSettings, root: Path, data: dict, adapted: dict, n_calls: int = 300) -> dict:
     """select_action of the adapted policy, one environment, CPU, `threads` threads; first 20 calls are warm-up."""
     stage = root / "latency"
-    if (result := _done(stage)) is not None:
+    if (result := stage_result(stage)) is not None:
         return result
     import torch
 
@@ -283,7 +300,7 @@ def stage_latency(s: ProtocolSettings, root: Path, data: dict, adapted: dict, n_
         policy.select_action(batch)
         times.append(time.perf_counter() - start)
     ms = np.asarray(times[20:]) * 1e3
-    return _finish(stage, {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+    return finish_stage(stage, {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
                            "calls": len(ms), "threads": s.threads})  # fmt: skip
 
 

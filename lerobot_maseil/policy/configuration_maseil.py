@@ -9,7 +9,7 @@ from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
-SEGMENTATION_RULES = ("smoothed", "map_drop", "k_segments")
+SEGMENTATION_RULES = ("smoothed", "filtered", "map_drop", "k_segments")
 SWITCHING_RULES = ("fixed", "closed_loop")
 HEAD_CONDITIONING_RULES = ("segment", "skill")
 SWITCH_FEATURES = ("robot+objects", "robot")
@@ -63,11 +63,13 @@ class MaseilConfig(PreTrainedConfig):
         learn_hazard: Learn the hazard (its logit is a parameter) instead of keeping it fixed.
         max_run_length: Number R of run-length hypotheses of MOCA (the last one absorbs longer runs).
         segmentation_rule: How a window is cut into segments: "smoothed" (peaks of the smoothed changepoint
-            posterior above `changepoint_threshold`, `min_segment_length` apart), "map_drop" (the paper's
+            posterior above `changepoint_threshold`, `min_segment_length` apart), "filtered" (the same peak
+            rule on the online filtered p(changepoint at t | steps up to t): what a segmenter that cannot look
+            ahead gets), "map_drop" (the paper's
             rule: the MAP run length falls below `map_drop_zeta`), "k_segments" (exact MAP split into
             `k_segments` segments; windows too short for that get fewer).
-        changepoint_threshold: Threshold of the "smoothed" rule (0.97: measured, see the field's comment).
-        min_segment_length: Minimum segment length of the "smoothed" and "k_segments" rules (15: measured).
+        changepoint_threshold: Threshold of the "smoothed" and "filtered" rules (0.97: measured, see the field's comment).
+        min_segment_length: Minimum segment length of the "smoothed", "filtered" and "k_segments" rules (15: measured).
         map_drop_zeta: zeta of the "map_drop" rule.
         k_segments: Number of segments per window of the "k_segments" rule.
         head_conditioning: Which demo segments condition the head of plan step k at adaptation: "segment"

@@ -135,6 +135,9 @@ class Maseil(nn.Module):
             return segmentation.map_drop_changepoints(filtered.log_posterior.detach(), cfg.map_drop_zeta, mask)
         if cfg.segmentation_rule == "k_segments":
             return self._k_segments(ll, mask)
+        if cfg.segmentation_rule == "filtered":  # p(r_t = 0 | y_{1:t}): online, decided min_segment_length - 1 steps later
+            online = filtered.log_posterior.detach()[..., 0].exp()
+            return segmentation.smoothed_changepoints(online, cfg.changepoint_threshold, cfg.min_segment_length, mask)
         filtered = moca.FilterOutput(*(x.detach() for x in (filtered.nll, filtered.log_belief, filtered.log_posterior)))
         hazard_logit = self.segmenter.hazard_logit.detach()
         smoothed = moca.run_length_smoother(ll, filtered, hazard_logit, mask)
@@ -393,12 +396,11 @@ class MaseilPolicy(PreTrainedPolicy):
         done = done & (skill < len(plan.skills) - 1)
         return skill + done.long(), torch.where(done, torch.zeros_like(steps), steps)
 
-    def _act(self, plan: SkillPlan, batch: dict[str, Tensor], skill: Tensor) -> Tensor:
-        """Predictive mean of each environment's active conditioned head, (B, da)."""
+    def _predictive(self, plan: SkillPlan, batch: dict[str, Tensor], skill: Tensor) -> tuple[Tensor, Tensor]:
+        """Predictive mean and variance of each environment's active conditioned head, each (B, da)."""
         phi = self.model.primitive_features(batch[OBS_STATE], batch[OBS_ENV_STATE])  # (B, n_phi)
         stats = alpaca.Stats(plan.cov[skill], plan.natural_mean[skill])  # (B, n_phi, ...)
-        mean, _ = alpaca.predictive(stats, plan.noise_var[skill], phi)
-        return mean
+        return alpaca.predictive(stats, plan.noise_var[skill], phi)
 
     def _require_plan(self) -> SkillPlan:
         plan = self.plan
@@ -413,7 +415,16 @@ class MaseilPolicy(PreTrainedPolicy):
         self.eval()
         plan = self._require_plan()
         skill, _ = self._switch(plan, batch)
-        return self._act(plan, batch, skill)[:, None]
+        return self._predictive(plan, batch, skill)[0][:, None]
+
+    @torch.no_grad()
+    def action_predictive(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """The active skill's posterior predictive of the normalised action: mean and variance, each (B, da).
+        Does not advance the plan (select_action does); for calibration of the Bayesian heads."""
+        self.eval()
+        plan = self._require_plan()
+        skill, _ = self._switch(plan, batch)
+        return self._predictive(plan, batch, skill)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -422,7 +433,7 @@ class MaseilPolicy(PreTrainedPolicy):
         self.eval()
         plan = self._require_plan()
         skill, steps = self._switch(plan, batch)
-        action = self._act(plan, batch, skill)
+        action, _ = self._predictive(plan, batch, skill)
         self._skill, self._steps = skill, steps + 1
         return action
 

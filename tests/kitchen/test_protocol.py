@@ -25,7 +25,7 @@ def test_last_train_log_reads_the_loss_parts(tmp_path):
         "INFO 2026-12-15 19:14:29 ot_train.py:641 step:60 smpl:480 ep:2 epch:0.04 loss:13.924 grdn:5.496 "
         "lr:1.0e-03 e_nll:6.196 skill_usage_entropy:0.003\n"
     )
-    parts = protocol._last_train_log(log)
+    parts = protocol.last_train_log(log)
     assert parts["step"] == 60 and parts["loss"] == pytest.approx(13.924) and parts["lr"] == pytest.approx(1e-3)
     assert parts["skill_usage_entropy"] == pytest.approx(0.003)
 

@@ -9,7 +9,7 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from lerobot_maseil.bayes import alpaca, pcoc
+from lerobot_maseil.bayes import alpaca, moca, pcoc
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, adapt, gather_segments
 
 B, T, DS, DE, DA = 3, 24, 9, 51, 9
@@ -162,7 +162,7 @@ def test_gather_segments_matches_a_simple_reference(seed):
     torch.testing.assert_close(values.grad, mask[..., None].float().expand_as(values))
 
 
-@pytest.mark.parametrize("rule", ["map_drop", "k_segments"])
+@pytest.mark.parametrize("rule", ["filtered", "map_drop", "k_segments"])
 def test_other_segmentation_rules_train(rule):
     policy = make_policy(segmentation_rule=rule, k_segments=3, map_drop_zeta=3)
     loss, info = policy.forward(make_batch(pad_from={0: 5, 1: 14}))  # window 0 too short for 3 segments of 3
@@ -170,6 +170,26 @@ def test_other_segmentation_rules_train(rule):
     if rule == "k_segments":
         assert info["segments_per_window"] == pytest.approx((1 + 3 + 3) / 3)
     loss.backward()
+
+
+def _window_changepoints(policy: MaseilPolicy, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    model = policy.model
+    mask = torch.ones(B, T, dtype=torch.bool)
+    ll = model.segmenter.log_predictive(model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask)
+    return model.segment(ll, moca.run_length_filter(ll, model.segmenter.hazard_logit, mask), mask)
+
+
+def test_filtered_rule_decides_online():
+    """Its changepoints up to t depend on steps up to t + min_segment_length - 1 only (the peak test's lag)."""
+    policy = make_policy(segmentation_rule="filtered", changepoint_threshold=0.0)  # every local peak counts
+    batch = make_batch()
+    future = {**batch, ACTION: batch[ACTION].clone()}
+    cut, lag = 14, policy.config.min_segment_length - 1
+    future[ACTION][:, cut:] = torch.randn(B, T - cut, DA, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        a, b = _window_changepoints(policy, batch), _window_changepoints(policy, future)
+    assert torch.equal(a[:, : cut - lag], b[:, : cut - lag])
+    assert bool(a[:, : cut - lag].any())  # not vacuous
 
 
 def test_select_action_needs_a_plan():

@@ -1,0 +1,774 @@
+"""The kitchen benchmark: MASEIL against goal-conditioned BC, ACT and diffusion, same data, env and protocol.
+
+    python -m lerobot_maseil.kitchen.benchmark                      # make bench-kitchen (the full run)
+    python -m lerobot_maseil.kitchen.benchmark --quick --out outputs/bench_kitchen_quick
+
+For every data source (human demos, scripted expert), target order (MBLS, MKSH, MKTL), system and seed:
+
+    data       human: the other named orders' demos (pre-training), the target's demos (adaptation: the first
+               `adapt_demos`; held out: the rest); scripted: ONE play set of `play_orders` random feasible
+               orders that contains none of the targets (shared by all targets) and `target_episodes`
+               expert rollouts of each target. The target demos are split with LeRobot's `split_dataset`.
+    pretrain   `lerobot-train` of the system on the pre-training data (wall time recorded).
+    adapt      baselines: `lerobot-train --policy.path=<pretrained>` on the adaptation split for
+               `finetune_steps` (gradient fine-tuning, LeRobot's default: the new data's normalisation stats);
+               MASEIL: `lerobot-maseil-adapt` (segmentation + classification + conjugate updates, no gradient).
+    evaluate   `lerobot-eval --env.type=franka_kitchen` of the adapted policy, `n_eval_episodes` x
+               `episode_length` steps; MASEIL once per switching rule.
+    measure    (one at a time, nothing else running) select_action latency on CPU; for the Bayesian
+               systems, the action predictive's calibration on the held-out target demos (teacher-forced
+               along each demo with the plan's fixed schedule) and the adaptation time of a 5,000-step demo.
+    segment    human targets: `lerobot-maseil-segment` of the MASEIL seed-0 checkpoint on all target demos,
+               once per segmentation rule: boundary F1 within +-10 steps.
+
+Stages write `result.json` and are skipped when it exists: an interrupted run resumes. Independent stages
+run `jobs` at a time. The report (`kitchen.json`, `kitchen.md`, `kitchen_scores.png` and one run-length plot
+per order) is built from the stage results only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+from lerobot_maseil.io_utils import replaced_file, write_json_atomic, write_text_atomic
+from lerobot_maseil.kitchen.protocol import (
+    BIN,
+    DEFAULT_TRAIN_CONFIG,
+    RESULT,
+    SOURCES,
+    ProtocolSettings,
+    finish_stage,
+    last_train_log,
+    run_cli,
+    score_summary,
+    stage_result,
+    write_target_demos,
+    write_training_data,
+)
+from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
+
+PAPER_TARGETS = ("MBLS", "MKSH", "MKTL")
+SEGMENTATION_RULES = {  # rule -> lerobot-maseil-segment arguments (the checkpoint's threshold / minimum length)
+    "filtered": ("--rule", "filtered"),
+    "smoothed": ("--rule", "smoothed"),
+    "k_segments": ("--rule", "k_segments", "--k", "4"),
+    "map_drop": ("--rule", "map_drop", "--zeta", "5"),
+}
+ADAPT_STREAM_STEPS = 5000  # the adaptation-time measurement: one demo this long
+REPO = Path(__file__).resolve().parents[2]
+README_MARKERS = ("<!-- kitchen-benchmark:start -->", "<!-- kitchen-benchmark:end -->")
+
+
+@dataclass(frozen=True)
+class System:
+    """One row of the benchmark: how it is trained, adapted and executed."""
+
+    name: str
+    train_args: tuple[str, ...]  # lerobot-train arguments that choose the policy and its settings
+    pretrain_steps: int
+    batch_size: int
+    finetune_steps: int = 0  # gradient steps on the adaptation demos; 0: MASEIL's conjugate adaptation
+    switching: tuple[str, ...] = ()  # MASEIL: one evaluation per switching rule
+    bayesian: bool = False  # has an action predictive to calibrate
+
+    @property
+    def is_maseil(self) -> bool:
+        return not self.finetune_steps
+
+
+# Step counts are what fits the 3-hour budget of the full run (2 sources x 3 orders x 3 seeds) on this 2-core
+# CPU with 2 runs sharing it. Measured there, one thread each, 2 runs at once: MASEIL ~1.4 s per step at
+# batch 8 (T = 250 windows; LeRobot's loading of the windows takes ~40% of the CPU), ACT-small ~0.45,
+# diffusion-small ~0.3, BC ~0.08 at batch 64; a lerobot-eval of 10 episodes ~55 s, a lerobot-train start
+# ~15 s. ACT and diffusion are LeRobot's, unchanged but smaller: ACT at its defaults (40M parameters) trains
+# at 1.6 s/step here, diffusion at its defaults infers at 1.7 s per step (100 denoising steps).
+SYSTEMS: dict[str, System] = {
+    s.name: s
+    for s in (
+        System("bc", ("--policy.type=goal_bc",), pretrain_steps=1000, batch_size=64, finetune_steps=200),
+        System(
+            "act",
+            ("--policy.type=act", "--policy.dim_model=256", "--policy.dim_feedforward=1024",
+             "--policy.n_encoder_layers=2", "--policy.n_vae_encoder_layers=2", "--policy.chunk_size=50",
+             "--policy.n_action_steps=50", "--policy.optimizer_lr=1e-4"),
+            pretrain_steps=400, batch_size=8, finetune_steps=100,
+        ),  # fmt: skip
+        System(
+            "diffusion",
+            ("--policy.type=diffusion", "--policy.down_dims=[64,128,256]", "--policy.num_inference_steps=10",
+             "--policy.horizon=16", "--policy.n_action_steps=8", "--policy.scheduler_warmup_steps=50"),
+            pretrain_steps=500, batch_size=8, finetune_steps=150,
+        ),  # fmt: skip
+        System("maseil", (f"--config_path={DEFAULT_TRAIN_CONFIG}",), pretrain_steps=250, batch_size=8,
+               switching=("fixed", "closed_loop"), bayesian=True),  # fmt: skip
+        System("maseil_n1", (f"--config_path={DEFAULT_TRAIN_CONFIG}", "--policy.n_skills=1"), pretrain_steps=200,
+               batch_size=8, switching=("fixed",), bayesian=True),  # fmt: skip
+    )
+}
+QUICK_SETTINGS = {"sources": ("human",), "targets": ("MBLS",), "seeds": (0,), "n_eval_episodes": 3,
+                  "out": Path("outputs/bench_kitchen_quick"), "results_dir": Path("outputs/bench_kitchen_quick/results")}
+QUICK_STEPS = {"bc": (200, 50), "act": (40, 20), "diffusion": (60, 20), "maseil": (60, 0), "maseil_n1": (60, 0)}
+
+
+@dataclass
+class BenchmarkSettings:
+    sources: tuple[str, ...] = SOURCES
+    targets: tuple[str, ...] = PAPER_TARGETS
+    systems: tuple[str, ...] = tuple(SYSTEMS)
+    seeds: tuple[int, ...] = (0, 1, 2)
+    out: Path = Path("outputs/bench_kitchen")
+    results_dir: Path = REPO / "benchmarks" / "results"
+    adapt_demos: int = 5
+    n_eval_episodes: int = 10
+    episode_length: int = 280
+    play_orders: int = 40
+    target_episodes: int = 15  # scripted: adapt_demos for adaptation, the rest held out
+    action_noise: float = 0.1
+    action_label: str = "clean"
+    demos_path: Path | None = None
+    jobs: int = 2  # stages run at once (each with one thread)
+    quick: bool = False
+    step_overrides: dict[str, tuple[int, int]] = field(default_factory=dict)  # system -> (pretrain, finetune)
+
+    def __post_init__(self):
+        self.sources, self.targets, self.systems = tuple(self.sources), tuple(self.targets), tuple(self.systems)
+        self.seeds = tuple(int(x) for x in self.seeds)
+        for name, allowed in (("sources", SOURCES), ("targets", tuple(NAMED_TASK_ORDERS)), ("systems", tuple(SYSTEMS))):
+            values = getattr(self, name)
+            bad = [v for v in values if v not in allowed]
+            if bad or not values:
+                raise ValueError(f"{name}: expected a non-empty subset of {allowed}, got {values}")
+        if not self.seeds:
+            raise ValueError("seeds: expected at least one seed")
+        for name in ("adapt_demos", "n_eval_episodes", "episode_length", "play_orders", "target_episodes", "jobs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if not 1 <= self.adapt_demos <= 10:
+            raise ValueError(f"adapt_demos: expected 1..10 (few-shot), got {self.adapt_demos}")
+        if self.target_episodes <= self.adapt_demos:
+            raise ValueError(f"target_episodes ({self.target_episodes}) must exceed adapt_demos ({self.adapt_demos}): "
+                             "the rest are the held-out demos")  # fmt: skip
+        self.out = Path(self.out).resolve()
+        self.results_dir = Path(self.results_dir).resolve()
+
+    def system(self, name: str) -> System:
+        steps = self.step_overrides.get(name) or (QUICK_STEPS[name] if self.quick else None)
+        base = SYSTEMS[name]
+        if steps is None:
+            return base
+        return replace(base, pretrain_steps=steps[0], finetune_steps=steps[1] if not base.is_maseil else 0)
+
+    def data_settings(self) -> ProtocolSettings:
+        """What the protocol's data writers read (one source at a time)."""
+        return ProtocolSettings(demos_path=self.demos_path, play_orders=self.play_orders, seed=0,
+                                action_noise=self.action_noise, action_label=self.action_label)  # fmt: skip
+
+    @staticmethod
+    def init_state(source: str) -> str:
+        return "d4rl" if source == "human" else "v1_default"
+
+
+# --- stages ----------------------------------------------------------------------------------------------
+def pretrain_set(source: str, target: str) -> str:
+    """Name of the pre-training data of `target`: scripted targets share one play set."""
+    return "play" if source == "scripted" else f"without_{target}"
+
+
+def stage_data(b: BenchmarkSettings, source: str, name: str, make: Callable[[Path], dict]) -> dict:
+    stage = b.out / source / "data" / name
+    if (result := stage_result(stage)) is not None:
+        return result
+    start = time.perf_counter()
+    return finish_stage(stage, {**make(stage / "dataset"), "wall_s": time.perf_counter() - start})
+
+
+def prepare_target(b: BenchmarkSettings, source: str, target: str) -> dict:
+    """The target's demos, then the adaptation / held-out split (LeRobot's split_dataset, own stats each)."""
+    s = b.data_settings()
+    demos = stage_data(b, source, f"target_{target}",
+                       lambda out: write_target_demos(out, source, target, s, b.target_episodes))  # fmt: skip
+    stage = b.out / source / "data" / f"split_{target}"
+    if (result := stage_result(stage)) is not None:
+        return {**demos, **result}
+    from lerobot.datasets import dataset_tools
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    dataset = LeRobotDataset(f"local/{target}", root=demos["target"])
+    n = dataset.meta.total_episodes
+    if n <= b.adapt_demos:
+        raise RuntimeError(f"{source} {target}: {n} demos, need more than adapt_demos = {b.adapt_demos}")
+    splits_dir = stage / "splits"
+    if splits_dir.exists():
+        shutil.rmtree(splits_dir)
+    dataset_tools.split_dataset(
+        dataset, {"adapt": list(range(b.adapt_demos)), "heldout": list(range(b.adapt_demos, n))}, output_dir=splits_dir
+    )
+    split = {"adapt": str(splits_dir / "adapt"), "heldout": str(splits_dir / "heldout"), "n_target_demos": n}
+    return {**demos, **finish_stage(stage, split)}
+
+
+def stage_pretrain(b: BenchmarkSettings, source: str, trainset: str, data: str, system: System, seed: int) -> dict:
+    stage = b.out / source / "pretrain" / trainset / system.name / f"seed{seed}"
+    if (result := stage_result(stage)) is not None:
+        return result
+    run_dir = stage / "run"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    steps = system.pretrain_steps
+    args = [str(BIN / "lerobot-train"), *system.train_args, "--policy.device=cpu", "--policy.push_to_hub=false",
+            f"--dataset.repo_id=local/{source}_{trainset}", f"--dataset.root={data}", f"--output_dir={run_dir}",
+            f"--steps={steps}", f"--batch_size={system.batch_size}", f"--save_freq={steps}",
+            f"--log_freq={max(1, steps // 10)}", f"--seed={seed}", "--num_workers=1", "--wandb.enable=false"]  # fmt: skip
+    wall = run_cli(args, stage / "train.log", threads=1)
+    checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
+    return finish_stage(stage, {"checkpoint": str(checkpoint), "steps": steps, "batch_size": system.batch_size,
+                                "wall_s": wall, "last_log": last_train_log(stage / "train.log")})  # fmt: skip
+
+
+def cell_dir(b: BenchmarkSettings, source: str, target: str, system: System, seed: int) -> Path:
+    return b.out / source / target / system.name / f"seed{seed}"
+
+
+def stage_adapt(b: BenchmarkSettings, root: Path, target: dict, system: System, pretrained: dict, seed: int) -> dict:
+    """Baselines: gradient fine-tuning on the adaptation demos. MASEIL: conjugate adaptation to them."""
+    stage = root / "adapt"
+    if (result := stage_result(stage)) is not None:
+        return result
+    if system.is_maseil:
+        out = stage / "checkpoint"
+        episodes = ",".join(str(i) for i in range(b.adapt_demos))
+        wall = run_cli([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={pretrained['checkpoint']}",
+                        f"--dataset.root={target['adapt']}", f"--episodes={episodes}", f"--output_dir={out}",
+                        "--overwrite"], stage / "adapt.log", threads=1)  # fmt: skip
+        record = json.loads((out / "adaptation.json").read_text())
+        return finish_stage(stage, {"checkpoint": str(out), "kind": "conjugate", "cli_wall_s": wall,
+                                    "adapt_s": record["adaptation_wall_time_s"], "plan_skills": record["plan_skills"],
+                                    "plan_r_max": record["plan_r_max"]})  # fmt: skip
+    run_dir = stage / "run"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    steps = system.finetune_steps
+    args = [str(BIN / "lerobot-train"), f"--policy.path={pretrained['checkpoint']}", "--policy.device=cpu",
+            "--policy.push_to_hub=false", f"--dataset.repo_id=local/{Path(target['adapt']).name}",
+            f"--dataset.root={target['adapt']}", f"--output_dir={run_dir}", f"--steps={steps}",
+            f"--batch_size={system.batch_size}", f"--save_freq={steps}", f"--log_freq={max(1, steps // 5)}",
+            f"--seed={seed}", "--num_workers=1", "--wandb.enable=false"]  # fmt: skip
+    wall = run_cli(args, stage / "finetune.log", threads=1)
+    return finish_stage(stage, {"checkpoint": str(run_dir / "checkpoints" / "last" / "pretrained_model"),
+                                "kind": "finetune", "steps": steps, "adapt_s": wall,
+                                "last_log": last_train_log(stage / "finetune.log")})  # fmt: skip
+
+
+def stage_evaluate(b: BenchmarkSettings, root: Path, source: str, target: str, adapted: dict, seed: int,
+                   switching: str | None) -> dict:  # fmt: skip
+    stage = root / f"eval_{switching or 'policy'}"
+    if (result := stage_result(stage)) is not None:
+        return result
+    run_dir = stage / "run"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    extra = [f"--policy.switching={switching}"] if switching else []
+    if switching == "closed_loop":
+        extra += list(ProtocolSettings().closed_loop_args)
+    args = [str(BIN / "lerobot-eval"), f"--policy.path={adapted['checkpoint']}", "--policy.device=cpu", *extra,
+            "--env.type=franka_kitchen", f"--env.task_order={target}", f"--env.init_state={b.init_state(source)}",
+            f"--env.episode_length={b.episode_length}", f"--eval.n_episodes={b.n_eval_episodes}",
+            f"--eval.batch_size={min(10, b.n_eval_episodes)}", f"--seed={seed}", f"--output_dir={run_dir}"]  # fmt: skip
+    wall = run_cli(args, stage / "eval.log", threads=1)
+    info = json.loads((run_dir / "eval_info.json").read_text())
+    scores = [float(x) for x in info["per_task"][0]["metrics"]["sum_rewards"]]
+    return finish_stage(stage, {"switching": switching, "wall_s": wall, **score_summary(scores)})
+
+
+def stage_segment(b: BenchmarkSettings, target: str, demos: dict, checkpoint: str, rule: str) -> dict:
+    stage = b.out / "human" / "segmentation" / target / rule
+    if (result := stage_result(stage)) is not None:
+        return result
+    out = stage / "dataset"
+    wall = run_cli([str(BIN / "lerobot-maseil-segment"), f"--policy.path={checkpoint}", f"--dataset.root={demos['target']}",
+                    f"--output_dir={out}", *SEGMENTATION_RULES[rule], "--plots=1", "--overwrite"], stage / "segment.log",
+                   threads=1)  # fmt: skip
+    summary = json.loads((out / "segmentation" / "summary.json").read_text())
+    plots = sorted(str(p) for p in (out / "segmentation" / "plots").glob("*.png"))
+    return finish_stage(stage, {**summary["boundary_score"], "rule": summary["segmentation"],
+                                "episodes": summary["n_episodes"], "plots": plots, "wall_s": wall})  # fmt: skip
+
+
+# --- measurements (in process, one at a time) ------------------------------------------------------------
+def load_policy(checkpoint: str | Path):
+    """(policy, preprocessor) of any LeRobot checkpoint, through LeRobot's own factory."""
+    import lerobot_maseil.plugin  # noqa: F401
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    config = PreTrainedConfig.from_pretrained(str(checkpoint))
+    config.device = "cpu"
+    policy = get_policy_class(config.type).from_pretrained(str(checkpoint), config=config)
+    preprocessor, _ = make_pre_post_processors(
+        config, pretrained_path=str(checkpoint), preprocessor_overrides={"device_processor": {"device": "cpu"}}
+    )
+    policy.eval()
+    return policy, preprocessor
+
+
+def normalised_demos(preprocessor, dataset_root: str, count: int | None = None) -> list[dict]:
+    """Episodes of a dataset as dicts of normalised (T, d) tensors (state, environment state, action)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from lerobot_maseil.policy.adapt_command import read_episodes
+
+    total = LeRobotDatasetMetadata(f"local/{Path(dataset_root).name}", root=dataset_root).total_episodes
+    episodes = list(range(total if count is None else min(count, total)))
+    demos = []
+    for start in range(0, len(episodes), 10):  # read_episodes reads at most 10 at once
+        demos += [preprocessor(dict(ep)) for ep in read_episodes(dataset_root, episodes[start : start + 10])]
+    return demos
+
+
+def select_action_latency(policy, demo: dict, n_calls: int = 300, warmup: int = 20) -> dict:
+    """select_action on one environment's observations (a demo replayed), CPU: median and p99 in ms."""
+    import torch
+
+    keys = (OBS_STATE, OBS_ENV_STATE)
+    policy.reset()
+    times = []
+    with torch.no_grad():
+        for i in range(n_calls):
+            t = i % len(demo["action"])
+            batch = {k: demo[k][t : t + 1] for k in keys}
+            start = time.perf_counter()
+            policy.select_action(batch)
+            times.append(time.perf_counter() - start)
+    ms = np.asarray(times[warmup:]) * 1e3
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean()),
+            "calls": len(ms)}  # fmt: skip
+
+
+CALIBRATION_LEVELS = tuple(round(0.1 * k, 1) for k in range(1, 10))
+
+
+def calibration_metrics(y, mean, var) -> dict:
+    """Calibration of diagonal Gaussian predictives N(mean, var) of targets y, each (steps, d).
+
+    NLL per step (summed over dimensions); coverage of the central p-intervals, p = 0.1..0.9, pooled over
+    steps and dimensions; expected calibration error = mean over p of |coverage - p|."""
+    import torch
+
+    from lerobot_maseil.bayes import alpaca
+
+    y, mean, var = (torch.as_tensor(x, dtype=torch.float64) for x in (y, mean, var))
+    if not (y.shape == mean.shape == var.shape) or y.ndim != 2:
+        raise ValueError(f"y, mean, var: expected three (steps, d) tensors, got {y.shape}, {mean.shape}, {var.shape}")
+    if not bool((var > 0).all()):
+        raise ValueError("var: expected > 0 everywhere")
+    z = ((y - mean) / var.sqrt()).abs()
+    normal = torch.distributions.Normal(torch.tensor(0.0, dtype=torch.float64), torch.tensor(1.0, dtype=torch.float64))
+    coverage = {p: float((z <= normal.icdf(torch.tensor((1 + p) / 2, dtype=torch.float64))).double().mean())
+                for p in CALIBRATION_LEVELS}  # fmt: skip
+    return {"nll_per_step": float(-alpaca.gaussian_log_prob(y, mean, var).mean()),
+            "coverage": {str(p): c for p, c in coverage.items()}, "coverage_90": coverage[0.9],
+            "ece": float(np.mean([abs(c - p) for p, c in coverage.items()])), "steps": int(y.shape[0])}  # fmt: skip
+
+
+def action_calibration(policy, demos: Sequence[dict]) -> dict:
+    """`calibration_metrics` of the adapted MASEIL action predictive on held-out demos (normalised actions).
+    Teacher-forced: at every demo step the plan's active head (fixed r_max schedule) gives N(mean, var)."""
+    import torch
+
+    keys = (OBS_STATE, OBS_ENV_STATE)
+    means, variances = [], []
+    for demo in demos:
+        policy.reset()
+        for t in range(len(demo["action"])):
+            batch = {k: demo[k][t : t + 1] for k in keys}
+            mean, var = policy.action_predictive(batch)
+            policy.select_action(batch)
+            means.append(mean[0])
+            variances.append(var[0])
+    y = torch.cat([d["action"] for d in demos])
+    return {**calibration_metrics(y, torch.stack(means), torch.stack(variances)), "demos": len(demos)}
+
+
+def adaptation_time_long_demo(checkpoint: str, demos: Sequence[dict], steps: int = ADAPT_STREAM_STEPS) -> dict:
+    """Wall time of MASEIL's whole adaptation (segment + classify + condition) on one `steps`-step demo made by
+    concatenating target demos (same order, so the same goal) on the pre-trained checkpoint."""
+    import torch
+
+    from lerobot_maseil.policy import adapt
+
+    policy, _ = load_policy(checkpoint)
+    reps = math.ceil(steps / sum(len(d["action"]) for d in demos))
+    stream = {k: torch.cat([d[k] for d in demos] * reps)[:steps] for k in (OBS_STATE, OBS_ENV_STATE, ACTION)}
+    observations = {k: stream[k] for k in (OBS_STATE, OBS_ENV_STATE)}
+    start = time.perf_counter()
+    plan = adapt(policy, observations, stream["action"])
+    return {"steps": steps, "adapt_s": time.perf_counter() - start, "plan_steps": int(plan.skills.shape[0])}
+
+
+def stage_measure(b: BenchmarkSettings, root: Path, target: dict, system: System, pretrained: dict, adapted: dict) -> dict:
+    stage = root / "measure"
+    if (result := stage_result(stage)) is not None:
+        return result
+    start = time.perf_counter()
+    policy, preprocessor = load_policy(adapted["checkpoint"])
+    heldout = normalised_demos(preprocessor, target["heldout"])
+    result = {"latency": select_action_latency(policy, heldout[0]),
+              "parameters": int(sum(p.numel() for p in policy.parameters()))}  # fmt: skip
+    if system.bayesian:
+        result["calibration"] = action_calibration(policy, heldout)
+        result["long_demo_adaptation"] = adaptation_time_long_demo(pretrained["checkpoint"], heldout)
+    return finish_stage(stage, {**result, "wall_s": time.perf_counter() - start})
+
+
+# --- orchestration -------------------------------------------------------------------------------------------
+def run_parallel(b: BenchmarkSettings, tasks: list[Callable[[], object]]) -> list:
+    """Run independent stage chains `jobs` at a time; the first failure is raised after the others finish."""
+    if b.jobs == 1:
+        return [task() for task in tasks]
+    with ThreadPoolExecutor(max_workers=b.jobs) as pool:
+        futures = [pool.submit(task) for task in tasks]
+        return [f.result() for f in futures]
+
+
+def run_benchmark(b: BenchmarkSettings) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    began = time.perf_counter()
+    s = b.data_settings()
+    print(f"[bench] data: {b.sources} x {b.targets}", flush=True)
+    data_tasks, keys = [], []
+    for source in b.sources:
+        sets = sorted({pretrain_set(source, t) for t in b.targets})
+        for trainset in sets:
+            excluded = list(b.targets) if trainset == "play" else [trainset.removeprefix("without_")]
+            data_tasks.append(lambda source=source, trainset=trainset, excluded=excluded: stage_data(
+                b, source, f"train_{trainset}", lambda out: write_training_data(out, source, excluded, s)))  # fmt: skip
+            keys.append(("train", source, trainset))
+        for target in b.targets:
+            data_tasks.append(lambda source=source, target=target: prepare_target(b, source, target))
+            keys.append(("target", source, target))
+    data = dict(zip(keys, run_parallel(b, data_tasks)))
+
+    systems = [b.system(name) for name in b.systems]
+    # Longest first, so that the pool's last minutes are not one long job alone.
+    pre_keys = sorted(
+        {(source, pretrain_set(source, t), system.name, seed) for source in b.sources for t in b.targets
+         for system in systems for seed in b.seeds},
+        key=lambda k: -b.system(k[2]).pretrain_steps * (8 if "maseil" in k[2] else 1),
+    )  # fmt: skip
+    print(f"[bench] pretrain: {len(pre_keys)} runs", flush=True)
+    pre = dict(zip(pre_keys, run_parallel(b, [
+        lambda k=k: stage_pretrain(b, k[0], k[1], data[("train", k[0], k[1])]["train"], b.system(k[2]), k[3])
+        for k in pre_keys])))  # fmt: skip
+
+    cells = [(source, target, system, seed) for source in b.sources for target in b.targets for system in systems
+             for seed in b.seeds]  # fmt: skip
+
+    def adapt_and_evaluate(source: str, target: str, system: System, seed: int) -> dict:
+        root = cell_dir(b, source, target, system, seed)
+        pretrained = pre[(source, pretrain_set(source, target), system.name, seed)]
+        adapted = stage_adapt(b, root, data[("target", source, target)], system, pretrained, seed)
+        evals = {rule or "policy": stage_evaluate(b, root, source, target, adapted, seed, rule)
+                 for rule in (system.switching or (None,))}  # fmt: skip
+        return {"pretrain": pretrained, "adapt": adapted, "eval": evals}
+
+    print(f"[bench] adapt + lerobot-eval: {len(cells)} cells", flush=True)
+    results = dict(zip(cells, run_parallel(b, [lambda c=c: adapt_and_evaluate(*c) for c in cells])))
+
+    segmentation = {}
+    if "human" in b.sources and "maseil" in b.systems:
+        seg_keys = [(t, rule) for t in b.targets for rule in SEGMENTATION_RULES]
+        print(f"[bench] segmentation rules: {len(seg_keys)} runs", flush=True)
+        seg = run_parallel(b, [lambda t=t, rule=rule: stage_segment(
+            b, t, data[("target", "human", t)], pre[("human", pretrain_set("human", t), "maseil", b.seeds[0])]["checkpoint"],
+            rule) for t, rule in seg_keys])  # fmt: skip
+        segmentation = {f"{t}/{rule}": r for (t, rule), r in zip(seg_keys, seg)}
+
+    print("[bench] measurements (latency, calibration, 5,000-step adaptation), one at a time", flush=True)
+    for cell, r in results.items():
+        source, target, system, seed = cell
+        if seed == b.seeds[0]:
+            r["measure"] = stage_measure(b, cell_dir(b, *cell), data[("target", source, target)], system,
+                                         r["pretrain"], r["adapt"])  # fmt: skip
+    report = write_report(b, data, results, segmentation, time.perf_counter() - began)
+    print(f"[bench] done in {(time.perf_counter() - began) / 60:.1f} min: {b.results_dir / report_name(b)}.md")
+    return report
+
+
+# --- report ----------------------------------------------------------------------------------------------------
+def report_name(b: BenchmarkSettings) -> str:
+    return "kitchen_quick" if b.quick else "kitchen"
+
+
+def row_name(system: System, switching: str) -> str:
+    return system.name if switching == "policy" else f"{system.name} ({switching})"
+
+
+def aggregate(results: dict, b: BenchmarkSettings) -> dict:
+    """Per (source, system row, target): scores over seeds x episodes, seed means, prefix rates, timings."""
+    table: dict = {}
+    for (source, target, system, seed), r in results.items():
+        for switching, e in r["eval"].items():
+            entry = table.setdefault(source, {}).setdefault(row_name(system, switching), {}).setdefault(
+                target, {"scores": [], "seed_means": [], "prefix": [], "pretrain_s": [], "adapt_s": []})  # fmt: skip
+            entry["scores"] += e["scores"]
+            entry["seed_means"].append(e["mean"])
+            entry["prefix"].append(e["prefix_rates"])
+            entry["pretrain_s"].append(r["pretrain"]["wall_s"])
+            entry["adapt_s"].append(r["adapt"]["adapt_s"])
+    for rows in table.values():
+        for targets in rows.values():
+            for entry in targets.values():
+                x = np.asarray(entry["scores"])
+                entry.update(mean=float(x.mean()), std=float(x.std()), seed_std=float(np.std(entry["seed_means"])),
+                             prefix_rates=np.mean(entry["prefix"], 0).tolist(), n=len(x))  # fmt: skip
+    return table
+
+
+def write_report(b: BenchmarkSettings, data: dict, results: dict, segmentation: dict, wall_s: float) -> dict:
+    table = aggregate(results, b)
+    cells = {f"{source}/{target}/{system.name}/seed{seed}": r for (source, target, system, seed), r in results.items()}
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(b).items()}
+    systems = {name: asdict(b.system(name)) for name in b.systems}
+    report = {"settings": settings, "systems": systems, "scores": table, "segmentation": segmentation,
+              "cells": cells, "data": {"/".join(k): v for k, v in data.items()}, "wall_s": wall_s}  # fmt: skip
+    report |= stage_times(b.out)
+    report = _relative(report, b.out)
+    b.results_dir.mkdir(parents=True, exist_ok=True)
+    name = report_name(b)
+    write_json_atomic(b.results_dir / f"{name}.json", report)
+    plots = copy_run_length_plots(b, segmentation, name)
+    plot_scores(b.results_dir / f"{name}_scores.png", b, table)
+    text = markdown(b, report, plots)
+    write_text_atomic(b.results_dir / f"{name}.md", text)
+    if not b.quick and b.results_dir == BenchmarkSettings().results_dir:
+        update_readme(REPO / "README.md", text)
+    return report
+
+
+def stage_times(out: Path) -> dict:
+    """From the stage result files: their summed wall time, and the span from the first stage's start to the
+    last one's end (the run's wall time when its stages ran in one go, resumed or not)."""
+    walls, spans = 0.0, []
+    for path in out.rglob(RESULT):
+        r = json.loads(path.read_text())
+        wall = float(r.get("wall_s", r.get("cli_wall_s", r.get("adapt_s", 0.0))))
+        walls += wall
+        end = path.stat().st_mtime
+        spans.append((end - wall, end))
+    span = max(e for _, e in spans) - min(s for s, _ in spans) if spans else 0.0
+    return {"stage_job_s": walls, "stage_wall_s": span}
+
+
+def update_readme(readme: Path, report_md: str) -> None:
+    """The README's benchmark block is the report's command and score table, copied here, never typed."""
+    start, end = README_MARKERS
+    text = readme.read_text()
+    if start not in text or end not in text:
+        return
+    lines = report_md.splitlines()
+    table_start = next(i for i, line in enumerate(lines) if line.startswith("| source | system |"))
+    table_end = next(i for i in range(table_start, len(lines)) if not lines[i].startswith("|"))
+    block = "\n".join([lines[2], "", *lines[table_start:table_end]])
+    head, rest = text.split(start, 1)
+    write_text_atomic(readme, f"{head}{start}\n{block}\n{end}{rest.split(end, 1)[1]}")
+
+
+def _relative(value, root: Path):
+    if isinstance(value, dict):
+        return {k: _relative(v, root) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_relative(v, root) for v in value]
+    if isinstance(value, str) and value.startswith(str(root) + "/"):
+        return value[len(str(root)) + 1 :]
+    return value
+
+
+def copy_run_length_plots(b: BenchmarkSettings, segmentation: dict, name: str) -> list[str]:
+    """One run-length belief plot per target order (smoothed rule, first target demo) beside the report."""
+    copied = []
+    for target in b.targets:
+        entry = segmentation.get(f"{target}/smoothed")
+        if not entry or not entry["plots"]:
+            continue
+        dest = b.results_dir / f"{name}_runlength_{target}.png"
+        source = Path(entry["plots"][0])
+        source = source if source.is_absolute() else b.out / source
+        with replaced_file(dest, suffix=".png") as tmp:
+            shutil.copyfile(source, tmp)
+        copied.append(dest.name)
+    return copied
+
+
+def command_line(b: BenchmarkSettings) -> str:
+    defaults = BenchmarkSettings(**(QUICK_SETTINGS if b.quick else {}), quick=b.quick)
+    args = ["--quick"] if b.quick else []
+    for name in ("sources", "targets", "systems", "seeds"):
+        if getattr(b, name) != getattr(defaults, name):
+            args.append(f"--{name} {','.join(str(x) for x in getattr(b, name))}")
+    for name in ("adapt_demos", "n_eval_episodes", "episode_length", "play_orders", "target_episodes", "jobs"):
+        if getattr(b, name) != getattr(defaults, name):
+            args.append(f"--{name.replace('_', '-')} {getattr(b, name)}")
+    args += [f"--steps {k}={p},{f}" for k, (p, f) in b.step_overrides.items()]
+    return "python -m lerobot_maseil.kitchen.benchmark " + " ".join(args)
+
+
+def markdown(b: BenchmarkSettings, report: dict, plots: list[str]) -> str:
+    table, cells = report["scores"], report["cells"]
+    lines = [
+        "# Kitchen benchmark: MASEIL vs goal-conditioned BC, ACT and diffusion" + (" (quick mode)" if b.quick else ""),
+        "",
+        f"`{command_line(b)}`",
+        "",
+        f"Wall time: {report['stage_wall_s'] / 60:.0f} min of stages run {b.jobs} at a time, 1 thread each, on this "
+        f"machine (sum over stages: {report['stage_job_s'] / 60:.0f} min; the last invocation took "
+        f"{report['wall_s'] / 60:.0f} min, resumed stages not counted).",
+        "",
+        f"Pre-train on demos without the target order; adapt on {b.adapt_demos} target demos (MASEIL: conjugate "
+        f"updates, no gradient; baselines: gradient fine-tuning); {b.n_eval_episodes} lerobot-eval episodes of "
+        f"{b.episode_length} steps per seed, seeds {list(b.seeds)}. Score: ordered subtasks done (0-4), "
+        "mean +- std over all episodes of all seeds (seed-to-seed std of the means in brackets).",
+        "",
+        "| source | system | " + " | ".join(b.targets) + " |",
+        "|---|---|" + "---|" * len(b.targets),
+    ]
+    for source, rows in table.items():
+        for row, targets in rows.items():
+            vals = [f"{targets[t]['mean']:.2f} +- {targets[t]['std']:.2f} ({targets[t]['seed_std']:.2f})"
+                    if t in targets else "-" for t in b.targets]  # fmt: skip
+            lines.append(f"| {source} | {row} | " + " | ".join(vals) + " |")
+    lines += ["", "Subtasks done in order (share of episodes with the first 1 / 2 / 3 / 4 subtasks done):", "",
+              "| source | system | " + " | ".join(b.targets) + " |", "|---|---|" + "---|" * len(b.targets)]  # fmt: skip
+    for source, rows in table.items():
+        for row, targets in rows.items():
+            vals = [" / ".join(f"{x:.0%}" for x in targets[t]["prefix_rates"]) if t in targets else "-" for t in b.targets]
+            lines.append(f"| {source} | {row} | " + " | ".join(vals) + " |")
+    lines += ["", "Cost per system (pre-training and adaptation wall time: mean over runs, 1 thread each, "
+              f"{b.jobs} runs sharing the CPU; latency and parameters: seed {b.seeds[0]}, mean over targets):", "",
+              "| system | pre-train steps x batch | pre-train wall | adaptation | adaptation wall (5 demos) | "
+              f"adaptation of a {ADAPT_STREAM_STEPS}-step demo | select_action median / p99 / mean | parameters |",
+              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for name in b.systems:
+        system = b.system(name)
+        mine = [r for k, r in cells.items() if k.split("/")[2] == name]
+        measured = [r["measure"] for r in mine if "measure" in r]
+        pre = np.mean([r["pretrain"]["wall_s"] for r in mine]) / 60
+        adapt_s = np.mean([r["adapt"]["adapt_s"] for r in mine])
+        how = "conjugate (no gradient)" if system.is_maseil else f"{system.finetune_steps} fine-tuning steps"
+        long = [m["long_demo_adaptation"]["adapt_s"] for m in measured if "long_demo_adaptation" in m]
+        long_text = f"{np.mean(long):.2f} s" if long else "n/a (gradient fine-tuning)"
+        lat = " / ".join(f"{np.mean([m['latency'][k] for m in measured]):.2f}" for k in ("median_ms", "p99_ms", "mean_ms"))
+        lat = f"{lat} ms" if measured else "-"
+        params = f"{np.mean([m['parameters'] for m in measured]) / 1e6:.2f}M" if measured else "-"
+        lines.append(f"| {name} | {system.pretrain_steps} x {system.batch_size} | {pre:.1f} min | {how} | "
+                     f"{adapt_s:.2f} s | {long_text} | {lat} | {params} |")  # fmt: skip
+    calib = [(k, r["measure"]["calibration"]) for k, r in cells.items() if "calibration" in r.get("measure", {})]
+    if calib:
+        lines += ["", "Calibration of the action predictive on the held-out target demos (normalised actions, "
+                  "teacher-forced; ECE over central intervals 10-90%):", "",
+                  "| cell | NLL / step | 90% interval coverage | ECE | steps |", "|---|---|---|---|---|"]  # fmt: skip
+        for k, c in calib:
+            lines.append(f"| {k} | {c['nll_per_step']:.2f} | {c['coverage_90']:.2f} | {c['ece']:.3f} | {c['steps']} |")
+    seg = report["segmentation"]
+    if seg:
+        lines += ["", f"Segmentation of the human target demos (none trained on) by the MASEIL seed-{b.seeds[0]} "
+                  "checkpoint: boundary F1 within +-10 steps (precision / recall):", "",
+                  "| rule | " + " | ".join(b.targets) + " |", "|---|" + "---|" * len(b.targets)]  # fmt: skip
+        for rule in SEGMENTATION_RULES:
+            vals = [f"{seg[f'{t}/{rule}']['f1']:.2f} ({seg[f'{t}/{rule}']['precision']:.2f} / "
+                    f"{seg[f'{t}/{rule}']['recall']:.2f})" for t in b.targets]  # fmt: skip
+            lines.append(f"| {' '.join([rule, *SEGMENTATION_RULES[rule][2:]])} | " + " | ".join(vals) + " |")
+    lines += ["", "Systems (lerobot-train arguments):", ""]
+    for name in b.systems:
+        system = b.system(name)
+        lines.append(f"- {name}: `{' '.join(a.split('/')[-1] if a.startswith('--config_path') else a for a in system.train_args)}`"
+                     + (f", fine-tuned {system.finetune_steps} steps" if not system.is_maseil else ""))  # fmt: skip
+    lines += ["", f"Scores: `{report_name(b)}_scores.png`." + (
+        " Run-length beliefs: " + ", ".join(f"`{p}`" for p in plots) + "." if plots else ""), ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def plot_scores(path: Path, b: BenchmarkSettings, table: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sources = list(table)
+    fig, axes = plt.subplots(1, len(sources), figsize=(1.5 + 3.2 * len(b.targets) * len(sources) / 2, 3.4), squeeze=False)
+    for ax, source in zip(axes[0], sources):
+        rows = list(table[source])
+        width = 0.8 / len(rows)
+        for i, row in enumerate(rows):
+            means = [table[source][row].get(t, {}).get("mean", 0.0) for t in b.targets]
+            stds = [table[source][row].get(t, {}).get("seed_std", 0.0) for t in b.targets]
+            ax.bar(np.arange(len(b.targets)) + i * width, means, width, yerr=stds, capsize=2, label=row)
+        ax.set_xticks(np.arange(len(b.targets)) + width * (len(rows) - 1) / 2, b.targets)
+        ax.set_ylim(0, 4)
+        ax.set_title(f"{source} demos")
+        ax.set_ylabel("ordered score (of 4)")
+    axes[0][-1].legend(fontsize=7, loc="upper right")
+    fig.suptitle(f"{b.adapt_demos}-shot kitchen benchmark (error bars: seed-to-seed std)", fontsize=9)
+    fig.tight_layout()
+    try:
+        with replaced_file(path, suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=120)
+    finally:
+        plt.close(fig)
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    d = BenchmarkSettings.__dataclass_fields__
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="tiny step counts, human MBLS, seed 0, 3 episodes (<= 15 min)")
+    p.add_argument("--sources", default=None)
+    p.add_argument("--targets", default=None)
+    p.add_argument("--systems", default=None)
+    p.add_argument("--seeds", default=None)
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--results-dir", type=Path, default=None, help="default: benchmarks/results")
+    p.add_argument("--demos", type=Path, default=None, help="human demos directory")
+    for name in ("adapt_demos", "n_eval_episodes", "episode_length", "play_orders", "target_episodes", "jobs"):
+        p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=None)
+    p.add_argument("--steps", action="append", default=[], metavar="SYSTEM=PRETRAIN,FINETUNE",
+                   help="step counts of one system (repeatable), e.g. act=400,100")  # fmt: skip
+    a = p.parse_args(argv)
+    quick = QUICK_SETTINGS if a.quick else {}
+    kwargs = {**quick, "quick": a.quick, "demos_path": a.demos}
+    for name in ("sources", "targets", "systems"):
+        if getattr(a, name) is not None:
+            kwargs[name] = _csv(getattr(a, name))
+    if a.seeds is not None:
+        kwargs["seeds"] = tuple(int(x) for x in _csv(a.seeds))
+    for name in ("out", "results_dir", "adapt_demos", "n_eval_episodes", "episode_length", "play_orders",
+                 "target_episodes", "jobs"):  # fmt: skip
+        if getattr(a, name) is not None:
+            kwargs[name] = getattr(a, name)
+    overrides = {}
+    for text in a.steps:
+        name, _, counts = text.partition("=")
+        if name not in SYSTEMS or counts.count(",") != 1:
+            raise SystemExit(f"--steps: expected SYSTEM=PRETRAIN,FINETUNE with SYSTEM in {tuple(SYSTEMS)}, got {text!r}")
+        overrides[name] = tuple(int(x) for x in counts.split(","))
+    kwargs["step_overrides"] = overrides
+    return run_benchmark(BenchmarkSettings(**{k: v for k, v in kwargs.items() if k in d}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,95 @@
+"""The kitchen benchmark: calibration metrics, settings, and one tiny run of two systems through the real CLIs."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from lerobot_maseil.kitchen import benchmark
+from lerobot_maseil.kitchen.benchmark import BenchmarkSettings, calibration_metrics
+
+
+def test_calibration_of_an_exact_predictive_is_near_perfect_and_overconfidence_shows():
+    g = torch.Generator().manual_seed(0)
+    mean = torch.randn(20_000, 3, generator=g, dtype=torch.float64)
+    var = torch.rand(20_000, 3, generator=g, dtype=torch.float64) + 0.1
+    y = mean + var.sqrt() * torch.randn(20_000, 3, generator=g, dtype=torch.float64)
+    exact = calibration_metrics(y, mean, var)
+    assert exact["ece"] < 0.01 and abs(exact["coverage_90"] - 0.9) < 0.01
+    expected_nll = 0.5 * (3 * math.log(2 * math.pi) + var.log().sum(-1) + ((y - mean) ** 2 / var).sum(-1)).mean()
+    assert exact["nll_per_step"] == pytest.approx(float(expected_nll))
+    overconfident = calibration_metrics(y, mean, var / 9)  # intervals a third as wide
+    assert overconfident["coverage_90"] < 0.6 and overconfident["ece"] > 0.2
+    assert overconfident["nll_per_step"] > exact["nll_per_step"]
+
+
+@pytest.mark.parametrize("bad", ["shape", "variance"])
+def test_calibration_rejects_bad_input(bad):
+    y = torch.zeros(4, 2)
+    with pytest.raises(ValueError, match="var" if bad == "variance" else "steps, d"):
+        calibration_metrics(y, y, torch.zeros(4, 2) if bad == "variance" else torch.ones(4, 3))
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("sources", ("video",)), ("systems", ("gpt",)), ("targets", ()), ("adapt_demos", 11), ("jobs", 0),
+     ("target_episodes", 5)],
+)  # fmt: skip
+def test_invalid_settings_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        BenchmarkSettings(**{field: value})
+
+
+def test_quick_and_explicit_step_counts_replace_the_defaults():
+    assert BenchmarkSettings().system("act").pretrain_steps == benchmark.SYSTEMS["act"].pretrain_steps
+    assert BenchmarkSettings(quick=True).system("act").pretrain_steps == benchmark.QUICK_STEPS["act"][0]
+    custom = BenchmarkSettings(step_overrides={"maseil": (7, 3)}).system("maseil")
+    assert custom.pretrain_steps == 7 and custom.finetune_steps == 0  # MASEIL never takes gradient steps at test time
+
+
+@pytest.mark.slow
+def test_a_tiny_benchmark_of_bc_and_maseil_writes_a_consistent_report(tmp_path, monkeypatch, demos_path):
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
+    out, results = tmp_path / "bench", tmp_path / "results"
+    args = ["--sources", "human", "--targets", "MBLS", "--systems", "bc,maseil", "--seeds", "0", "--out", str(out),
+            "--results-dir", str(results), "--demos", str(demos_path), "--adapt-demos", "2", "--n-eval-episodes", "2",
+            "--episode-length", "12", "--jobs", "2", "--steps", "bc=20,5", "--steps", "maseil=2,0"]  # fmt: skip
+    report = benchmark.main(args)
+    scores = report["scores"]["human"]
+    assert set(scores) == {"bc", "maseil (fixed)", "maseil (closed_loop)"}
+    for row in scores.values():
+        assert row["MBLS"]["n"] == 2 and 0 <= row["MBLS"]["mean"] <= 4 and len(row["MBLS"]["prefix_rates"]) == 4
+    bc, maseil = report["cells"]["human/MBLS/bc/seed0"], report["cells"]["human/MBLS/maseil/seed0"]
+    assert bc["adapt"]["kind"] == "finetune" and bc["adapt"]["steps"] == 5
+    assert maseil["adapt"]["kind"] == "conjugate" and maseil["adapt"]["adapt_s"] > 0
+    assert "calibration" not in bc["measure"] and bc["measure"]["latency"]["median_ms"] > 0
+    calibration = maseil["measure"]["calibration"]
+    assert 0 <= calibration["coverage_90"] <= 1 and calibration["demos"] == report["data"]["target/human/MBLS"]["n_target_demos"] - 2
+    assert maseil["measure"]["long_demo_adaptation"]["steps"] == benchmark.ADAPT_STREAM_STEPS
+    assert set(report["segmentation"]) == {f"MBLS/{rule}" for rule in benchmark.SEGMENTATION_RULES}
+
+    saved = json.loads((results / "kitchen.json").read_text())
+    assert saved["scores"] == json.loads(json.dumps(report["scores"]))
+    table = (results / "kitchen.md").read_text()
+    row = scores["maseil (fixed)"]["MBLS"]
+    assert f"| human | maseil (fixed) | {row['mean']:.2f} +- {row['std']:.2f}" in table
+    assert "--systems bc,maseil" in table and "--steps maseil=2,0" in table
+    assert (results / "kitchen_scores.png").stat().st_size > 0 and (results / "kitchen_runlength_MBLS.png").is_file()
+    # The adaptation split holds the first demos only, and no stage reads the held-out ones for training.
+    split = report["data"]["target/human/MBLS"]
+    assert split["adapt"].endswith("adapt") and split["heldout"].endswith("heldout")
+
+
+def test_readme_block_is_replaced_by_the_reports_command_and_table(tmp_path):
+    readme = tmp_path / "README.md"
+    start, end = benchmark.README_MARKERS
+    readme.write_text(f"intro\n{start}\nold numbers\n{end}\noutro\n")
+    report = "# title\n\n`python -m lerobot_maseil.kitchen.benchmark`\n\nprose\n\n| source | system | MBLS |\n|---|---|---|\n| human | bc | 1.00 |\n\nmore"
+    benchmark.update_readme(readme, report)
+    text = readme.read_text()
+    assert "old numbers" not in text and text.startswith("intro\n") and text.endswith(f"{end}\noutro\n")
+    assert "`python -m lerobot_maseil.kitchen.benchmark`\n\n| source | system | MBLS |\n|---|---|---|\n| human | bc | 1.00 |\n" in text
+    assert "prose" not in text and "more" not in text
