@@ -51,8 +51,9 @@ from lerobot_maseil.kitchen.protocol import (
     finish_stage,
     last_train_log,
     run_cli,
-    score_summary,
+    run_kitchen_eval,
     stage_result,
+    switching_args,
     write_target_demos,
     write_training_data,
 )
@@ -275,20 +276,10 @@ def stage_evaluate(b: BenchmarkSettings, root: Path, source: str, target: str, a
     stage = root / f"eval_{switching or 'policy'}"
     if (result := stage_result(stage)) is not None:
         return result
-    run_dir = stage / "run"
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    extra = [f"--policy.switching={switching}"] if switching else []
-    if switching == "closed_loop":
-        extra += list(ProtocolSettings().closed_loop_args)
-    args = [str(BIN / "lerobot-eval"), f"--policy.path={adapted['checkpoint']}", "--policy.device=cpu", *extra,
-            "--env.type=franka_kitchen", f"--env.task_order={target}", f"--env.init_state={b.init_state(source)}",
-            f"--env.episode_length={b.episode_length}", f"--eval.n_episodes={b.n_eval_episodes}",
-            f"--eval.batch_size={min(10, b.n_eval_episodes)}", f"--seed={seed}", f"--output_dir={run_dir}"]  # fmt: skip
-    wall = run_cli(args, stage / "eval.log", threads=1)
-    info = json.loads((run_dir / "eval_info.json").read_text())
-    scores = [float(x) for x in info["per_task"][0]["metrics"]["sum_rewards"]]
-    return finish_stage(stage, {"switching": switching, "wall_s": wall, **score_summary(scores)})
+    policy_args = switching_args(switching, ProtocolSettings().closed_loop_args) if switching else []
+    result = run_kitchen_eval(stage, adapted["checkpoint"], policy_args, target, b.init_state(source), b.episode_length,
+                              b.n_eval_episodes, 10, seed, threads=1)  # fmt: skip
+    return finish_stage(stage, {"switching": switching, **result})
 
 
 def stage_segment(b: BenchmarkSettings, target: str, demos: dict, checkpoint: str, rule: str) -> dict:

@@ -32,7 +32,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -230,23 +230,35 @@ def stage_adapt(s: ProtocolSettings, root: Path, data: dict, train: dict) -> dic
     return finish_stage(stage, {"checkpoint": str(adapted), **record})
 
 
+def run_kitchen_eval(stage: Path, checkpoint: str, policy_args: Sequence[str], target: str, init_state: str,
+                     episode_length: int, n_episodes: int, batch_size: int, seed: int, threads: int) -> dict:  # fmt: skip
+    """`lerobot-eval --env.type=franka_kitchen` of a checkpoint in `stage/run`: its scores and wall time."""
+    run_dir = stage / "run"
+    if run_dir.exists():  # an interrupted earlier run of this stage: start it again
+        shutil.rmtree(run_dir)
+    args = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", *policy_args,
+            "--env.type=franka_kitchen", f"--env.task_order={target}", f"--env.init_state={init_state}",
+            f"--env.episode_length={episode_length}", f"--eval.n_episodes={n_episodes}",
+            f"--eval.batch_size={min(batch_size, n_episodes)}", f"--seed={seed}", f"--output_dir={run_dir}"]  # fmt: skip
+    wall = run_cli(args, stage / "eval.log", threads)
+    info = json.loads((run_dir / "eval_info.json").read_text())
+    scores = [float(x) for x in info["per_task"][0]["metrics"]["sum_rewards"]]
+    return {"args": args[1:], "wall_s": wall, **score_summary(scores)}
+
+
+def switching_args(switching: str, closed_loop_args: Sequence[str]) -> list[str]:
+    """lerobot-eval arguments of a MASEIL switching rule."""
+    return [f"--policy.switching={switching}", *(closed_loop_args if switching == "closed_loop" else ())]
+
+
 def stage_evaluate(s: ProtocolSettings, target: str, root: Path, adapted: dict, switching: str) -> dict:
     stage = root / f"eval_{switching}"
     if (result := stage_result(stage)) is not None:
         return result
-    run_dir = stage / "run"
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    extra = list(s.closed_loop_args) if switching == "closed_loop" else []
-    args = [str(BIN / "lerobot-eval"), f"--policy.path={adapted['checkpoint']}", "--policy.device=cpu",
-            f"--policy.switching={switching}", *extra, "--env.type=franka_kitchen", f"--env.task_order={target}",
-            f"--env.init_state={s.eval_init_state()}", f"--env.episode_length={s.episode_length}",
-            f"--eval.n_episodes={s.n_eval_episodes}", f"--eval.batch_size={min(s.eval_batch_size, s.n_eval_episodes)}",
-            f"--seed={s.seed}", f"--output_dir={run_dir}"]  # fmt: skip
-    wall = run_cli(args, stage / "eval.log", s.threads)
-    info = json.loads((run_dir / "eval_info.json").read_text())
-    scores = [float(x) for x in info["per_task"][0]["metrics"]["sum_rewards"]]
-    return finish_stage(stage, {"switching": switching, "args": args[1:], "wall_s": wall, **score_summary(scores)})
+    result = run_kitchen_eval(stage, adapted["checkpoint"], switching_args(switching, s.closed_loop_args), target,
+                              s.eval_init_state(), s.episode_length, s.n_eval_episodes, s.eval_batch_size, s.seed,
+                              s.threads)  # fmt: skip
+    return finish_stage(stage, {"switching": switching, **result})
 
 
 def score_summary(scores: Sequence[float], n_subtasks: int = 4) -> dict:

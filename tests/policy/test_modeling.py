@@ -226,8 +226,11 @@ def test_adapt_then_select_action_runs_each_conditioned_skill_for_r_max_steps():
         k = min(sum(step >= e for e in ends), 2)
         with torch.no_grad():
             phi_obs = policy.model.primitive_backbone(torch.cat([obs[OBS_STATE], obs[OBS_ENV_STATE]], -1))
-        expected, _ = alpaca.predictive(alpaca.Stats(plan.cov[k], plan.natural_mean[k]), plan.noise_var[k], phi_obs)
+        expected, expected_var = alpaca.predictive(alpaca.Stats(plan.cov[k], plan.natural_mean[k]), plan.noise_var[k], phi_obs)
         assert policy.predict_action_chunk(obs).shape == (2, 1, DA)
+        mean, var = policy.action_predictive(obs)  # the active head's predictive, without a step on the clock
+        torch.testing.assert_close(mean, expected)
+        torch.testing.assert_close(var, expected_var)
         torch.testing.assert_close(policy.select_action(obs), expected)
     policy.reset()
     assert policy._active_skill() == 0
