@@ -182,3 +182,51 @@ def boundary_score(predicted: Sequence[int], true: Sequence[int], tolerance: int
 def changepoint_steps(changepoints: Tensor) -> list[list[int]]:
     """Bool (B, T) -> the changepoint steps of each sequence."""
     return [torch.nonzero(row)[:, 0].tolist() for row in changepoints]
+
+
+def _dtw_cost_to_go(cost: Tensor) -> Tensor:
+    """D[b, i, j] = cost of the cheapest monotone path from (0, 0) to (i, j) through cost (B, I, J), each
+    step moving down, right or diagonally. Rows are done one at a time, each row at once: with
+    a_j = C[i, j] + min(D[i-1, j-1], D[i-1, j]), D[i, j] = min_k<=j (a_k + C[i, k+1..j]), a cumulative min."""
+    batch, rows, cols = cost.shape
+    inf = torch.full((batch, 1), float("inf"), dtype=cost.dtype, device=cost.device)
+    acc = [torch.cumsum(cost[:, 0], -1)]  # row 0: only moves to the right
+    for i in range(1, rows):
+        prev = acc[-1]
+        a = cost[:, i] + torch.minimum(torch.cat([inf, prev[:, :-1]], -1), prev)  # (B, J)
+        run = torch.cumsum(cost[:, i], -1)
+        acc.append(run + torch.cummin(a - run, -1).values)
+    return torch.stack(acc, 1)  # (B, I, J)
+
+
+def align_to_reference(reference: Tensor, sequences: Tensor, lengths: Tensor) -> Tensor:
+    """Dynamic time warping of each sequence onto one reference: for every step j of sequence b, the step
+    of the reference that the optimal alignment (Euclidean cost, ends matched to ends) puts it against.
+
+    reference: (T0, D); sequences: (B, T, D), the first lengths[b] steps real. Returns (B, T) long (-1 past
+    each sequence's end). Where the optimal path holds j against several reference steps, the first of them
+    (the argmin over i of the cost of the best path through (i, j): forward plus backward minus the cell).
+    """
+    check_tensor("reference", reference, shape=(None, None))
+    check_tensor("sequences", sequences, shape=(None, None, reference.shape[-1]))
+    if reference.ndim != 2 or sequences.ndim != 3:
+        raise ValueError(f"reference, sequences: expected (T0, D) and (B, T, D), got {tuple(reference.shape)}, "
+                         f"{tuple(sequences.shape)}")  # fmt: skip
+    batch, steps, _ = sequences.shape
+    lengths = torch.as_tensor(lengths, device=sequences.device).long()
+    if lengths.shape != (batch,) or bool((lengths < 1).any()) or bool((lengths > steps).any()):
+        raise ValueError(f"lengths: expected ({batch},) values in 1..{steps}, got {lengths.tolist()}")
+    ref = reference.double()
+    seq = sequences.double()
+    cost = torch.cdist(ref.expand(batch, *ref.shape), seq)  # (B, T0, T)
+    forward = _dtw_cost_to_go(cost)
+    # Backward pass: the same recursion on both sequences reversed (each sequence by its own length).
+    j = torch.arange(steps, device=seq.device)
+    flip = (lengths[:, None] - 1 - j[None, :]).clamp(min=0)  # (B, T): reversed index, real steps first
+    cost_rev = cost.flip(1).gather(2, flip[:, None, :].expand(-1, ref.shape[0], -1))
+    backward_rev = _dtw_cost_to_go(cost_rev)
+    # Un-reverse: column j of sequence b sits at reversed column lengths[b] - 1 - j.
+    backward = backward_rev.flip(1).gather(2, flip[:, None, :].expand(-1, ref.shape[0], -1))
+    through = forward + backward - cost  # cheapest full path through (i, j), (B, T0, T)
+    match = through.argmin(1)  # (B, T)
+    return torch.where(j[None, :] < lengths[:, None], match, torch.full_like(match, -1))

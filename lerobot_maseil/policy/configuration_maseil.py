@@ -11,7 +11,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
 SEGMENTATION_RULES = ("smoothed", "filtered", "map_drop", "k_segments")
 SWITCHING_RULES = ("fixed", "closed_loop")
-HEAD_CONDITIONING_RULES = ("segment", "skill")
+HEAD_CONDITIONING_RULES = ("segment", "skill", "aligned")
 SWITCH_FEATURES = ("robot+objects", "robot")
 MAX_ADAPT_DEMOS = 10
 
@@ -76,7 +76,9 @@ class MaseilConfig(PreTrainedConfig):
             (the segments at position k of the demos when all demos have the same number of segments, else
             the first demo's k-th segment; one demo: exactly its k-th segment) or "skill" (every segment of
             every demo classified as step k's skill: one conjugate update over their union, so repeated skills
-            share one conditioned head).
+            share one conditioned head) or "aligned" (the first demo's segments make the plan; every demo is
+            time-warped onto it by DTW and its steps condition the plan step they are aligned with, so that
+            all demos count even when their segment counts differ).
         switching: How `select_action` moves from one skill of the adapted plan to the next: "fixed" (the
             paper: skill k runs for exactly r_max_k steps, its demo segment's length) or "closed_loop" (switch
             as soon as the current normalised robot + object state is within `switch_threshold` of the end

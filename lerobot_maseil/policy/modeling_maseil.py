@@ -466,6 +466,16 @@ def _demo_batch(observations: Demo | list[Demo], actions: Tensor | list[Tensor])
     return state, env_state, action, mask
 
 
+def _aligned_plan_step(model: Maseil, state: Tensor, env_state: Tensor, mask: Tensor, plan_starts: Tensor) -> Tensor:
+    """Plan step of every demo step, (B, T) long (-1 past each demo's end): demo b is aligned onto demo 0 by
+    DTW on the normalised robot + object state, and takes the step of demo 0's segment it is aligned with."""
+    features = model.select_features("robot+objects", state, env_state)  # (B, T, ds + n_obj)
+    lengths = mask.sum(-1)
+    match = segmentation.align_to_reference(features[0, : int(lengths[0])], features, lengths)  # (B, T)
+    step_of_reference = torch.bucketize(match.clamp(min=0), plan_starts, right=True) - 1
+    return torch.where(match >= 0, step_of_reference, torch.full_like(match, -1))
+
+
 @torch.no_grad()
 def adapt(policy: MaseilPolicy, observations: Demo | list[Demo], actions: Tensor | list[Tensor]) -> SkillPlan:
     """Few-shot adaptation to 1-10 demos, in the policy's normalised space (the preprocessor's output).
@@ -475,9 +485,12 @@ def adapt(policy: MaseilPolicy, observations: Demo | list[Demo], actions: Tensor
     the configured rule), every segment is classified by PCOC (MAP skill). The plan: when all demos have the
     same number K of segments, step k's skill is the majority over the demos of their k-th skill (ties: the
     first demo's), r_max_k the rounded mean of their k-th segment lengths and the end state the mean of their
-    k-th end states; otherwise the first demo's segments. Each step's head is the prior of its skill
-    conditioned by one conjugate update Lambda = Lambda0 + Phi^T Phi, Q = Q0 + Phi^T A over the union of
-    the segments `config.head_conditioning` assigns to it.
+    k-th end states; otherwise the first demo's segments. With `head_conditioning="aligned"` the plan is always
+    the first demo's segments, every other demo is time-warped onto the first (DTW on the normalised robot +
+    object state) and its steps go to the plan step they are aligned with; r_max_k is the rounded mean over
+    the demos of the steps aligned with step k. Each step's head is the prior of its skill conditioned by one
+    conjugate update Lambda = Lambda0 + Phi^T Phi, Q = Q0 + Phi^T A over the demo steps
+    `config.head_conditioning` assigns to it.
     """
     model, cfg = policy.model, policy.config
     policy.eval()
@@ -497,7 +510,7 @@ def adapt(policy: MaseilPolicy, observations: Demo | list[Demo], actions: Tensor
     first = per_demo.cumsum(0) - per_demo
     position = torch.arange(n_segments, device=skills.device) - first[segments.window]  # (S,)
     n_steps = int(per_demo[0])
-    if bool((per_demo == n_steps).all()):
+    if bool((per_demo == n_steps).all()) and cfg.head_conditioning != "aligned":
         by_demo = skills.view(n_demos, n_steps)  # (B, K)
         votes = nn.functional.one_hot(by_demo, cfg.n_skills).sum(0)  # (K, N)
         first_votes = votes.gather(1, by_demo[:1].T)[:, 0]  # votes for the first demo's skill, (K,)
@@ -509,14 +522,24 @@ def adapt(policy: MaseilPolicy, observations: Demo | list[Demo], actions: Tensor
         plan_skills, r_max, plan_end = skills[:n_steps], segments.lengths[:n_steps], end_state[:n_steps]
         step_of_segment = torch.where(segments.window == 0, position, torch.full_like(position, -1))
 
-    # Which segments condition the head of each plan step, (K, S); then which demo steps, (K, n_points).
-    if cfg.head_conditioning == "skill":
-        uses = skills[None, :] == plan_skills[:, None]
-    else:
-        uses = step_of_segment[None, :] == torch.arange(n_steps, device=skills.device)[:, None]
-    segment_of_point = torch.nonzero(segments.mask)[:, 0]  # (n_points,)
+    # Which demo steps condition the head of each plan step, (K, n_points).
+    point_segment, point_offset = torch.nonzero(segments.mask).unbind(-1)  # (n_points,) each
     phi, y = seg_phi[segments.mask], seg_action[segments.mask]  # every real demo step once, (n_points, ...)
-    point_mask = uses[:, segment_of_point]  # (K, n_points)
+    steps_k = torch.arange(n_steps, device=skills.device)
+    if cfg.head_conditioning == "aligned":
+        point_demo = segments.window[point_segment]
+        point_time = segments.start[point_segment] + point_offset
+        point_step = _aligned_plan_step(model, state, env_state, mask, segments.start[:n_steps])[point_demo, point_time]
+        point_mask = point_step[None, :] == steps_k[:, None]
+        aligned = torch.zeros(n_demos, n_steps, device=skills.device).index_put_((point_demo, point_step),
+                                                                                 torch.ones(()), accumulate=True)  # fmt: skip
+        r_max = aligned.mean(0).round().long().clamp(min=1)
+    else:
+        if cfg.head_conditioning == "skill":
+            uses = skills[None, :] == plan_skills[:, None]  # (K, S)
+        else:
+            uses = step_of_segment[None, :] == steps_k[:, None]
+        point_mask = uses[:, point_segment]
     heads = model.primitive_prior().head(plan_skills)  # the prior of each step's skill, (K, ...)
     stats = alpaca.batch_posterior(
         heads, phi.expand(n_steps, *phi.shape), y.expand(n_steps, *y.shape), point_mask

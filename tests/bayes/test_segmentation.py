@@ -98,3 +98,44 @@ def test_meta_training_on_sinusoids_learns_a_backbone_that_finds_changepoints():
     assert last < first - 1.0, (first, last)
     score = synthetic.changepoint_f1(result.model, synthetic.switching_sinusoid_stream(8, 200, seed=12345))
     assert score.f1 > 0.6, score
+
+
+def _all_monotone_paths(rows: int, cols: int, i: int = 0, j: int = 0):
+    """Every path from (0, 0) to (i_end, j_end) moving down, right or diagonally (exhaustive)."""
+    if (i, j) == (rows - 1, cols - 1):
+        yield [(i, j)]
+        return
+    for di, dj in ((1, 0), (0, 1), (1, 1)):
+        if i + di < rows and j + dj < cols:
+            for rest in _all_monotone_paths(rows, cols, i + di, j + dj):
+                yield [(i, j), *rest]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_dtw_cost_to_go_equals_exhaustive_path_enumeration(seed):
+    from lerobot_maseil.bayes.segmentation import _dtw_cost_to_go
+
+    g = torch.Generator().manual_seed(seed)
+    cost = torch.rand(2, 4, 5, generator=g, dtype=torch.float64)
+    acc = _dtw_cost_to_go(cost)
+    for b in range(2):
+        for i in range(4):
+            for j in range(5):
+                best = min(sum(float(cost[b, p, q]) for p, q in path) for path in _all_monotone_paths(i + 1, j + 1))
+                assert float(acc[b, i, j]) == pytest.approx(best)
+
+
+def test_alignment_to_reference_is_the_identity_on_itself_and_halves_a_slowed_copy():
+    from lerobot_maseil.bayes.segmentation import align_to_reference
+
+    g = torch.Generator().manual_seed(0)
+    ref = torch.randn(20, 3, generator=g)
+    slowed = ref.repeat_interleave(2, 0)  # (40, 3)
+    sequences = torch.stack([torch.cat([ref, torch.zeros(20, 3)]), slowed])
+    match = align_to_reference(ref, sequences, torch.tensor([20, 40]))
+    assert match[0, :20].tolist() == list(range(20)) and bool((match[0, 20:] == -1).all())
+    assert match[1].tolist() == torch.arange(20).repeat_interleave(2).tolist()
+    with pytest.raises(ValueError, match="lengths"):
+        align_to_reference(ref, sequences, torch.tensor([0, 40]))
+    with pytest.raises(ValueError, match="sequences"):
+        align_to_reference(ref, torch.zeros(2, 5, 4), torch.tensor([5, 5]))

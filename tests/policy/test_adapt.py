@@ -95,6 +95,22 @@ def test_multi_demo_plan_matches_a_per_demo_loop(conditioning):
         torch.testing.assert_close(plan.cov[k], stats.cov, rtol=1e-4, atol=1e-4)
 
 
+def test_aligned_conditioning_pools_each_demos_time_warped_copy_of_a_step():
+    """A second demo that is the first played at half speed (every step twice): DTW aligns each copy with
+    its original, so step k's head is conditioned on segment k of the first demo and both copies of it."""
+    policy = make_policy(head_conditioning="aligned", max_run_length=20)
+    obs, action = make_demo(1, 24)
+    slow_obs = {k: v.repeat_interleave(2, 0) for k, v in obs.items()}
+    plan = adapt(policy, [obs, slow_obs], [action, action.repeat_interleave(2, 0)])
+    ref = reference_segments(policy, obs, action)
+    assert plan.skills.tolist() == [z for _, _, z in ref]
+    assert plan.r_max.tolist() == [round(1.5 * (e - s)) for s, e, _ in ref]  # mean of n and 2n aligned steps
+    for k, (s, e, z) in enumerate(ref):
+        stats = conditioned(policy, z, [(obs, action, s, e), (slow_obs, action.repeat_interleave(2, 0), 2 * s, 2 * e)])
+        torch.testing.assert_close(plan.natural_mean[k], stats.natural_mean, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(plan.cov[k], stats.cov, rtol=1e-4, atol=1e-4)
+
+
 def test_majority_vote_tie_break_and_demos_of_different_segment_counts(monkeypatch):
     policy = make_policy(n_skills=3)
     demos = [make_demo(seed, 24) for seed in (1, 2, 3)]
