@@ -450,7 +450,9 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
         for target in b.targets:
             data_tasks.append(lambda source=source, target=target: prepare_target(b, source, target))
             keys.append(("target", source, target))
-    data = dict(zip(keys, run_parallel(b, data_tasks)))
+    # In process and one at a time: LeRobot's dataset writer is not safe in threads (a concurrent first import
+    # of an optional decoder inside `datasets` failed and stopped a run).
+    data = dict(zip(keys, [task() for task in data_tasks]))
 
     systems = [b.system(name) for name in b.systems]
     # Longest first, so that the pool's last minutes are not one long job alone.
