@@ -649,7 +649,9 @@ def markdown(b: BenchmarkSettings, report: dict, plots: list[str]) -> str:
             vals = [" / ".join(f"{x:.0%}" for x in targets[t]["prefix_rates"]) if t in targets else "-" for t in b.targets]
             lines.append(f"| {source} | {row} | " + " | ".join(vals) + " |")
     lines += ["", "Cost per system (pre-training and adaptation wall time: mean over runs, 1 thread each, "
-              f"{b.jobs} runs sharing the CPU; latency and parameters: seed {b.seeds[0]}, mean over targets):", "",
+              f"{b.jobs} runs sharing the CPU; adaptation: MASEIL's segmentation + classification + conditioning as "
+              "timed inside lerobot-maseil-adapt, the baselines' whole lerobot-train fine-tuning run, start-up "
+              f"included; latency (one environment, CPU) and parameters: seed {b.seeds[0]}, mean over targets):", "",
               "| system | pre-train steps x batch | pre-train wall | adaptation | adaptation wall (5 demos) | "
               f"adaptation of a {ADAPT_STREAM_STEPS}-step demo | select_action median / p99 / mean | parameters |",
               "|---|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -659,13 +661,16 @@ def markdown(b: BenchmarkSettings, report: dict, plots: list[str]) -> str:
         measured = [r["measure"] for r in mine if "measure" in r]
         pre = np.mean([r["pretrain"]["wall_s"] for r in mine]) / 60
         adapt_s = np.mean([r["adapt"]["adapt_s"] for r in mine])
-        how = "conjugate (no gradient)" if system.is_maseil else f"{system.finetune_steps} fine-tuning steps"
+        # Step counts as the stage results record them (what ran), not as the settings now say.
+        steps = sorted({(r["pretrain"]["steps"], r["pretrain"]["batch_size"]) for r in mine})
+        finetune = sorted({r["adapt"]["steps"] for r in mine if "steps" in r["adapt"]})
+        how = "conjugate (no gradient)" if system.is_maseil else f"{'/'.join(map(str, finetune))} fine-tuning steps"
         long = [m["long_demo_adaptation"]["adapt_s"] for m in measured if "long_demo_adaptation" in m]
         long_text = f"{np.mean(long):.2f} s" if long else "n/a (gradient fine-tuning)"
         lat = " / ".join(f"{np.mean([m['latency'][k] for m in measured]):.2f}" for k in ("median_ms", "p99_ms", "mean_ms"))
         lat = f"{lat} ms" if measured else "-"
         params = f"{np.mean([m['parameters'] for m in measured]) / 1e6:.2f}M" if measured else "-"
-        lines.append(f"| {name} | {system.pretrain_steps} x {system.batch_size} | {pre:.1f} min | {how} | "
+        lines.append(f"| {name} | {', '.join(f'{n} x {bs}' for n, bs in steps)} | {pre:.1f} min | {how} | "
                      f"{adapt_s:.2f} s | {long_text} | {lat} | {params} |")  # fmt: skip
     calib = [(k, r["measure"]["calibration"]) for k, r in cells.items() if "calibration" in r.get("measure", {})]
     if calib:
@@ -687,7 +692,7 @@ def markdown(b: BenchmarkSettings, report: dict, plots: list[str]) -> str:
     for name in b.systems:
         system = b.system(name)
         lines.append(f"- {name}: `{' '.join(a.split('/')[-1] if a.startswith('--config_path') else a for a in system.train_args)}`"
-                     + (f", fine-tuned {system.finetune_steps} steps" if not system.is_maseil else ""))  # fmt: skip
+                     + ("" if system.is_maseil else ", then fine-tuned (steps above)"))  # fmt: skip
     lines += ["", f"Scores: `{report_name(b)}_scores.png`." + (
         " Run-length beliefs: " + ", ".join(f"`{p}`" for p in plots) + "." if plots else ""), ""]  # fmt: skip
     return "\n".join(lines)
