@@ -51,9 +51,16 @@ def plot_run_length_belief(
     axes[-1, 0].set_xlabel("step t")
     fig.tight_layout()
     path = Path(path)
+    save_figure(fig, path, dpi=110)
+    return path
+
+
+def save_figure(fig, path: str | Path, dpi: int = 120) -> None:
+    """Write a matplotlib figure as a PNG via a temp file and rename (never half-written), then close it."""
+    import matplotlib.pyplot as plt
+
     try:
-        with replaced_file(path, suffix=".png") as tmp:
-            fig.savefig(tmp, dpi=110)
+        with replaced_file(Path(path), suffix=".png") as tmp:
+            fig.savefig(tmp, dpi=dpi)
     finally:
         plt.close(fig)
-    return path

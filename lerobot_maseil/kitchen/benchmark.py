@@ -42,6 +42,7 @@ import numpy as np
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.io_utils import replaced_file, write_json_atomic, write_text_atomic
+from lerobot_maseil.plotting import save_figure
 from lerobot_maseil.kitchen.protocol import (
     BIN,
     DEFAULT_TRAIN_CONFIG,
@@ -52,6 +53,7 @@ from lerobot_maseil.kitchen.protocol import (
     last_train_log,
     run_cli,
     run_kitchen_eval,
+    select_action_latency,
     stage_result,
     switching_args,
     write_target_demos,
@@ -325,25 +327,6 @@ def normalised_demos(preprocessor, dataset_root: str, count: int | None = None) 
     for start in range(0, len(episodes), 10):  # read_episodes reads at most 10 at once
         demos += [preprocessor(dict(ep)) for ep in read_episodes(dataset_root, episodes[start : start + 10])]
     return demos
-
-
-def select_action_latency(policy, demo: dict, n_calls: int = 300, warmup: int = 20) -> dict:
-    """select_action on one environment's observations (a demo replayed), CPU: median and p99 in ms."""
-    import torch
-
-    keys = (OBS_STATE, OBS_ENV_STATE)
-    policy.reset()
-    times = []
-    with torch.no_grad():
-        for i in range(n_calls):
-            t = i % len(demo["action"])
-            batch = {k: demo[k][t : t + 1] for k in keys}
-            start = time.perf_counter()
-            policy.select_action(batch)
-            times.append(time.perf_counter() - start)
-    ms = np.asarray(times[warmup:]) * 1e3
-    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean()),
-            "calls": len(ms)}  # fmt: skip
 
 
 CALIBRATION_LEVELS = tuple(round(0.1 * k, 1) for k in range(1, 10))
@@ -720,11 +703,7 @@ def plot_scores(path: Path, b: BenchmarkSettings, table: dict) -> None:
     axes[0][-1].legend(fontsize=7, loc="upper right")
     fig.suptitle(f"{b.adapt_demos}-shot kitchen benchmark (error bars: seed-to-seed std)", fontsize=9)
     fig.tight_layout()
-    try:
-        with replaced_file(path, suffix=".png") as tmp:
-            fig.savefig(tmp, dpi=120)
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)
 
 
 def _csv(text: str) -> tuple[str, ...]:

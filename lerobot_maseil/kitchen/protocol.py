@@ -37,7 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_maseil.io_utils import replaced_file, write_json_atomic, write_text_atomic
+from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
+from lerobot_maseil.plotting import save_figure
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, resolve_task_order
 
 SOURCES = ("human", "scripted")
@@ -302,18 +303,27 @@ def stage_latency(s: ProtocolSettings, root: Path, data: dict, adapted: dict, n_
     torch.set_num_threads(s.threads)
     policy, preprocessor, _ = load_trained(adapted["checkpoint"], device="cpu")
     demo = preprocessor(dict(read_episodes(data["target"], [0])[0]))
-    keys = [k for k in demo if k.startswith("observation.")]
+    return finish_stage(stage, {**select_action_latency(policy, demo, n_calls), "threads": s.threads})
+
+
+def select_action_latency(policy, demo: dict, n_calls: int = 300, warmup: int = 20) -> dict:
+    """select_action on one environment's observations (a demo replayed), CPU: median and p99 in ms."""
+    import torch
+    from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+
+    keys = (OBS_STATE, OBS_ENV_STATE)
     policy.reset()
     times = []
-    for i in range(n_calls):
-        t = i % len(demo["action"])
-        batch = {k: demo[k][t : t + 1] for k in keys}
-        start = time.perf_counter()
-        policy.select_action(batch)
-        times.append(time.perf_counter() - start)
-    ms = np.asarray(times[20:]) * 1e3
-    return finish_stage(stage, {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
-                           "calls": len(ms), "threads": s.threads})  # fmt: skip
+    with torch.no_grad():
+        for i in range(n_calls):
+            t = i % len(demo["action"])
+            batch = {k: demo[k][t : t + 1] for k in keys}
+            start = time.perf_counter()
+            policy.select_action(batch)
+            times.append(time.perf_counter() - start)
+    ms = np.asarray(times[warmup:]) * 1e3
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean()),
+            "calls": len(ms)}  # fmt: skip
 
 
 def run_target(s: ProtocolSettings, target: str) -> dict:
@@ -422,11 +432,7 @@ def plot_scores(path: Path, s: ProtocolSettings, results: dict[str, dict]) -> No
     ax.set_title(f"MASEIL, {s.source} demos, {s.adapt_demos}-shot")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    try:
-        with replaced_file(path, suffix=".png") as tmp:
-            fig.savefig(tmp, dpi=120)
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)
 
 
 def run_protocol(s: ProtocolSettings) -> dict:
