@@ -50,9 +50,9 @@ from lerobot_maseil.kitchen.protocol import (
     SOURCES,
     ProtocolSettings,
     finish_stage,
-    last_train_log,
     run_cli,
     run_kitchen_eval,
+    run_lerobot_train,
     select_action_latency,
     stage_result,
     switching_args,
@@ -81,13 +81,14 @@ class System:
     train_args: tuple[str, ...]  # lerobot-train arguments that choose the policy and its settings
     pretrain_steps: int
     batch_size: int
-    finetune_steps: int = 0  # gradient steps on the adaptation demos; 0: MASEIL's conjugate adaptation
+    finetune_steps: int = 0  # gradient steps on the adaptation demos (baselines); MASEIL takes none
     switching: tuple[str, ...] = ()  # MASEIL: one evaluation per switching rule
     bayesian: bool = False  # has an action predictive to calibrate
 
     @property
     def is_maseil(self) -> bool:
-        return not self.finetune_steps
+        """MASEIL systems adapt by conjugate updates and are evaluated once per switching rule."""
+        return bool(self.switching)
 
 
 # Step counts are what fits the 3-hour budget of the full run (2 sources x 3 orders x 3 seeds) on this 2-core
@@ -162,6 +163,10 @@ class BenchmarkSettings:
         if self.target_episodes <= self.adapt_demos:
             raise ValueError(f"target_episodes ({self.target_episodes}) must exceed adapt_demos ({self.adapt_demos}): "
                              "the rest are the held-out demos")  # fmt: skip
+        for name, (pretrain, finetune) in self.step_overrides.items():
+            if name not in SYSTEMS or pretrain < 1 or (finetune < 1 and not SYSTEMS[name].is_maseil):
+                raise ValueError(f"step_overrides: {name}={pretrain},{finetune}: expected a system of {tuple(SYSTEMS)}, "
+                                 ">= 1 pre-training steps and, for a baseline, >= 1 fine-tuning steps")  # fmt: skip
         self.out = Path(self.out).resolve()
         self.results_dir = Path(self.results_dir).resolve()
 
@@ -225,18 +230,9 @@ def stage_pretrain(b: BenchmarkSettings, source: str, trainset: str, data: str, 
     stage = b.out / source / "pretrain" / trainset / system.name / f"seed{seed}"
     if (result := stage_result(stage)) is not None:
         return result
-    run_dir = stage / "run"
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    steps = system.pretrain_steps
-    args = [str(BIN / "lerobot-train"), *system.train_args, "--policy.device=cpu", "--policy.push_to_hub=false",
-            f"--dataset.repo_id=local/{source}_{trainset}", f"--dataset.root={data}", f"--output_dir={run_dir}",
-            f"--steps={steps}", f"--batch_size={system.batch_size}", f"--save_freq={steps}",
-            f"--log_freq={max(1, steps // 10)}", f"--seed={seed}", "--num_workers=1", "--wandb.enable=false"]  # fmt: skip
-    wall = run_cli(args, stage / "train.log", threads=1)
-    checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
-    return finish_stage(stage, {"checkpoint": str(checkpoint), "steps": steps, "batch_size": system.batch_size,
-                                "wall_s": wall, "last_log": last_train_log(stage / "train.log")})  # fmt: skip
+    args = [*system.train_args, "--policy.device=cpu", "--policy.push_to_hub=false",
+            f"--dataset.repo_id=local/{source}_{trainset}", f"--dataset.root={data}", "--wandb.enable=false"]  # fmt: skip
+    return finish_stage(stage, run_lerobot_train(stage, args, system.pretrain_steps, system.batch_size, seed, threads=1))
 
 
 def cell_dir(b: BenchmarkSettings, source: str, target: str, system: System, seed: int) -> Path:
@@ -258,19 +254,12 @@ def stage_adapt(b: BenchmarkSettings, root: Path, target: dict, system: System, 
         return finish_stage(stage, {"checkpoint": str(out), "kind": "conjugate", "cli_wall_s": wall,
                                     "adapt_s": record["adaptation_wall_time_s"], "plan_skills": record["plan_skills"],
                                     "plan_r_max": record["plan_r_max"]})  # fmt: skip
-    run_dir = stage / "run"
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    steps = system.finetune_steps
-    args = [str(BIN / "lerobot-train"), f"--policy.path={pretrained['checkpoint']}", "--policy.device=cpu",
-            "--policy.push_to_hub=false", f"--dataset.repo_id=local/{Path(target['adapt']).name}",
-            f"--dataset.root={target['adapt']}", f"--output_dir={run_dir}", f"--steps={steps}",
-            f"--batch_size={system.batch_size}", f"--save_freq={steps}", f"--log_freq={max(1, steps // 5)}",
-            f"--seed={seed}", "--num_workers=1", "--wandb.enable=false"]  # fmt: skip
-    wall = run_cli(args, stage / "finetune.log", threads=1)
-    return finish_stage(stage, {"checkpoint": str(run_dir / "checkpoints" / "last" / "pretrained_model"),
-                                "kind": "finetune", "steps": steps, "adapt_s": wall,
-                                "last_log": last_train_log(stage / "finetune.log")})  # fmt: skip
+    args = [f"--policy.path={pretrained['checkpoint']}", "--policy.device=cpu", "--policy.push_to_hub=false",
+            f"--dataset.repo_id=local/{Path(target['adapt']).name}", f"--dataset.root={target['adapt']}",
+            "--wandb.enable=false"]  # fmt: skip
+    run = run_lerobot_train(stage, args, system.finetune_steps, system.batch_size, seed, threads=1, log_name="finetune.log")
+    return finish_stage(stage, {"checkpoint": run["checkpoint"], "kind": "finetune", "steps": run["steps"],
+                                "adapt_s": run["wall_s"], "last_log": run["last_log"]})  # fmt: skip
 
 
 def stage_evaluate(b: BenchmarkSettings, root: Path, source: str, target: str, adapted: dict, seed: int,
@@ -315,14 +304,14 @@ def load_policy(checkpoint: str | Path):
     return policy, preprocessor
 
 
-def normalised_demos(preprocessor, dataset_root: str, count: int | None = None) -> list[dict]:
+def normalised_demos(preprocessor, dataset_root: str) -> list[dict]:
     """Episodes of a dataset as dicts of normalised (T, d) tensors (state, environment state, action)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     from lerobot_maseil.policy.adapt_command import read_episodes
 
     total = LeRobotDatasetMetadata(f"local/{Path(dataset_root).name}", root=dataset_root).total_episodes
-    episodes = list(range(total if count is None else min(count, total)))
+    episodes = list(range(total))
     demos = []
     for start in range(0, len(episodes), 10):  # read_episodes reads at most 10 at once
         demos += [preprocessor(dict(ep)) for ep in read_episodes(dataset_root, episodes[start : start + 10])]
@@ -442,7 +431,7 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
     pre_keys = sorted(
         {(source, pretrain_set(source, t), system.name, seed) for source in b.sources for t in b.targets
          for system in systems for seed in b.seeds},
-        key=lambda k: -b.system(k[2]).pretrain_steps * (8 if "maseil" in k[2] else 1),
+        key=lambda k: -b.system(k[2]).pretrain_steps * (8 if b.system(k[2]).is_maseil else 1),
     )  # fmt: skip
     print(f"[bench] pretrain: {len(pre_keys)} runs", flush=True)
     pre = dict(zip(pre_keys, run_parallel(b, [
@@ -740,9 +729,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     overrides = {}
     for text in a.steps:
         name, _, counts = text.partition("=")
-        if name not in SYSTEMS or counts.count(",") != 1:
+        parts = counts.split(",")
+        if name not in SYSTEMS or len(parts) != 2 or not all(x.strip().isdigit() for x in parts):
             raise SystemExit(f"--steps: expected SYSTEM=PRETRAIN,FINETUNE with SYSTEM in {tuple(SYSTEMS)}, got {text!r}")
-        overrides[name] = tuple(int(x) for x in counts.split(","))
+        overrides[name] = tuple(int(x) for x in parts)
     kwargs["step_overrides"] = overrides
     return run_benchmark(BenchmarkSettings(**{k: v for k, v in kwargs.items() if k in d}))
 

@@ -193,21 +193,26 @@ def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
     return finish_stage(stage, {**train, **demos, "wall_s": time.perf_counter() - start})
 
 
+def run_lerobot_train(stage: Path, args: Sequence[str], steps: int, batch_size: int, seed: int, threads: int,
+                      log_name: str = "train.log") -> dict:  # fmt: skip
+    """`lerobot-train <args>` into `stage/run` for `steps` steps, saving once at the end: its checkpoint, wall
+    time and last logged loss parts. An interrupted earlier run of the stage is removed and started again."""
+    run_dir = stage / "run"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    full = [str(BIN / "lerobot-train"), *args, f"--output_dir={run_dir}", f"--steps={steps}", f"--batch_size={batch_size}",
+            f"--save_freq={steps}", f"--log_freq={max(1, steps // 10)}", f"--seed={seed}", "--num_workers=1"]  # fmt: skip
+    wall = run_cli(full, stage / log_name, threads)
+    return {"checkpoint": str(run_dir / "checkpoints" / "last" / "pretrained_model"), "steps": steps,
+            "batch_size": batch_size, "wall_s": wall, "last_log": last_train_log(stage / log_name)}  # fmt: skip
+
+
 def stage_train(s: ProtocolSettings, root: Path, data: dict) -> dict:
     stage = root / "train"
     if (result := stage_result(stage)) is not None:
         return result
-    run_dir = stage / "run"
-    if run_dir.exists():  # an interrupted earlier run of this stage: start it again
-        shutil.rmtree(run_dir)
-    args = [str(BIN / "lerobot-train"), f"--config_path={s.train_config}", f"--dataset.root={data['train']}",
-            f"--output_dir={run_dir}", f"--steps={s.train_steps}", f"--batch_size={s.batch_size}",
-            f"--save_freq={s.train_steps}", f"--log_freq={max(1, s.train_steps // 10)}", f"--seed={s.seed}",
-            "--num_workers=1", *s.policy_overrides]  # fmt: skip
-    wall = run_cli(args, stage / "train.log", s.threads)
-    checkpoint = run_dir / "checkpoints" / "last" / "pretrained_model"
-    return finish_stage(stage, {"checkpoint": str(checkpoint), "steps": s.train_steps, "batch_size": s.batch_size,
-                           "wall_s": wall, "last_log": last_train_log(stage / "train.log")})  # fmt: skip
+    args = [f"--config_path={s.train_config}", f"--dataset.root={data['train']}", *s.policy_overrides]
+    return finish_stage(stage, run_lerobot_train(stage, args, s.train_steps, s.batch_size, s.seed, s.threads))
 
 
 def last_train_log(log: Path) -> dict[str, float]:

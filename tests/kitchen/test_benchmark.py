@@ -36,7 +36,7 @@ def test_calibration_rejects_bad_input(bad):
 @pytest.mark.parametrize(
     ("field", "value"),
     [("sources", ("video",)), ("systems", ("gpt",)), ("targets", ()), ("adapt_demos", 11), ("jobs", 0),
-     ("target_episodes", 5)],
+     ("target_episodes", 5), ("step_overrides", {"bc": (10, 0)}), ("step_overrides", {"act": (0, 5)})],
 )  # fmt: skip
 def test_invalid_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
