@@ -23,7 +23,6 @@ from pathlib import Path
 
 import torch
 from torch import Tensor, nn
-from torch.nn.utils.rnn import pack_padded_sequence
 
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
@@ -174,9 +173,12 @@ class Maseil(nn.Module):
 
     def embed(self, segments: Segments) -> Tensor:
         """h_j: the last LSTM state of each segment, projected to the PCOC embedding, (S, embedding_dim)."""
-        packed = pack_padded_sequence(segments.values, segments.lengths.cpu(), batch_first=True, enforce_sorted=False)
-        _, (hidden, _) = self.lstm(packed)
-        return self.projection(hidden[-1])
+        # Padded, not packed: the LSTM is causal, so the output at a segment's last step never sees its padding,
+        # and on CPU the packed LSTM's backward zero-fills a full (sum(lengths), 4H) gradient per step (measured
+        # 1.6x slower for a whole kitchen training step, batch 8 x 250 steps, one thread).
+        outputs, _ = self.lstm(segments.values)  # (S, L, hidden)
+        last = outputs[torch.arange(outputs.shape[0], device=outputs.device), segments.lengths - 1]
+        return self.projection(last)
 
     def skill_log_posterior(self, segments: Segments) -> Tensor:
         """log q(z | h_j) for every segment and skill, (S, N), from PCOC's prior statistics."""

@@ -162,6 +162,27 @@ def test_gather_segments_matches_a_simple_reference(seed):
     torch.testing.assert_close(values.grad, mask[..., None].float().expand_as(values))
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_segment_embedding_is_the_last_state_of_each_segment_alone(seed):
+    """embed runs the LSTM on the padded batch: each segment's embedding must be what the LSTM gives that
+    segment run on its own (so padding never leaks in), values and gradients."""
+    from lerobot_maseil.policy.modeling_maseil import Segments
+
+    model = make_policy(seed).model
+    g = torch.Generator().manual_seed(seed)
+    lengths = torch.tensor([7, 1, 12, 3])
+    longest = int(lengths.max())
+    mask = torch.arange(longest)[None] < lengths[:, None]
+    values = (torch.randn(4, longest, model.config.hierarchy_input_dim, generator=g) * mask[..., None]).requires_grad_()
+    segments = Segments(values, mask, lengths, torch.zeros(4, dtype=torch.long), torch.zeros(4, dtype=torch.long))
+    batched = model.embed(segments)
+    alone = torch.cat([model.projection(model.lstm(values[j : j + 1, :n])[1][0][-1]) for j, n in enumerate(lengths.tolist())])
+    torch.testing.assert_close(batched, alone)
+    grad_batched = torch.autograd.grad(batched.square().sum(), values)[0]
+    grad_alone = torch.autograd.grad(alone.square().sum(), values)[0]
+    torch.testing.assert_close(grad_batched, grad_alone)
+
+
 @pytest.mark.parametrize("rule", ["filtered", "map_drop", "k_segments"])
 def test_other_segmentation_rules_train(rule):
     policy = make_policy(segmentation_rule=rule, k_segments=3, map_drop_zeta=3)
