@@ -288,8 +288,9 @@ def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask
     log_belief = torch.full((batch, runs), LOG_ZERO, dtype=log_predictive.dtype, device=log_predictive.device)
     log_belief[:, 0] = 0.0
     nlls, beliefs, posteriors = [], [], []
-    for t in range(steps):
-        joint = log_predictive[:, t] + log_belief  # log p(y_t, r_t | y_{1:t-1}), (B, R)
+    # unbind, not log_predictive[:, t]: the backward of T slices would write T zero-filled (B, T, R) gradients.
+    for t, ll_t in enumerate(log_predictive.unbind(1)):
+        joint = ll_t + log_belief  # log p(y_t, r_t | y_{1:t-1}), (B, R)
         log_evidence = torch.logsumexp(joint, -1)  # log p(y_t | y_{1:t-1}), (B,)
         log_posterior = joint - log_evidence[:, None]
         beliefs.append(log_belief)

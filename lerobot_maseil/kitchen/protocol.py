@@ -245,7 +245,10 @@ def run_kitchen_eval(stage: Path, checkpoint: str, policy_args: Sequence[str], t
     args = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", *policy_args,
             "--env.type=franka_kitchen", f"--env.task_order={target}", f"--env.init_state={init_state}",
             f"--env.episode_length={episode_length}", f"--eval.n_episodes={n_episodes}",
-            f"--eval.batch_size={min(batch_size, n_episodes)}", f"--seed={seed}", f"--output_dir={run_dir}"]  # fmt: skip
+            f"--eval.batch_size={min(batch_size, n_episodes)}", f"--seed={seed}", f"--output_dir={run_dir}",
+            # One process: LeRobot's default async vector env starts a worker per episode, which on 2 cores took
+            # 75 s for 10 x 280 steps of BC against 22 s in process (same scores: each env keeps its seed).
+            "--eval.use_async_envs=false"]  # fmt: skip
     wall = run_cli(args, stage / "eval.log", threads)
     info = json.loads((run_dir / "eval_info.json").read_text())
     scores = [float(x) for x in info["per_task"][0]["metrics"]["sum_rewards"]]
