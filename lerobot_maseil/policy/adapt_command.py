@@ -78,8 +78,11 @@ def load_trained(policy_path: str | Path, **overrides):
     return policy, preprocessor, postprocessor
 
 
-def read_episodes(dataset_root: str | Path, episodes: Sequence[int], repo_id: str | None = None) -> list[dict[str, torch.Tensor]]:
-    """The raw (unnormalised) state, environment state and action of each episode, in the given order."""
+def read_episodes(
+    dataset_root: str | Path, episodes: Sequence[int], repo_id: str | None = None, extra_columns: Sequence[str] = ()
+) -> list[dict[str, torch.Tensor]]:
+    """The raw (unnormalised) state, environment state and action of each episode, in the given order, and
+    any `extra_columns` (as stored)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
     root = Path(dataset_root)
@@ -99,9 +102,13 @@ def read_episodes(dataset_root: str | Path, episodes: Sequence[int], repo_id: st
     for key in (OBS_STATE, OBS_ENV_STATE, ACTION):
         if key not in data.column_names:
             raise ValueError(f"--dataset.root={root}: no {key!r} column (MASEIL needs state, environment state, action)")
+    for key in extra_columns:
+        if key not in data.column_names:
+            raise ValueError(f"--dataset.root={root}: no {key!r} column")
     columns = data.with_format("numpy")
     index = np.asarray(columns["episode_index"])
     arrays = {key: np.stack(columns[key]).astype(np.float32) for key in (OBS_STATE, OBS_ENV_STATE, ACTION)}
+    arrays |= {key: np.stack(columns[key]).reshape(len(index), -1)[:, 0] for key in extra_columns}
     return [{key: torch.from_numpy(arrays[key][index == e]) for key in arrays} for e in episodes]
 
 
@@ -113,24 +120,38 @@ def adapt_checkpoint(
     *,
     overwrite: bool = False,
     repo_id: str | None = None,
+    changepoints_column: str | None = None,
     **overrides,
 ) -> AdaptResult:
-    """Load, adapt on `episodes` of `dataset_root`, write the adapted checkpoint to `output_dir` (atomically)."""
+    """Load, adapt on `episodes` of `dataset_root`, write the adapted checkpoint to `output_dir` (atomically).
+
+    changepoints_column: cut the demos at this boolean column's true boundaries (`true_boundaries`, as the
+    segmentation F1 scores them) instead of the segmenter: a diagnostic of what segmentation costs, e.g.
+    the kitchen's ground-truth `subtask_boundary`; the few-shot method itself never reads labels."""
     out = Path(output_dir)
     if out.exists() and not overwrite:
         raise FileExistsError(f"--output_dir={out} already exists; pass --overwrite to replace it")
     policy, preprocessor, postprocessor = load_trained(policy_path, **overrides)
-    raw = read_episodes(dataset_root, episodes, repo_id)
+    raw = read_episodes(dataset_root, episodes, repo_id, [changepoints_column] if changepoints_column else [])
     shortest = max(2, policy.config.min_segment_length)
     short = {e: len(d[ACTION]) for e, d in zip(episodes, raw) if len(d[ACTION]) < shortest}
     if short:
         raise ValueError(f"--episodes: episodes {short} (episode: length) are shorter than {shortest} steps")
+    changepoints = None
+    if changepoints_column:
+        from lerobot_maseil.segment_dataset import true_boundaries
+
+        changepoints = []
+        for d in raw:
+            flags = torch.zeros(len(d[ACTION]), dtype=torch.bool)
+            flags[true_boundaries(d.pop(changepoints_column))] = True
+            changepoints.append(flags)
     demos = [preprocessor(dict(d)) for d in raw]  # normalised as at training time, on the policy's device
     observations = [{k: d[k] for k in (OBS_STATE, OBS_ENV_STATE)} for d in demos]
     actions = [d[ACTION] for d in demos]
 
     start = time.perf_counter()
-    plan = adapt(policy, observations, actions)
+    plan = adapt(policy, observations, actions, changepoints)
     if plan.skills.is_cuda:
         torch.cuda.synchronize()
     wall_time = time.perf_counter() - start
@@ -146,6 +167,7 @@ def adapt_checkpoint(
         "head_conditioning": policy.config.head_conditioning,
         "switching": policy.config.switching,
         "segmentation": {k: getattr(policy.config, k) for k in SEGMENTATION_OVERRIDES},
+        "changepoints_column": changepoints_column,
         "plan_skills": plan.skills.tolist(),
         "plan_r_max": plan.r_max.tolist(),
     }
@@ -186,10 +208,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--policy.changepoint_threshold", dest="changepoint_threshold", type=float, default=None)
     parser.add_argument("--policy.min_segment_length", dest="min_segment_length", type=int, default=None)
     parser.add_argument("--policy.map_drop_zeta", dest="map_drop_zeta", type=int, default=None)
+    parser.add_argument("--changepoints_column", default=None,
+                        help="diagnostic: cut the demos at this boolean column (e.g. subtask_boundary) instead of "
+                             "the segmenter, to measure what segmentation costs")  # fmt: skip
     args = parser.parse_args(argv)
     overrides = {k: getattr(args, k) for k in CONFIG_OVERRIDES}
     result = adapt_checkpoint(args.policy_path, args.dataset_root, args.episodes, args.output_dir,
-                              overwrite=args.overwrite, repo_id=args.repo_id, **overrides)  # fmt: skip
+                              overwrite=args.overwrite, repo_id=args.repo_id,
+                              changepoints_column=args.changepoints_column, **overrides)  # fmt: skip
     print(f"plan: skills {result.plan.skills.tolist()}, r_max {result.plan.r_max.tolist()}")
     print(f"adaptation wall time: {result.wall_time_s:.3f} s on {sum(result.episode_lengths)} steps "
           f"({len(result.episode_lengths)} demos)")  # fmt: skip

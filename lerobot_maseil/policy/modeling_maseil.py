@@ -478,8 +478,28 @@ def _aligned_plan_step(model: Maseil, state: Tensor, env_state: Tensor, mask: Te
     return torch.where(match >= 0, step_of_reference, torch.full_like(match, -1))
 
 
+def _given_changepoints(changepoints: Tensor | list[Tensor], mask: Tensor) -> Tensor:
+    """Pad 1-10 per-demo changepoint flags (T_i,) bool into (B, T) like `_demo_batch`, checking their lengths."""
+    flags = [changepoints] if isinstance(changepoints, Tensor) else list(changepoints)
+    lengths = mask.sum(-1).tolist()
+    if len(flags) != len(lengths):
+        raise ValueError(f"changepoints: expected one (T,) bool tensor per demo ({len(lengths)}), got {len(flags)}")
+    out = torch.zeros_like(mask)
+    for i, (f, n) in enumerate(zip(flags, lengths, strict=True)):
+        if f.dtype != torch.bool or f.shape != (n,):
+            raise ValueError(f"changepoints[{i}]: expected a ({n},) bool tensor (demo {i}'s length), got "
+                             f"{tuple(f.shape)} {f.dtype}")  # fmt: skip
+        out[i, :n] = f.to(mask.device)
+    return out
+
+
 @torch.no_grad()
-def adapt(policy: MaseilPolicy, observations: Demo | list[Demo], actions: Tensor | list[Tensor]) -> SkillPlan:
+def adapt(
+    policy: MaseilPolicy,
+    observations: Demo | list[Demo],
+    actions: Tensor | list[Tensor],
+    changepoints: Tensor | list[Tensor] | None = None,
+) -> SkillPlan:
     """Few-shot adaptation to 1-10 demos, in the policy's normalised space (the preprocessor's output).
 
     observations: {observation.state: (T, ds), observation.environment_state: (T, de)} and actions (T, da),
@@ -493,14 +513,21 @@ def adapt(policy: MaseilPolicy, observations: Demo | list[Demo], actions: Tensor
     the demos of the steps aligned with step k. Each step's head is the prior of its skill conditioned by one
     conjugate update Lambda = Lambda0 + Phi^T Phi, Q = Q0 + Phi^T A over the demo steps
     `config.head_conditioning` assigns to it.
+
+    changepoints: (T,) bool per demo (True where a segment starts) to cut the demos with instead of the
+    segmenter; a diagnostic (e.g. the kitchen's ground-truth subtask boundaries, to measure what segmentation
+    costs), not the few-shot method, which never sees labels.
     """
     model, cfg = policy.model, policy.config
     policy.eval()
     state, env_state, action, mask = _demo_batch(observations, actions)
     n_demos = state.shape[0]
-    ll = model.segmenter.log_predictive(model.segmenter_inputs(state, env_state), action, mask)
-    filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
-    changepoints = model.segment(ll, filtered, mask)
+    if changepoints is None:
+        ll = model.segmenter.log_predictive(model.segmenter_inputs(state, env_state), action, mask)
+        filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
+        changepoints = model.segment(ll, filtered, mask)
+    else:
+        changepoints = _given_changepoints(changepoints, mask)
     segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
     skills = model.skill_log_posterior(hier).argmax(-1)  # MAP skill of each segment, (S,)
     n_segments = skills.shape[0]

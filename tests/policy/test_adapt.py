@@ -366,3 +366,54 @@ def test_adaptation_can_cut_the_demos_into_a_known_number_of_subtasks(tmp_path, 
     assert min(record["plan_r_max"]) >= 5
     with pytest.raises(ValueError, match="segmentation_rule"):
         adapt_checkpoint(checkpoint, root, [1], tmp_path / "bad", segmentation_rule="magic")
+
+
+def test_given_changepoints_replace_the_segmenter():
+    """The diagnostic path: cutting at the segmenter's own changepoints gives its plan exactly, and cutting
+    at other steps gives those segments (r_max = their lengths, heads conditioned on them)."""
+    policy = make_policy(head_conditioning="segment")
+    demos = [make_demo(seed, length) for seed, length in ((1, 24), (2, 30))]
+    obs, acts = [o for o, _ in demos], [a for _, a in demos]
+    own = []
+    for o, a in demos:
+        flags = torch.zeros(len(a), dtype=torch.bool)
+        flags[[s for s, _, _ in reference_segments(policy, o, a)][1:]] = True
+        own.append(flags)
+    expected, given = adapt(policy, obs, acts), adapt(policy, obs, acts, own)
+    for name in SkillPlan.__dataclass_fields__:
+        torch.testing.assert_close(getattr(given, name), getattr(expected, name))
+
+    cuts = torch.zeros(24, dtype=torch.bool)
+    cuts[[5, 17]] = True
+    plan = adapt(policy, obs[0], acts[0], cuts)
+    assert plan.r_max.tolist() == [5, 12, 7]
+    stats = conditioned(policy, int(plan.skills[1]), [(obs[0], acts[0], 5, 17)])
+    torch.testing.assert_close(plan.natural_mean[1], stats.natural_mean, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match=r"changepoints\[0\]: expected a \(24,\) bool"):
+        adapt(policy, obs[0], acts[0], cuts[:20])
+    with pytest.raises(ValueError, match="one \\(T,\\) bool tensor per demo"):
+        adapt(policy, obs, acts, [cuts])
+
+
+def test_adapt_checkpoint_can_cut_at_a_dataset_column(tmp_path, kitchen_like):
+    """--changepoints_column=subtask_boundary: the plan's segments end where the ground truth credits each
+    subtask (an episode built to finish the microwave at frame 30 and the kettle at frame 70)."""
+    from lerobot_maseil.kitchen.dataset import write_kitchen_dataset
+    from lerobot_maseil.kitchen.tasks import SUBTASK_GOALS, SUBTASK_STATE_INDICES, KitchenEpisode
+
+    _, checkpoint, _, _ = kitchen_like
+    rng = np.random.default_rng(1)
+    states = rng.normal(0, 0.01, (120, 30)).astype(np.float32)
+    for name, frame in (("microwave", 30), ("kettle", 70)):
+        states[frame:, list(SUBTASK_STATE_INDICES[name])] = SUBTASK_GOALS[name]
+    episode = KitchenEpisode(states, rng.uniform(-1, 1, (120, 9)).astype(np.float32),
+                             ("microwave", "kettle", "light switch", "slide cabinet"), "scripted")  # fmt: skip
+    root = write_kitchen_dataset([episode], tmp_path / "ds", "local/ds")
+    out = tmp_path / "oracle"
+    main([f"--policy.path={checkpoint}", f"--dataset.root={root}", "--episodes=0", f"--output_dir={out}",
+          "--changepoints_column=subtask_boundary"])  # fmt: skip
+    record = json.loads((out / "adaptation.json").read_text())
+    assert record["changepoints_column"] == "subtask_boundary"
+    assert record["plan_r_max"] == [30, 40, 50]
+    with pytest.raises(ValueError, match="no 'nope' column"):
+        adapt_checkpoint(checkpoint, root, [0], tmp_path / "bad", changepoints_column="nope")
