@@ -15,6 +15,9 @@ For every data source (human demos, scripted expert), target order (MBLS, MKSH, 
                MASEIL: `lerobot-maseil-adapt` (segmentation + classification + conjugate updates, no gradient).
     evaluate   `lerobot-eval --env.type=franka_kitchen` of the adapted policy, `n_eval_episodes` x
                `episode_length` steps; MASEIL once per switching rule.
+    diagnose   MASEIL only: the same checkpoint adapted to the same demos cut at their ground-truth subtask
+               boundaries instead of by the E-step, and evaluated with fixed switching: what segmentation
+               costs (a diagnostic that reads labels, never a row of the score table).
     measure    (one at a time, nothing else running) select_action latency on CPU; for the Bayesian
                systems, the action predictive's calibration on the held-out target demos (teacher-forced
                along each demo with the plan's fixed schedule) and the adaptation time of a 5,000-step demo.
@@ -245,15 +248,7 @@ def stage_adapt(b: BenchmarkSettings, root: Path, target: dict, system: System, 
     if (result := stage_result(stage)) is not None:
         return result
     if system.is_maseil:
-        out = stage / "checkpoint"
-        episodes = ",".join(str(i) for i in range(b.adapt_demos))
-        wall = run_cli([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={pretrained['checkpoint']}",
-                        f"--dataset.root={target['adapt']}", f"--episodes={episodes}", f"--output_dir={out}",
-                        "--overwrite"], stage / "adapt.log", threads=1)  # fmt: skip
-        record = json.loads((out / "adaptation.json").read_text())
-        return finish_stage(stage, {"checkpoint": str(out), "kind": "conjugate", "cli_wall_s": wall,
-                                    "adapt_s": record["adaptation_wall_time_s"], "plan_skills": record["plan_skills"],
-                                    "plan_r_max": record["plan_r_max"]})  # fmt: skip
+        return maseil_adapt(b, stage, target, pretrained)
     args = [f"--policy.path={pretrained['checkpoint']}", "--policy.device=cpu", "--policy.push_to_hub=false",
             f"--dataset.repo_id=local/{Path(target['adapt']).name}", f"--dataset.root={target['adapt']}",
             "--wandb.enable=false"]  # fmt: skip
@@ -262,9 +257,32 @@ def stage_adapt(b: BenchmarkSettings, root: Path, target: dict, system: System, 
                                 "adapt_s": run["wall_s"], "last_log": run["last_log"]})  # fmt: skip
 
 
+def maseil_adapt(b: BenchmarkSettings, stage: Path, target: dict, pretrained: dict, extra_args: Sequence[str] = ()) -> dict:
+    """`lerobot-maseil-adapt` on the adaptation demos into `stage/checkpoint`."""
+    out = stage / "checkpoint"
+    episodes = ",".join(str(i) for i in range(b.adapt_demos))
+    wall = run_cli([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={pretrained['checkpoint']}",
+                    f"--dataset.root={target['adapt']}", f"--episodes={episodes}", f"--output_dir={out}", "--overwrite",
+                    *extra_args], stage / "adapt.log", threads=1)  # fmt: skip
+    record = json.loads((out / "adaptation.json").read_text())
+    return finish_stage(stage, {"checkpoint": str(out), "kind": "conjugate", "cli_wall_s": wall,
+                                "adapt_s": record["adaptation_wall_time_s"], "plan_skills": record["plan_skills"],
+                                "plan_r_max": record["plan_r_max"]})  # fmt: skip
+
+
+def stage_oracle(b: BenchmarkSettings, root: Path, source: str, target: str, demos: dict, pretrained: dict,
+                 seed: int) -> dict:  # fmt: skip
+    """Diagnosis of what segmentation costs: the same MASEIL checkpoint adapted to the same demos cut at their
+    ground-truth subtask boundaries (`--changepoints_column=subtask_boundary`) instead of by the E-step, then
+    evaluated with fixed switching. Not a system of the table: it reads labels at test time."""
+    stage = root / "adapt_oracle"
+    adapted = stage_result(stage) or maseil_adapt(b, stage, demos, pretrained, ["--changepoints_column=subtask_boundary"])
+    return {"adapt": adapted, "eval": stage_evaluate(b, root, source, target, adapted, seed, "fixed", "eval_oracle_fixed")}
+
+
 def stage_evaluate(b: BenchmarkSettings, root: Path, source: str, target: str, adapted: dict, seed: int,
-                   switching: str | None) -> dict:  # fmt: skip
-    stage = root / f"eval_{switching or 'policy'}"
+                   switching: str | None, name: str | None = None) -> dict:  # fmt: skip
+    stage = root / (name or f"eval_{switching or 'policy'}")
     if (result := stage_result(stage)) is not None:
         return result
     policy_args = switching_args(switching, ProtocolSettings().closed_loop_args) if switching else []
@@ -452,6 +470,14 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
     print(f"[bench] adapt + lerobot-eval: {len(cells)} cells", flush=True)
     results = dict(zip(cells, run_parallel(b, [lambda c=c: adapt_and_evaluate(*c) for c in cells])))
 
+    oracle_cells = [c for c in cells if c[2].name == "maseil"]
+    print(f"[bench] diagnosis, MASEIL adapted at the ground-truth subtask boundaries: {len(oracle_cells)} cells", flush=True)
+    oracle = run_parallel(b, [lambda c=c: stage_oracle(b, cell_dir(b, *c), c[0], c[1], data[("target", c[0], c[1])],
+                                                       pre[(c[0], pretrain_set(c[0], c[1]), "maseil", c[3])], c[3])
+                              for c in oracle_cells])  # fmt: skip
+    for cell, r in zip(oracle_cells, oracle):
+        results[cell]["oracle"] = r
+
     segmentation = {}
     if "human" in b.sources and "maseil" in b.systems:
         seg_keys = [(t, rule) for t in b.targets for rule in SEGMENTATION_RULES]
@@ -524,17 +550,27 @@ def write_report(b: BenchmarkSettings, data: dict, results: dict, segmentation: 
 
 
 def stage_times(out: Path) -> dict:
-    """From the stage result files: their summed wall time, and the span from the first stage's start to the
-    last one's end (the run's wall time when its stages ran in one go, resumed or not)."""
-    walls, spans = 0.0, []
+    """From the stage result files: their summed wall time, and the time during which at least one stage
+    was running (the union of their intervals: the run's wall time without the gaps between invocations,
+    so a run resumed hours later is not charged for the pause)."""
+    walls, intervals = 0.0, []
     for path in out.rglob(RESULT):
         r = json.loads(path.read_text())
         wall = float(r.get("wall_s", r.get("cli_wall_s", r.get("adapt_s", 0.0))))
         walls += wall
         end = path.stat().st_mtime
-        spans.append((end - wall, end))
-    span = max(e for _, e in spans) - min(s for s, _ in spans) if spans else 0.0
-    return {"stage_job_s": walls, "stage_wall_s": span}
+        intervals.append((end - wall, end))
+    return {"stage_job_s": walls, "stage_wall_s": busy_time(intervals)}
+
+
+def busy_time(intervals: Sequence[tuple[float, float]]) -> float:
+    """Length of the union of (start, end) intervals."""
+    total, reach = 0.0, -math.inf
+    for start, end in sorted(intervals):
+        if end > reach:
+            total += end - max(start, reach)
+            reach = end
+    return total
 
 
 def update_readme(readme: Path, report_md: str) -> None:
@@ -590,6 +626,37 @@ def command_line(b: BenchmarkSettings) -> str:
     return "python -m lerobot_maseil.kitchen.benchmark " + " ".join(args)
 
 
+def diagnosis_lines(b: BenchmarkSettings, cells: dict) -> list[str]:
+    """MASEIL (fixed) adapted at the E-step's cuts vs at the ground-truth subtask boundaries, same checkpoints
+    and demos: the score gap is what segmentation costs; what is left below 4 is the rest of the pipeline."""
+    rows = {}
+    for key, r in cells.items():
+        if "oracle" not in r:
+            continue
+        source, target = key.split("/")[:2]
+        entry = rows.setdefault((source, target), {"moca": [], "truth": [], "moca_k": [], "truth_k": [],
+                                                   "moca_prefix": [], "truth_prefix": []})  # fmt: skip
+        for name, adapted, evaluated in (("moca", r["adapt"], r["eval"]["fixed"]), ("truth", r["oracle"]["adapt"], r["oracle"]["eval"])):
+            entry[name] += evaluated["scores"]
+            entry[f"{name}_k"].append(len(adapted["plan_skills"]))
+            entry[f"{name}_prefix"].append(evaluated["prefix_rates"])
+    if not rows:
+        return []
+    lines = ["", "Diagnosis: MASEIL (fixed switching) adapted to the same demos with the same checkpoints, cut by "
+             "its E-step (the method) or at the ground-truth subtask boundaries (reads labels: a diagnostic, not a "
+             "system). Score mean +- std over episodes and seeds; plan steps: mean over seeds; prefix rates as above:",
+             "", "| source | target | E-step cuts | plan steps | prefix | true cuts | plan steps | prefix |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for (source, target), e in rows.items():
+        cols = []
+        for name in ("moca", "truth"):
+            x = np.asarray(e[name])
+            prefix = " / ".join(f"{v:.0%}" for v in np.mean(e[f"{name}_prefix"], 0))
+            cols += [f"{x.mean():.2f} +- {x.std():.2f}", f"{np.mean(e[f'{name}_k']):.1f}", prefix]
+        lines.append(f"| {source} | {target} | " + " | ".join(cols) + " |")
+    return lines
+
+
 def markdown(b: BenchmarkSettings, report: dict, plots: list[str]) -> str:
     table, cells = report["scores"], report["cells"]
     lines = [
@@ -597,7 +664,8 @@ def markdown(b: BenchmarkSettings, report: dict, plots: list[str]) -> str:
         "",
         f"`{command_line(b)}`",
         "",
-        f"Wall time: {report['stage_wall_s'] / 60:.0f} min of stages run {b.jobs} at a time, 1 thread each, on this "
+        f"Wall time: {report['stage_wall_s'] / 60:.0f} min with stages running ({b.jobs} at a time, 1 thread each, "
+        "pauses between resumed invocations not counted) on this "
         f"machine (sum over stages: {report['stage_job_s'] / 60:.0f} min; the last invocation took "
         f"{report['wall_s'] / 60:.0f} min, resumed stages not counted).",
         "",
@@ -620,18 +688,24 @@ def markdown(b: BenchmarkSettings, report: dict, plots: list[str]) -> str:
         for row, targets in rows.items():
             vals = [" / ".join(f"{x:.0%}" for x in targets[t]["prefix_rates"]) if t in targets else "-" for t in b.targets]
             lines.append(f"| {source} | {row} | " + " | ".join(vals) + " |")
-    lines += ["", "Cost per system (pre-training and adaptation wall time: mean over runs, 1 thread each, "
+    lines += diagnosis_lines(b, cells)
+    lines += ["", "Cost per system (pre-training wall time: mean over runs of each seed, seeds in order; adaptation "
+              "wall time: mean over runs; 1 thread each, "
               f"{b.jobs} runs sharing the CPU; adaptation: MASEIL's segmentation + classification + conditioning as "
               "timed inside lerobot-maseil-adapt, the baselines' whole lerobot-train fine-tuning run, start-up "
               f"included; latency (one environment, CPU) and parameters: seed {b.seeds[0]}, mean over targets):", "",
-              "| system | pre-train steps x batch | pre-train wall | adaptation | adaptation wall (5 demos) | "
+              "| system | pre-train steps x batch | pre-train wall per seed | adaptation | adaptation wall (5 demos) | "
               f"adaptation of a {ADAPT_STREAM_STEPS}-step demo | select_action median / p99 / mean | parameters |",
               "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for name in b.systems:
         system = b.system(name)
         mine = [r for k, r in cells.items() if k.split("/")[2] == name]
         measured = [r["measure"] for r in mine if "measure" in r]
-        pre = np.mean([r["pretrain"]["wall_s"] for r in mine]) / 60
+        by_seed = {}
+        for k, r in cells.items():
+            if k.split("/")[2] == name:
+                by_seed.setdefault(k.split("/")[3], []).append(r["pretrain"]["wall_s"] / 60)
+        pre = " / ".join(f"{np.mean(v):.1f}" for _, v in sorted(by_seed.items(), key=lambda kv: int(kv[0][4:])))
         adapt_s = np.mean([r["adapt"]["adapt_s"] for r in mine])
         # Step counts as the stage results record them (what ran), not as the settings now say.
         steps = sorted({(r["pretrain"]["steps"], r["pretrain"]["batch_size"]) for r in mine})
@@ -642,7 +716,7 @@ def markdown(b: BenchmarkSettings, report: dict, plots: list[str]) -> str:
         lat = " / ".join(f"{np.mean([m['latency'][k] for m in measured]):.2f}" for k in ("median_ms", "p99_ms", "mean_ms"))
         lat = f"{lat} ms" if measured else "-"
         params = f"{np.mean([m['parameters'] for m in measured]) / 1e6:.2f}M" if measured else "-"
-        lines.append(f"| {name} | {', '.join(f'{n} x {bs}' for n, bs in steps)} | {pre:.1f} min | {how} | "
+        lines.append(f"| {name} | {', '.join(f'{n} x {bs}' for n, bs in steps)} | {pre} min | {how} | "
                      f"{adapt_s:.2f} s | {long_text} | {lat} | {params} |")  # fmt: skip
     calib = [(k, r["measure"]["calibration"]) for k, r in cells.items() if "calibration" in r.get("measure", {})]
     if calib:

@@ -7,6 +7,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import given
+from hypothesis import strategies as st
 
 from lerobot_maseil.kitchen import benchmark
 from lerobot_maseil.kitchen.benchmark import BenchmarkSettings, calibration_metrics
@@ -70,6 +72,12 @@ def test_a_tiny_benchmark_of_bc_and_maseil_writes_a_consistent_report(tmp_path, 
     assert 0 <= calibration["coverage_90"] <= 1 and calibration["demos"] == report["data"]["target/human/MBLS"]["n_target_demos"] - 2
     assert maseil["measure"]["long_demo_adaptation"]["steps"] == benchmark.ADAPT_STREAM_STEPS
     assert set(report["segmentation"]) == {f"MBLS/{rule}" for rule in benchmark.SEGMENTATION_RULES}
+    # Diagnosis: the MASEIL cell adapted again at the ground-truth boundaries of the same demos, and scored.
+    oracle = maseil["oracle"]
+    assert len(oracle["eval"]["scores"]) == 2 and oracle["eval"]["switching"] == "fixed"
+    assert "bc" not in {k.split("/")[2] for k, r in report["cells"].items() if "oracle" in r}
+    adapted = json.loads((out / "human/MBLS/maseil/seed0/adapt_oracle/checkpoint/adaptation.json").read_text())
+    assert adapted["changepoints_column"] == "subtask_boundary" and adapted["plan_r_max"] == oracle["adapt"]["plan_r_max"]
 
     saved = json.loads((results / "kitchen.json").read_text())
     assert saved["scores"] == json.loads(json.dumps(report["scores"]))
@@ -77,6 +85,7 @@ def test_a_tiny_benchmark_of_bc_and_maseil_writes_a_consistent_report(tmp_path, 
     row = scores["maseil (fixed)"]["MBLS"]
     assert f"| human | maseil (fixed) | {row['mean']:.2f} +- {row['std']:.2f}" in table
     assert "--systems bc,maseil" in table and "--steps maseil=2,0" in table
+    assert "| human | MBLS | " in table.split("Diagnosis:")[1]
     assert (results / "kitchen_scores.png").stat().st_size > 0 and (results / "kitchen_runlength_MBLS.png").is_file()
     # The adaptation split holds the first demos only, and no stage reads the held-out ones for training.
     split = report["data"]["target/human/MBLS"]
@@ -93,3 +102,10 @@ def test_readme_block_is_replaced_by_the_reports_command_and_table(tmp_path):
     assert "old numbers" not in text and text.startswith("intro\n") and text.endswith(f"{end}\noutro\n")
     assert "`python -m lerobot_maseil.kitchen.benchmark`\n\n| source | system | MBLS |\n|---|---|---|\n| human | bc | 1.00 |\n" in text
     assert "prose" not in text and "more" not in text
+
+
+@given(st.lists(st.tuples(st.integers(0, 40), st.integers(0, 10)), max_size=12))
+def test_busy_time_is_the_length_of_the_union_of_intervals(pairs):
+    intervals = [(float(s), float(s + n)) for s, n in pairs]
+    covered = {t for s, e in intervals for t in range(int(s), int(e))}  # unit cells [t, t + 1)
+    assert benchmark.busy_time(intervals) == len(covered)
