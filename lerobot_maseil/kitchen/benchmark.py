@@ -623,7 +623,7 @@ def command_line(b: BenchmarkSettings) -> str:
         if getattr(b, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(b, name)}")
     args += [f"--steps {k}={p},{f}" for k, (p, f) in b.step_overrides.items()]
-    return "python -m lerobot_maseil.kitchen.benchmark " + " ".join(args)
+    return " ".join(["python -m lerobot_maseil.kitchen.benchmark", *args])
 
 
 def diagnosis_lines(b: BenchmarkSettings, cells: dict) -> list[str]:
