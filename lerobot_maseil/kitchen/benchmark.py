@@ -276,7 +276,8 @@ def stage_oracle(b: BenchmarkSettings, root: Path, source: str, target: str, dem
     ground-truth subtask boundaries (`--changepoints_column=subtask_boundary`) instead of by the E-step, then
     evaluated with fixed switching. Not a system of the table: it reads labels at test time."""
     stage = root / "adapt_oracle"
-    adapted = stage_result(stage) or maseil_adapt(b, stage, demos, pretrained, ["--changepoints_column=subtask_boundary"])
+    if (adapted := stage_result(stage)) is None:
+        adapted = maseil_adapt(b, stage, demos, pretrained, ["--changepoints_column=subtask_boundary"])
     return {"adapt": adapted, "eval": stage_evaluate(b, root, source, target, adapted, seed, "fixed", "eval_oracle_fixed")}
 
 
@@ -473,7 +474,7 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
     oracle_cells = [c for c in cells if c[2].name == "maseil"]
     print(f"[bench] diagnosis, MASEIL adapted at the ground-truth subtask boundaries: {len(oracle_cells)} cells", flush=True)
     oracle = run_parallel(b, [lambda c=c: stage_oracle(b, cell_dir(b, *c), c[0], c[1], data[("target", c[0], c[1])],
-                                                       pre[(c[0], pretrain_set(c[0], c[1]), "maseil", c[3])], c[3])
+                                                       results[c]["pretrain"], c[3])
                               for c in oracle_cells])  # fmt: skip
     for cell, r in zip(oracle_cells, oracle):
         results[cell]["oracle"] = r

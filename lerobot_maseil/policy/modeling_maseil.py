@@ -174,8 +174,8 @@ class Maseil(nn.Module):
     def embed(self, segments: Segments) -> Tensor:
         """h_j: the last LSTM state of each segment, projected to the PCOC embedding, (S, embedding_dim)."""
         # Padded, not packed: the LSTM is causal, so the output at a segment's last step never sees its padding,
-        # and on CPU the packed LSTM's backward zero-fills a full (sum(lengths), 4H) gradient per step (measured
-        # 1.6x slower for a whole kitchen training step, batch 8 x 250 steps, one thread).
+        # and on CPU the packed LSTM's backward zero-fills a full (sum(lengths), 4H) gradient per step (measured,
+        # batch 8 x 250 steps, one thread: 0.91 -> 0.70-0.80 s per training step on kitchen windows).
         outputs, _ = self.lstm(segments.values)  # (S, L, hidden)
         last = outputs[torch.arange(outputs.shape[0], device=outputs.device), segments.lengths - 1]
         return self.projection(last)
