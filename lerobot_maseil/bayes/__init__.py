@@ -13,6 +13,7 @@ from .segmentation import (
     k_segment_changepoints,
     map_drop_changepoints,
     smoothed_changepoints,
+    split_long_segments,
 )
 
 __all__ = [
@@ -37,4 +38,5 @@ __all__ = [
     "score_heads",
     "segment_log_evidence",
     "smoothed_changepoints",
+    "split_long_segments",
 ]

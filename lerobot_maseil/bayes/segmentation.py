@@ -8,6 +8,8 @@ A changepoint at t means a new segment starts at step t (t >= 1; step 0 always s
   least `min_segment_length` apart (and from either end).
 - `k_segment_changepoints`: the exact MAP segmentation into exactly K segments (dynamic programme over
   the closed-form segment evidences), for when the number of skills in a demo is known.
+
+`split_long_segments` refines any of them into pieces of bounded length (test-time execution, not segmentation).
 """
 
 from __future__ import annotations
@@ -177,6 +179,39 @@ def boundary_score(predicted: Sequence[int], true: Sequence[int], tolerance: int
             used_true.add(j)
     tp = len(used_pred)
     return BoundaryScore(tp, len(predicted) - tp, len(true) - tp)
+
+
+def segment_positions(changepoints: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """(offset of each step within its segment, length of that segment), each (B, T) long, for changepoints
+    (B, T) bool and a prefix mask (B, T) of real steps (0 at padded steps' lengths is not promised)."""
+    batch, steps = changepoints.shape
+    t = torch.arange(steps, device=changepoints.device).expand(batch, steps)
+    starts = (changepoints | (t == 0)) & mask  # (B, T)
+    segment = (starts.long().cumsum(-1) - 1).clamp(min=0)  # segment index of each step within its window, (B, T)
+    position = t - torch.cummax(torch.where(starts, t, torch.zeros_like(t)), -1).values  # (B, T)
+    length = torch.zeros_like(segment).scatter_add_(1, segment, mask.long()).gather(1, segment)  # (B, T)
+    return position, length
+
+
+def split_long_segments(changepoints: Tensor, max_length: int, mask: Tensor | None = None) -> Tensor:
+    """Cut every segment longer than max_length into the fewest near-equal pieces of at most max_length steps.
+
+    changepoints: bool (B, T) as every rule here returns them; mask: (B, T) prefix of real steps. Returns the
+    refined bool (B, T): the given changepoints plus, inside a segment of L > max_length steps split into
+    n = ceil(L / max_length) pieces, one at each offset p where floor(p n / L) steps up.
+    """
+    if changepoints.dtype != torch.bool or changepoints.ndim != 2:
+        raise ValueError(f"changepoints: expected a bool (B, T) tensor, got {changepoints.dtype} {tuple(changepoints.shape)}")
+    if not isinstance(max_length, int) or max_length < 1:
+        raise ValueError(f"max_length: expected an integer >= 1, got {max_length!r}")
+    mask = check_prefix_mask("mask", mask, changepoints.shape)
+    if mask is None:
+        mask = torch.ones_like(changepoints)
+    position, length = segment_positions(changepoints, mask)
+    length = length.clamp(min=1)
+    pieces = (length + max_length - 1) // max_length  # (B, T)
+    new_piece = (position > 0) & (position * pieces // length > (position - 1) * pieces // length) & mask
+    return (changepoints & mask) | new_piece
 
 
 def changepoint_steps(changepoints: Tensor) -> list[list[int]]:

@@ -37,7 +37,8 @@ ADAPTATION_FILE = "adaptation.json"
 # task is often known, so `--policy.segmentation_rule=k_segments --policy.k_segments=4`), how the heads are
 # conditioned, how skills switch, and the device.
 SEGMENTATION_OVERRIDES = ("segmentation_rule", "k_segments", "changepoint_threshold", "min_segment_length", "map_drop_zeta")
-CONFIG_OVERRIDES = ("switching", "switch_threshold", "switch_timeout", "switch_features", "head_conditioning", "device",
+CONFIG_OVERRIDES = ("switching", "switch_threshold", "switch_timeout", "switch_features", "head_conditioning",
+                    "max_plan_step_length", "device",
                     *SEGMENTATION_OVERRIDES)  # fmt: skip
 
 
@@ -165,6 +166,7 @@ def adapt_checkpoint(
         "adaptation_wall_time_s": wall_time,
         "device": str(policy.config.device),
         "head_conditioning": policy.config.head_conditioning,
+        "max_plan_step_length": policy.config.max_plan_step_length,
         "switching": policy.config.switching,
         "segmentation": {k: getattr(policy.config, k) for k in SEGMENTATION_OVERRIDES},
         "changepoints_column": changepoints_column,
@@ -203,6 +205,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--policy.switch_timeout", dest="switch_timeout", type=float, default=None)
     parser.add_argument("--policy.switch_features", dest="switch_features", default=None)
     parser.add_argument("--policy.head_conditioning", dest="head_conditioning", default=None)
+    parser.add_argument("--policy.max_plan_step_length", dest="max_plan_step_length", type=int, default=None)
     parser.add_argument("--policy.segmentation_rule", dest="segmentation_rule", default=None)
     parser.add_argument("--policy.k_segments", dest="k_segments", type=int, default=None)
     parser.add_argument("--policy.changepoint_threshold", dest="changepoint_threshold", type=float, default=None)

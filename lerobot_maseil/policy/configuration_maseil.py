@@ -45,6 +45,10 @@ class MaseilConfig(PreTrainedConfig):
         primitive_features: What the primitive backbone sees, from the same choices. "all" (state, objects and
             goal) lets one head imitate every subtask, since the goal names the task; "robot+objects" leaves
             the subtask to the skill z.
+        primitive_phase: Give the primitive backbone one more input, the phase of each step in its skill
+            (offset in its segment / segment length in training, steps run / r_max at test time), so that one
+            conditioned linear head can act differently at the start and the end of a long skill (reach, grasp,
+            pull) instead of needing a segment per phase.
         n_object_dims: Number of leading entries of observation.environment_state that are object state
             (the rest is the goal); 21 for the kitchen datasets.
         segmenter_hidden_dims: Hidden sizes of the E-step MLP backbone.
@@ -59,6 +63,10 @@ class MaseilConfig(PreTrainedConfig):
         lstm_n_layers: Number of LSTM layers.
         embedding_dim: Size of the PCOC embedding the LSTM state is projected to.
         pcoc_init_std: Standard deviation of the initial PCOC class prototypes.
+        skill_information_weight: Weight w of an extra loss term w (log N - I(z; segment)), I = H(mean_j q_j) -
+            mean_j H(q_j) over the segments of a batch (0: the paper's NELBO alone). The NELBO's KL(q || Uniform)
+            pulls every q_j to uniform while the reconstruction rewards the best head for every segment: heads
+            collapse to one (measured: usage entropy 0-0.64 nats of log 7 on human demos).
         hazard: Prior changepoint probability per step lambda of MOCA.
         learn_hazard: Learn the hazard (its logit is a parameter) instead of keeping it fixed.
         max_run_length: Number R of run-length hypotheses of MOCA (the last one absorbs longer runs).
@@ -79,6 +87,11 @@ class MaseilConfig(PreTrainedConfig):
             share one conditioned head) or "aligned" (the first demo's segments make the plan; every demo is
             time-warped onto it by DTW and its steps condition the plan step they are aligned with, so that
             all demos count even when their segment counts differ).
+        max_plan_step_length: At adaptation, split every demo segment longer than this many steps into the
+            fewest near-equal pieces of at most that length (0: no split). Each piece becomes a plan step of the
+            whole segment's skill (PCOC classifies the segment, not the piece), with that skill's prior
+            conditioned on the piece's steps only, so one linear head has to cover a short stretch of the demo
+            instead of a whole subtask.
         switching: How `select_action` moves from one skill of the adapted plan to the next: "fixed" (the
             paper: skill k runs for exactly r_max_k steps, its demo segment's length) or "closed_loop" (switch
             as soon as the current normalised robot + object state is within `switch_threshold` of the end
@@ -117,6 +130,7 @@ class MaseilConfig(PreTrainedConfig):
     n_skills: int = 7
     segmenter_features: str = "robot+objects"
     primitive_features: str = "all"
+    primitive_phase: bool = False
     n_object_dims: int = 21
 
     # Architecture: backbones (MLP -> n_phi features for ALPaCA last layers).
@@ -132,6 +146,7 @@ class MaseilConfig(PreTrainedConfig):
     lstm_n_layers: int = 2
     embedding_dim: int = 16
     pcoc_init_std: float = 1.0
+    skill_information_weight: float = 0.0
 
     # E-step: MOCA run-length filter.
     hazard: float = 1.0 / 60.0
@@ -150,6 +165,7 @@ class MaseilConfig(PreTrainedConfig):
 
     # Test time: switching between the skills of the adapted plan.
     head_conditioning: str = "segment"
+    max_plan_step_length: int = 0
     switching: str = "fixed"
     switch_threshold: float = 0.3
     switch_timeout: float = 1.0
@@ -211,6 +227,8 @@ class MaseilConfig(PreTrainedConfig):
                     f"k_segments: {self.k_segments} segments of at most max_run_length = {self.max_run_length} "
                     f"steps cannot cover chunk_size = {self.chunk_size}"
                 )
+        if not isinstance(self.max_plan_step_length, int) or self.max_plan_step_length < 0:
+            raise ValueError(f"max_plan_step_length: expected an integer >= 0 (0: no split), got {self.max_plan_step_length!r}")
         if self.head_conditioning not in HEAD_CONDITIONING_RULES:
             raise ValueError(
                 f"head_conditioning: expected one of {HEAD_CONDITIONING_RULES}, got {self.head_conditioning!r}"
@@ -230,6 +248,8 @@ class MaseilConfig(PreTrainedConfig):
         for name in ("head_init_std", "pcoc_init_std"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}: expected > 0 (it breaks the symmetry between skills), got {getattr(self, name)}")
+        if not self.skill_information_weight >= 0:
+            raise ValueError(f"skill_information_weight: expected >= 0, got {self.skill_information_weight}")
         if self.optimizer_weight_decay < 0 or self.optimizer_grad_clip_norm < 0:
             raise ValueError("optimizer_weight_decay, optimizer_grad_clip_norm: expected >= 0")
 
@@ -282,7 +302,7 @@ class MaseilConfig(PreTrainedConfig):
 
     @property
     def primitive_input_dim(self) -> int:
-        return self.features_dim(self.primitive_features)
+        return self.features_dim(self.primitive_features) + int(self.primitive_phase)
 
     @property
     def hierarchy_input_dim(self) -> int:

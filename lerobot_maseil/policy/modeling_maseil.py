@@ -6,7 +6,8 @@ Training (`forward`) is Algorithm 1 of maths.md on one window per sample:
              the window is then segmented without gradients (smoother + the configured rule).
     M-step   segments gathered into a padded (S, L, ...) batch; every segment scored under every skill
              head in one `score_heads` call: log pi_a(segment_j | z), (S, N); q(z | h_j) from PCOC on the
-             LSTM embedding of the segment; NELBO_j = -sum_z q log pi_a + KL(q || Uniform(N)).
+             LSTM embedding of the segment; NELBO_j = -sum_z q log pi_a + KL(q || Uniform(N)); optionally
+             minus skill_information_weight x I(z; segment) of the batch, against skill collapse.
 
 Test time: `adapt` turns 1-10 demos into a `SkillPlan` (segments -> skill ids -> heads conditioned on their
 segments by conjugate update, r_max = segment length, end state of each segment), stored as buffers of the
@@ -60,8 +61,7 @@ def gather_segments(values: Tensor, changepoints: Tensor, mask: Tensor) -> Segme
     n_per_window = starts.sum(-1)  # (B,)
     offset = n_per_window.cumsum(0) - n_per_window  # first global segment id of each window, (B,)
     global_id = offset[:, None] + local_id  # (B, T)
-    start_step = torch.cummax(torch.where(starts, t, torch.zeros_like(t)), -1).values  # (B, T)
-    position = t - start_step  # offset of each step within its segment, (B, T)
+    position, _ = segmentation.segment_positions(changepoints, mask)  # offset of each step in its segment, (B, T)
     n_segments = int(n_per_window.sum())
     longest = int(position[mask].max()) + 1 if n_segments else 0
     seg_ids, positions = global_id[mask], position[mask]
@@ -115,9 +115,16 @@ class Maseil(nn.Module):
     def segmenter_inputs(self, state: Tensor, env_state: Tensor) -> Tensor:
         return self.select_features(self.config.segmenter_features, state, env_state)
 
-    def primitive_features(self, state: Tensor, env_state: Tensor) -> Tensor:
-        """phi of the primitive's backbone, (..., n_phi)."""
-        return self.primitive_backbone(self.select_features(self.config.primitive_features, state, env_state))
+    def primitive_features(self, state: Tensor, env_state: Tensor, phase: Tensor | None = None) -> Tensor:
+        """phi of the primitive's backbone, (..., n_phi); phase (...) in [0, 1]: how far into its skill each
+        step is, read only with `primitive_phase`."""
+        x = self.select_features(self.config.primitive_features, state, env_state)
+        if self.config.primitive_phase:
+            if phase is None or phase.shape != x.shape[:-1]:
+                got = None if phase is None else tuple(phase.shape)
+                raise ValueError(f"phase: primitive_phase needs one phase per step, shape {tuple(x.shape[:-1])}, got {got}")
+            x = torch.cat([x, phase[..., None].to(x.dtype)], -1)
+        return self.primitive_backbone(x)
 
     def hierarchy_inputs(self, state: Tensor, env_state: Tensor, action: Tensor) -> Tensor:
         """What the LSTM reads per step: robot state, object state and action; not the goal, which is constant
@@ -162,7 +169,8 @@ class Maseil(nn.Module):
     ) -> tuple[Segments, Tensor, Tensor, Segments]:
         """Cut the windows into segments: (segments, primitive features phi (S, L, n_phi), actions (S, L, da),
         the hierarchy's input segments). One gather of the concatenated per-step tensors."""
-        phi = self.primitive_features(state, env_state)  # (B, T, n_phi)
+        position, length = segmentation.segment_positions(changepoints, mask)  # (B, T) each
+        phi = self.primitive_features(state, env_state, position / length.clamp(min=1))  # (B, T, n_phi)
         hier_in = self.hierarchy_inputs(state, env_state, action)
         n_phi, n_y = phi.shape[-1], action.shape[-1]
         segments = gather_segments(torch.cat([phi, action, hier_in], -1), changepoints, mask)
@@ -209,14 +217,21 @@ class Maseil(nn.Module):
         reconstruction = -(q * log_lik).sum()
         kl = (q * (log_q + math.log(n_skills))).sum()
         loss = e_nll + (reconstruction + kl) / n_steps
+        # I(z; segment) = H(mean_j q_j) - mean_j H(q_j) over the batch's segments, in [0, log N]: high when the
+        # segments use many skills (no collapse) and each segment is sure of its own.
+        usage = q.mean(0)  # (N,)
+        usage_entropy = -(usage * usage.clamp_min(1e-12).log()).sum()
+        information = usage_entropy + (q * log_q).sum(-1).mean()
+        if self.config.skill_information_weight:
+            loss = loss + self.config.skill_information_weight * (math.log(n_skills) - information)
 
-        usage = q.mean(0).detach()
         info = {
             "e_nll": e_nll.item(),
             "reconstruction": (reconstruction / n_steps).item(),
             "kl": (kl / n_steps).item(),
             "segments_per_window": log_q.shape[0] / mask.shape[0],
-            "skill_usage_entropy": float(-(usage * usage.clamp_min(1e-12).log()).sum()),
+            "skill_usage_entropy": usage_entropy.item(),
+            "skill_information": information.item(),
         }
         return loss, info
 
@@ -398,9 +413,12 @@ class MaseilPolicy(PreTrainedPolicy):
         done = done & (skill < len(plan.skills) - 1)
         return skill + done.long(), torch.where(done, torch.zeros_like(steps), steps)
 
-    def _predictive(self, plan: SkillPlan, batch: dict[str, Tensor], skill: Tensor) -> tuple[Tensor, Tensor]:
-        """Predictive mean and variance of each environment's active conditioned head, each (B, da)."""
-        phi = self.model.primitive_features(batch[OBS_STATE], batch[OBS_ENV_STATE])  # (B, n_phi)
+    def _predictive(self, plan: SkillPlan, batch: dict[str, Tensor], skill: Tensor, steps: Tensor) -> tuple[Tensor, Tensor]:
+        """Predictive mean and variance of each environment's active conditioned head, each (B, da), `steps`
+        (B,) into it: its phase is steps / r_max as in training (position / segment length), held at 1 past
+        r_max (the last skill runs on, closed loop may time out later)."""
+        phase = (steps / plan.r_max[skill].clamp(min=1)).clamp(max=1.0)  # (B,)
+        phi = self.model.primitive_features(batch[OBS_STATE], batch[OBS_ENV_STATE], phase)  # (B, n_phi)
         stats = alpaca.Stats(plan.cov[skill], plan.natural_mean[skill])  # (B, n_phi, ...)
         return alpaca.predictive(stats, plan.noise_var[skill], phi)
 
@@ -416,8 +434,8 @@ class MaseilPolicy(PreTrainedPolicy):
         Does not advance the plan (select_action does)."""
         self.eval()
         plan = self._require_plan()
-        skill, _ = self._switch(plan, batch)
-        return self._predictive(plan, batch, skill)[0][:, None]
+        skill, steps = self._switch(plan, batch)
+        return self._predictive(plan, batch, skill, steps)[0][:, None]
 
     @torch.no_grad()
     def action_predictive(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
@@ -425,8 +443,8 @@ class MaseilPolicy(PreTrainedPolicy):
         Does not advance the plan (select_action does); for calibration of the Bayesian heads."""
         self.eval()
         plan = self._require_plan()
-        skill, _ = self._switch(plan, batch)
-        return self._predictive(plan, batch, skill)
+        skill, steps = self._switch(plan, batch)
+        return self._predictive(plan, batch, skill, steps)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
@@ -435,7 +453,7 @@ class MaseilPolicy(PreTrainedPolicy):
         self.eval()
         plan = self._require_plan()
         skill, steps = self._switch(plan, batch)
-        action, _ = self._predictive(plan, batch, skill)
+        action, _ = self._predictive(plan, batch, skill, steps)
         self._skill, self._steps = skill, steps + 1
         return action
 
@@ -504,7 +522,8 @@ def adapt(
 
     observations: {observation.state: (T, ds), observation.environment_state: (T, de)} and actions (T, da),
     or lists of those (one per demo, any lengths). All demos are segmented in one padded batch (E-step and
-    the configured rule), every segment is classified by PCOC (MAP skill). The plan: when all demos have the
+    the configured rule), every segment is classified by PCOC (MAP skill) and, with `max_plan_step_length`,
+    split into pieces of at most that length that keep its skill (each piece is then a "segment" below). The plan: when all demos have the
     same number K of segments, step k's skill is the majority over the demos of their k-th skill (ties: the
     first demo's), r_max_k the rounded mean of their k-th segment lengths and the end state the mean of their
     k-th end states; otherwise the first demo's segments. With `head_conditioning="aligned"` the plan is always
@@ -530,6 +549,15 @@ def adapt(
         changepoints = _given_changepoints(changepoints, mask)
     segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
     skills = model.skill_log_posterior(hier).argmax(-1)  # MAP skill of each segment, (S,)
+    if cfg.max_plan_step_length:
+        # Pieces of bounded length, each of its whole segment's skill: segments and pieces are both ordered
+        # by (demo, start), so a piece's segment is the last one starting at or before it.
+        horizon = mask.shape[1]
+        segment_key = segments.window * horizon + segments.start  # (S,)
+        changepoints = segmentation.split_long_segments(changepoints, cfg.max_plan_step_length, mask)
+        segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
+        parent = torch.searchsorted(segment_key, segments.window * horizon + segments.start, right=True) - 1
+        skills = skills[parent]
     n_segments = skills.shape[0]
     last = (segments.lengths - 1).clamp(min=0)
     end_state = hier.values[torch.arange(n_segments), last, : cfg.switch_state_dim]  # (S, ds + n_obj)

@@ -62,6 +62,38 @@ def test_smoothed_rule_keeps_changepoints_apart_and_above_threshold(probs, min_l
     assert all(probs[t] > threshold for t in steps)
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    data=st.data(),
+    lengths=st.lists(st.integers(1, 40), min_size=1, max_size=4),
+    max_length=st.integers(1, 12),
+)
+def test_split_long_segments_gives_the_fewest_near_equal_pieces_of_each_segment(data, lengths, max_length):
+    steps = max(lengths) + 3
+    changepoints = torch.zeros(len(lengths), steps, dtype=torch.bool)
+    mask = torch.arange(steps)[None, :] < torch.tensor(lengths)[:, None]
+    for b, n in enumerate(lengths):
+        cuts = data.draw(st.lists(st.integers(1, max(1, n - 1)), max_size=4, unique=True)) if n > 1 else []
+        changepoints[b, cuts] = True
+    changepoints[:, -1] = True  # past every window's end: must be dropped
+    refined = segmentation.split_long_segments(changepoints, max_length, mask)
+    for b, n in enumerate(lengths):
+        bounds = [0, *sorted(set(torch.nonzero(changepoints[b, :n])[:, 0].tolist()) - {0}), n]
+        expected = []
+        for start, end in zip(bounds, bounds[1:]):  # each segment on its own, in plain Python
+            size = end - start
+            pieces = -(-size // max_length)
+            expected += [start + -(-i * size // pieces) for i in range(pieces)]
+        assert segmentation.changepoint_steps(refined[b : b + 1])[0] == [t for t in expected if t > 0]
+        new_bounds = [*expected, n]
+        sizes = [e - s for s, e in zip(new_bounds, new_bounds[1:])]
+        assert max(sizes) <= max_length
+    with pytest.raises(ValueError, match="max_length"):
+        segmentation.split_long_segments(changepoints, 0, mask)
+    with pytest.raises(ValueError, match="changepoints"):
+        segmentation.split_long_segments(changepoints.float(), 3, mask)
+
+
 def test_map_drop_rule_places_the_changepoint_where_the_revealed_run_began():
     steps, runs = 30, 20
     # A filtered posterior whose MAP run length grows to 14, then falls to 2 at t = 16: the run began at 14.

@@ -395,6 +395,33 @@ def test_given_changepoints_replace_the_segmenter():
         adapt(policy, obs, acts, [cuts])
 
 
+def test_long_segments_become_pieces_that_keep_their_segments_skill():
+    """max_plan_step_length: each segment of the reference segmentation is split into near-equal pieces; a
+    piece's skill is its whole segment's MAP skill, its r_max its length, its head conditioned on it alone."""
+    policy = make_policy(head_conditioning="segment", max_plan_step_length=5)
+    obs, action = make_demo(1, 30)
+    ref = reference_segments(policy, obs, action)
+    pieces = []
+    for s, e, z in ref:
+        n = -(-(e - s) // 5)
+        bounds = [s + -(-i * (e - s) // n) for i in range(n)] + [e]
+        pieces += [(a, b, z) for a, b in zip(bounds, bounds[1:])]
+    plan = adapt(policy, obs, action)
+    assert plan.skills.tolist() == [z for _, _, z in pieces]
+    assert plan.r_max.tolist() == [b - a for a, b, _ in pieces] and max(plan.r_max.tolist()) <= 5
+    for k, (a, b, z) in enumerate(pieces):
+        stats = conditioned(policy, z, [(obs, action, a, b)])
+        torch.testing.assert_close(plan.natural_mean[k], stats.natural_mean, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(plan.cov[k], stats.cov, rtol=1e-4, atol=1e-4)
+    # pieces that already fit are left alone: the plan is the unsplit one
+    unsplit = adapt(make_policy(head_conditioning="segment"), obs, action)
+    same = adapt(make_policy(head_conditioning="segment", max_plan_step_length=30), obs, action)
+    for name in SkillPlan.__dataclass_fields__:
+        torch.testing.assert_close(getattr(same, name), getattr(unsplit, name))
+    with pytest.raises(ValueError, match="max_plan_step_length"):
+        make_policy(max_plan_step_length=-1)
+
+
 def test_adapt_checkpoint_can_cut_at_a_dataset_column(tmp_path, kitchen_like):
     """--changepoints_column=subtask_boundary: the plan's segments end where the ground truth credits each
     subtask (an episode built to finish the microwave at frame 30 and the kettle at frame 70)."""

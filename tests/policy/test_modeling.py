@@ -13,7 +13,7 @@ from lerobot_maseil.bayes import alpaca, moca, pcoc
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, adapt, gather_segments
 
 B, T, DS, DE, DA = 3, 24, 9, 51, 9
-LOG_KEYS = {"e_nll", "reconstruction", "kl", "segments_per_window", "skill_usage_entropy"}
+LOG_KEYS = {"e_nll", "reconstruction", "kl", "segments_per_window", "skill_usage_entropy", "skill_information"}
 
 
 def make_config(**overrides) -> MaseilConfig:
@@ -61,9 +61,11 @@ def test_forward_is_finite_logs_its_parts_and_reaches_every_parameter():
         assert any(n.startswith(f"model.{module}") for n, _ in policy.named_parameters()), module
 
 
-def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration():
-    """Recompute the M-step from its definition with a Python loop over segments and skills."""
-    policy = make_policy()
+@pytest.mark.parametrize("information_weight", [0.0, 0.7])
+def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration(information_weight):
+    """Recompute the M-step from its definition with a Python loop over segments and skills, and the optional
+    w (log N - I(z; segment)) term from the segments' q."""
+    policy = make_policy(skill_information_weight=information_weight)
     batch = make_batch(pad_from={0: 20})
     loss, info = policy.forward(batch)
     model = policy.model
@@ -76,7 +78,7 @@ def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration():
     n_steps = int(mask.sum())
     prior, pcoc_stats = model.primitive_prior(), model.pcoc()
     nelbo = 0.0
-    n_segments = 0
+    n_segments, qs = 0, []
     for b in range(B):
         length = int(mask[b].sum())
         cuts = [0] + [t for t in range(1, length) if changepoints[b, t]] + [length]
@@ -90,8 +92,16 @@ def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration():
             q = log_q.exp()
             nelbo = nelbo - (q * log_lik).sum() + (q * (log_q - math.log(1 / 3))).sum()
             n_segments += 1
+            qs.append(q)
     e_nll = filtered.nll.sum() / n_steps
-    torch.testing.assert_close(loss, e_nll + nelbo / n_steps, rtol=1e-4, atol=1e-4)
+    usage = torch.stack(qs).detach().mean(0)
+    entropy_of_usage = -sum(float(u) * math.log(float(u)) for u in usage)
+    mean_entropy = -sum(float((q * q.log()).sum().detach()) for q in qs) / len(qs)
+    information = entropy_of_usage - mean_entropy
+    assert info["skill_usage_entropy"] == pytest.approx(entropy_of_usage, rel=1e-5)
+    assert info["skill_information"] == pytest.approx(information, rel=1e-4, abs=1e-6)
+    expected = e_nll + nelbo / n_steps + information_weight * (math.log(3) - information)
+    torch.testing.assert_close(loss, expected, rtol=1e-4, atol=1e-4)
     assert info["segments_per_window"] == pytest.approx(n_segments / B)
     assert n_segments > B  # some window was actually cut, so the gathering is exercised
     assert info["e_nll"] == pytest.approx(float(e_nll.detach()), rel=1e-5)
@@ -220,20 +230,29 @@ def test_select_action_needs_a_plan():
         policy.select_action(obs)
 
 
-def test_adapt_then_select_action_runs_each_conditioned_skill_for_r_max_steps():
-    policy = make_policy(segmentation_rule="k_segments", k_segments=3)
+@pytest.mark.parametrize("phase", [False, True])
+def test_adapt_then_select_action_runs_each_conditioned_skill_for_r_max_steps(phase):
+    """With primitive_phase the backbone also reads how far into its skill a step is: offset / segment
+    length on the demo, steps run / r_max when acting (held at 1 once the last skill runs past its r_max)."""
+    policy = make_policy(segmentation_rule="k_segments", k_segments=3, primitive_phase=phase)
+    assert policy.model.primitive_backbone[0].in_features == DS + DE + int(phase)
     demo = make_batch(seed=3)
     observations = {OBS_STATE: demo[OBS_STATE][0], OBS_ENV_STATE: demo[OBS_ENV_STATE][0]}
     plan = adapt(policy, observations, demo[ACTION][0])
     assert len(plan.skills) == 3 and int(plan.r_max.sum()) == T
     assert policy.plan is plan and not policy.training
-    # the conditioned heads are the conjugate posteriors of the chosen heads on their demo segments
-    x = torch.cat([observations[OBS_STATE], observations[OBS_ENV_STATE]], -1)
-    with torch.no_grad():
-        phi = policy.model.primitive_backbone(x)
-        prior = policy.model.primitive_prior()
     ends = plan.r_max.cumsum(0).tolist()
     starts = [0] + ends[:-1]
+
+    def features(x: torch.Tensor, phase_of_step: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return policy.model.primitive_backbone(torch.cat([x, phase_of_step[:, None]], -1) if phase else x)
+
+    # the conditioned heads are the conjugate posteriors of the chosen heads on their demo segments
+    x = torch.cat([observations[OBS_STATE], observations[OBS_ENV_STATE]], -1)
+    demo_phase = torch.cat([torch.arange(e - s) / (e - s) for s, e in zip(starts, ends)])
+    phi = features(x, demo_phase)
+    prior = policy.model.primitive_prior()
     for k, (s, e) in enumerate(zip(starts, ends)):
         head = prior.head(int(plan.skills[k]))
         stats = alpaca.batch_posterior(head, phi[s:e], demo[ACTION][0, s:e])
@@ -245,8 +264,8 @@ def test_adapt_then_select_action_runs_each_conditioned_skill_for_r_max_steps():
     for step in range(T + 3):
         obs = {OBS_STATE: torch.randn(2, DS, generator=g), OBS_ENV_STATE: torch.randn(2, DE, generator=g)}
         k = min(sum(step >= e for e in ends), 2)
-        with torch.no_grad():
-            phi_obs = policy.model.primitive_backbone(torch.cat([obs[OBS_STATE], obs[OBS_ENV_STATE]], -1))
+        step_phase = torch.full((2,), min((step - starts[k]) / (ends[k] - starts[k]), 1.0))
+        phi_obs = features(torch.cat([obs[OBS_STATE], obs[OBS_ENV_STATE]], -1), step_phase)
         expected, expected_var = alpaca.predictive(alpaca.Stats(plan.cov[k], plan.natural_mean[k]), plan.noise_var[k], phi_obs)
         assert policy.predict_action_chunk(obs).shape == (2, 1, DA)
         mean, var = policy.action_predictive(obs)  # the active head's predictive, without a step on the clock
@@ -255,6 +274,9 @@ def test_adapt_then_select_action_runs_each_conditioned_skill_for_r_max_steps():
         torch.testing.assert_close(policy.select_action(obs), expected)
     policy.reset()
     assert policy._active_skill() == 0
+    if phase:
+        with pytest.raises(ValueError, match="phase: primitive_phase needs one phase per step"):
+            policy.model.primitive_features(obs[OBS_STATE], obs[OBS_ENV_STATE])
 
 
 def test_save_and_reload_gives_the_same_loss(tmp_path):
