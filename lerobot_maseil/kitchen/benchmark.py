@@ -14,7 +14,8 @@ For every data source (human demos, scripted expert), target order (MBLS, MKSH, 
                `finetune_steps` (gradient fine-tuning, LeRobot's default: the new data's normalisation stats);
                MASEIL: `lerobot-maseil-adapt` (segmentation + classification + conjugate updates, no gradient).
     evaluate   `lerobot-eval --env.type=franka_kitchen` of the adapted policy, `n_eval_episodes` x
-               `episode_length` steps; MASEIL once per switching rule.
+               `episode_length` steps; MASEIL once per switching rule, and once more per adaptation
+               variant (the same checkpoint adapted with other test-time settings, e.g. pieces of 10 steps).
     diagnose   MASEIL only: the same checkpoint adapted to the same demos cut at their ground-truth subtask
                boundaries instead of by the E-step, and evaluated with fixed switching: what segmentation
                costs (a diagnostic that reads labels, never a row of the score table).
@@ -34,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import shutil
 import time
 from collections.abc import Callable, Sequence
@@ -87,6 +89,9 @@ class System:
     finetune_steps: int = 0  # gradient steps on the adaptation demos (baselines); MASEIL takes none
     switching: tuple[str, ...] = ()  # MASEIL: one evaluation per switching rule
     bayesian: bool = False  # has an action predictive to calibrate
+    # MASEIL: more rows from the same pre-trained checkpoint, each adapted again with extra
+    # lerobot-maseil-adapt arguments and evaluated with fixed switching: (row suffix, arguments).
+    adapt_variants: tuple[tuple[str, tuple[str, ...]], ...] = ()
 
     @property
     def is_maseil(self) -> bool:
@@ -118,7 +123,8 @@ SYSTEMS: dict[str, System] = {
             pretrain_steps=500, batch_size=8, finetune_steps=150,
         ),  # fmt: skip
         System("maseil", (f"--config_path={DEFAULT_TRAIN_CONFIG}",), pretrain_steps=250, batch_size=8,
-               switching=("fixed", "closed_loop"), bayesian=True),  # fmt: skip
+               switching=("fixed", "closed_loop"), bayesian=True,
+               adapt_variants=(("fixed, pieces 10", ("--policy.max_plan_step_length=10",)),)),  # fmt: skip
         System("maseil_n1", (f"--config_path={DEFAULT_TRAIN_CONFIG}", "--policy.n_skills=1"), pretrain_steps=200,
                batch_size=8, switching=("fixed",), bayesian=True),  # fmt: skip
     )
@@ -466,6 +472,12 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
         adapted = stage_adapt(b, root, data[("target", source, target)], system, pretrained, seed)
         evals = {rule or "policy": stage_evaluate(b, root, source, target, adapted, seed, rule)
                  for rule in (system.switching or (None,))}  # fmt: skip
+        for variant, args in system.adapt_variants:
+            slug = re.sub(r"\W+", "_", variant)
+            stage = root / f"adapt_{slug}"
+            if (adapted_variant := stage_result(stage)) is None:
+                adapted_variant = maseil_adapt(b, stage, data[("target", source, target)], pretrained, args)
+            evals[variant] = stage_evaluate(b, root, source, target, adapted_variant, seed, "fixed", f"eval_{slug}")
         return {"pretrain": pretrained, "adapt": adapted, "eval": evals}
 
     print(f"[bench] adapt + lerobot-eval: {len(cells)} cells", flush=True)

@@ -61,7 +61,7 @@ def test_a_tiny_benchmark_of_bc_and_maseil_writes_a_consistent_report(tmp_path, 
             "--episode-length", "12", "--jobs", "2", "--steps", "bc=20,5", "--steps", "maseil=2,0"]  # fmt: skip
     report = benchmark.main(args)
     scores = report["scores"]["human"]
-    assert set(scores) == {"bc", "maseil (fixed)", "maseil (closed_loop)"}
+    assert set(scores) == {"bc", "maseil (fixed)", "maseil (closed_loop)", "maseil (fixed, pieces 10)"}
     for row in scores.values():
         assert row["MBLS"]["n"] == 2 and 0 <= row["MBLS"]["mean"] <= 4 and len(row["MBLS"]["prefix_rates"]) == 4
     bc, maseil = report["cells"]["human/MBLS/bc/seed0"], report["cells"]["human/MBLS/maseil/seed0"]
@@ -78,6 +78,11 @@ def test_a_tiny_benchmark_of_bc_and_maseil_writes_a_consistent_report(tmp_path, 
     assert "bc" not in {k.split("/")[2] for k, r in report["cells"].items() if "oracle" in r}
     adapted = json.loads((out / "human/MBLS/maseil/seed0/adapt_oracle/checkpoint/adaptation.json").read_text())
     assert adapted["changepoints_column"] == "subtask_boundary" and adapted["plan_r_max"] == oracle["adapt"]["plan_r_max"]
+
+    # The adaptation variant: the same pre-trained checkpoint, adapted again with its extra argument.
+    variant = json.loads((out / "human/MBLS/maseil/seed0/adapt_fixed_pieces_10/checkpoint/adaptation.json").read_text())
+    assert variant["max_plan_step_length"] == 10 and variant["policy_path"].endswith(maseil["pretrain"]["checkpoint"])
+    assert max(variant["plan_r_max"]) <= 10 and maseil["eval"]["fixed, pieces 10"]["switching"] == "fixed"
 
     saved = json.loads((results / "kitchen.json").read_text())
     assert saved["scores"] == json.loads(json.dumps(report["scores"]))
