@@ -183,7 +183,7 @@ def boundary_score(predicted: Sequence[int], true: Sequence[int], tolerance: int
 
 def segment_positions(changepoints: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
     """(offset of each step within its segment, length of that segment), each (B, T) long, for changepoints
-    (B, T) bool and a prefix mask (B, T) of real steps (0 at padded steps' lengths is not promised)."""
+    (B, T) bool and a prefix mask (B, T) of real steps; the values at padded steps mean nothing."""
     batch, steps = changepoints.shape
     t = torch.arange(steps, device=changepoints.device).expand(batch, steps)
     starts = (changepoints | (t == 0)) & mask  # (B, T)

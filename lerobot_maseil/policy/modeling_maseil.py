@@ -169,8 +169,11 @@ class Maseil(nn.Module):
     ) -> tuple[Segments, Tensor, Tensor, Segments]:
         """Cut the windows into segments: (segments, primitive features phi (S, L, n_phi), actions (S, L, da),
         the hierarchy's input segments). One gather of the concatenated per-step tensors."""
-        position, length = segmentation.segment_positions(changepoints, mask)  # (B, T) each
-        phi = self.primitive_features(state, env_state, position / length.clamp(min=1))  # (B, T, n_phi)
+        phase = None
+        if self.config.primitive_phase:  # only then: gather_segments finds the positions again for its own use
+            position, length = segmentation.segment_positions(changepoints, mask)  # (B, T) each
+            phase = position / length.clamp(min=1)
+        phi = self.primitive_features(state, env_state, phase)  # (B, T, n_phi)
         hier_in = self.hierarchy_inputs(state, env_state, action)
         n_phi, n_y = phi.shape[-1], action.shape[-1]
         segments = gather_segments(torch.cat([phi, action, hier_in], -1), changepoints, mask)
