@@ -281,10 +281,18 @@ def stage_oracle(b: BenchmarkSettings, root: Path, source: str, target: str, dem
     """Diagnosis of what segmentation costs: the same MASEIL checkpoint adapted to the same demos cut at their
     ground-truth subtask boundaries (`--changepoints_column=subtask_boundary`) instead of by the E-step, then
     evaluated with fixed switching. Not a system of the table: it reads labels at test time."""
-    stage = root / "adapt_oracle"
+    return stage_readapt(b, root, source, target, demos, pretrained, seed, ["--changepoints_column=subtask_boundary"],
+                         "adapt_oracle", "eval_oracle_fixed")  # fmt: skip
+
+
+def stage_readapt(b: BenchmarkSettings, root: Path, source: str, target: str, demos: dict, pretrained: dict, seed: int,
+                  extra_args: Sequence[str], adapt_stage: str, eval_stage: str) -> dict:  # fmt: skip
+    """A MASEIL cell's checkpoint adapted again with extra `lerobot-maseil-adapt` arguments into
+    `root/adapt_stage`, then evaluated with fixed switching into `root/eval_stage`: {"adapt", "eval"}."""
+    stage = root / adapt_stage
     if (adapted := stage_result(stage)) is None:
-        adapted = maseil_adapt(b, stage, demos, pretrained, ["--changepoints_column=subtask_boundary"])
-    return {"adapt": adapted, "eval": stage_evaluate(b, root, source, target, adapted, seed, "fixed", "eval_oracle_fixed")}
+        adapted = maseil_adapt(b, stage, demos, pretrained, extra_args)
+    return {"adapt": adapted, "eval": stage_evaluate(b, root, source, target, adapted, seed, "fixed", eval_stage)}
 
 
 def stage_evaluate(b: BenchmarkSettings, root: Path, source: str, target: str, adapted: dict, seed: int,
@@ -474,10 +482,8 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
                  for rule in (system.switching or (None,))}  # fmt: skip
         for variant, args in system.adapt_variants:
             slug = re.sub(r"\W+", "_", variant)
-            stage = root / f"adapt_{slug}"
-            if (adapted_variant := stage_result(stage)) is None:
-                adapted_variant = maseil_adapt(b, stage, data[("target", source, target)], pretrained, args)
-            evals[variant] = stage_evaluate(b, root, source, target, adapted_variant, seed, "fixed", f"eval_{slug}")
+            evals[variant] = stage_readapt(b, root, source, target, data[("target", source, target)], pretrained, seed,
+                                           args, f"adapt_{slug}", f"eval_{slug}")["eval"]  # fmt: skip
         return {"pretrain": pretrained, "adapt": adapted, "eval": evals}
 
     print(f"[bench] adapt + lerobot-eval: {len(cells)} cells", flush=True)
