@@ -27,6 +27,7 @@ from pathlib import Path
 REFERENCE = {"forward": 1034.0, "forward+backward": 418.0, "peak_gib": 15.7}
 TARGETS = {"forward": 50_000.0, "forward+backward": 10_000.0, "peak_gib": 4.0}
 CASES = [
+    ("lattice", 0),
     ("blocked", 8),
     ("blocked", 16),
     ("blocked", 32),
@@ -46,7 +47,7 @@ def _run_case(method: str, block: int, mode: str, shape: dict, repeats: int) -> 
     prior_module = alpaca.AlpacaPrior(n_phi, n_y)
     phi = torch.randn(b, t, n_phi) / math.sqrt(n_phi)
     y = torch.randn(b, t, n_y)
-    kwargs = dict(method=method, block_size=block or 16)
+    kwargs = dict(method=method, block_size=block or moca.DEFAULT_BLOCK_SIZE)
 
     def once():
         if mode == "forward+backward":

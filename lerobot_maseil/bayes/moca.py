@@ -9,8 +9,8 @@ ALPaCA statistics of the points t-r..t-1 only. With hazard lambda (iid Bernoulli
     post_t(r)  = softmax_r(ll[t, r] + log b_t(r))                 p(r_t = r | y_{1:t})
     b_{t+1}(0) = lambda,  b_{t+1}(r+1) = (1 - lambda) post_t(r),  b_{t+1}(R-1) += (1 - lambda) post_t(R-1)
 
-sum_t loss_t = -log p(y_{1:T} | x_{1:T}) exactly when R >= T. The run-length predictive has two
-implementations with the same result:
+sum_t loss_t = -log p(y_{1:T} | x_{1:T}) exactly when R >= T. The run-length predictive has four
+implementations with the same result (benchmarks/bench_moca.py times them side by side):
 
 - "recursive": the filter's own form, Sherman-Morrison updates of every hypothesis, shifted each step.
 - "banded": all (t, r) at once. In the whitened basis psi = C^T phi (P0 = C C^T), the points of the segment
@@ -18,7 +18,21 @@ implementations with the same result:
   R x R matrix holds the chain rule of the whole segment: the predictive variance of its i-th point given the
   i before it is sigma_k^2 L_ii^2 and L^{-1} (Y - Phi K0) are its standardised innovations. One batched
   Cholesky per segment start gives every run length, with no prefix-sum cancellation.
-- "blocked" (default, fastest): C steps at a time. The C new points are the same for every hypothesis, so
+- "lattice" (default, fastest): all run lengths of every step by a recursion over the run length, with no
+  per-hypothesis matrix at all. In the same whitened basis, point t is the vector y_t of a Gaussian space with
+  <y_a, y_b> = psi_a . psi_b + [a = b] (times sigma_k^2 per output). Let f(a, b) be the error of predicting
+  y_b from the points a..b-1 and g(a, b) that of predicting y_a from a+1..b, with squared norms F, G. Both
+  intervals grow by one point from those of run length b - a - 1 (the classical lattice recursion):
+
+      Delta(a, b) = <f(a+1, b), g(a, b-1)> = f_psi(a+1, b) . psi_a   (f(a+1, b) is orthogonal to a+1..b-1)
+      f(a, b) = f(a+1, b) - Delta / G(a, b-1) g(a, b-1)        F(a, b) = F(a+1, b) - Delta^2 / G(a, b-1)
+      g(a, b) = g(a, b-1) - Delta / F(a+1, b) f(a+1, b)        G(a, b) = G(a, b-1) - Delta^2 / F(a+1, b)
+
+  from f(b, b) = g(b, b) = y_b, F = G = 1 + |psi_b|^2. Each error is carried as its feature part (n_phi) and
+  its residual part (n_y, the same combination of the whitened residuals): then ll[b, b - a] is the Gaussian
+  log-density of f's residual part with variance F(a, b) sigma_k^2. R - 1 levels of elementwise work on
+  (B, T, n_phi + n_y): O(B T R (n_phi + n_y)) against O(B T R n_phi^2) for the covariance forms.
+- "blocked": C steps at a time. The C new points are the same for every hypothesis, so
   the block's joint predictive under hypothesis d is N(Phi K_d, sigma_k^2 (I + Phi P_d Phi^T)); a C x C
   Cholesky of it gives the block's chain rule, and the same factor gives the rank-C (Woodbury) update
   P_d <- P_d - V^T V, K_d <- K_d + V^T u with V = L^{-1} Phi P_d, u = L^{-1} (Y - Phi K_d). The heavy
@@ -37,7 +51,7 @@ from torch import Tensor, nn
 from . import alpaca
 from ._validate import LOG_ZERO, check_prefix_mask, check_tensor
 
-PredictiveMethod = Literal["blocked", "banded", "recursive"]
+PredictiveMethod = Literal["lattice", "blocked", "banded", "recursive"]
 DEFAULT_BLOCK_SIZE = 16
 
 
@@ -193,6 +207,106 @@ def _blocked_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run
     return torch.where(reachable, ll, torch.zeros((), dtype=dtype))
 
 
+# float32 keeps ~7 digits; the lattice reaches a conditional variance >= 1 by downdating from the prior one,
+# F0 = 1 + |psi|^2, and so loses ~log10(F0) of them (measured: max error ~2e-5 F0 nats per entry at B=8,
+# T=250, R=100; trained kitchen segmenters have F0 ~ 40). Past this F0 it works in float64.
+_LATTICE_FLOAT32_MAX_PRIOR_VAR = 1e3
+
+
+def _lattice_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, _block: int) -> Tensor | None:
+    """Lattice form, time index: out[b, t, r] = log p(y_t | x_t, the r points before t), (B, T, R)."""
+    steps, n_y = phi.shape[1], y.shape[-1]
+    psi = phi @ prior.cov_cholesky  # whitened features, (B, T, n_phi)
+    residual = (y - phi @ prior.mean) * prior.noise_var.rsqrt()  # whitened prior residuals, (B, T, n_y)
+    if phi.dtype == torch.float32 and bool((1 + psi.detach().square().sum(-1)).max() > _LATTICE_FLOAT32_MAX_PRIOR_VAR):
+        return None
+    sq_innovation, variance = _Lattice.apply(psi, residual, min(max_run_length, steps))  # (B, T, min(R, T)) each
+    if bool(variance.detach().min() < 0.5):
+        return None  # F >= 1 exactly: precision ran out (float32), retry in float64
+    log_norm = -0.5 * (alpaca.LOG_2PI + prior.noise_var.log()).sum()
+    ll = log_norm - 0.5 * sq_innovation / variance - 0.5 * n_y * variance.log()
+    ll = F.pad(ll, (0, max_run_length - ll.shape[-1]))
+    reachable = torch.arange(max_run_length, device=phi.device)[None, :] <= torch.arange(steps, device=phi.device)[:, None]
+    return torch.where(reachable, ll, torch.zeros((), dtype=ll.dtype))
+
+
+class _Lattice(torch.autograd.Function):
+    """(psi, whitened residuals) -> (|residual part of f(b - r, b)|^2, F(b - r, b)), each (B, T, L), front-padded.
+
+    Level r holds the intervals of r + 1 points, indexed by their last point b = r..T-1 (a = b - r). The
+    backward is the adjoint of the same recursion, run from the top level down: autograd would do the same
+    sums with about twice the passes over the (B, T, n_phi + n_y) states, and zero-filled slice gradients.
+    """
+
+    @staticmethod
+    def forward(ctx, psi: Tensor, residual: Tensor, levels: int) -> tuple[Tensor, Tensor]:
+        n_phi = psi.shape[-1]
+        fwd = bwd = torch.cat([psi, residual], -1)  # f(b, b), g(b, b): (feature part, residual part), (B, T, D)
+        var_fwd = var_bwd = 1 + psi.square().sum(-1)  # F(b, b) = G(b, b), (B, T)
+        states = [(fwd, bwd, var_fwd, var_bwd)]
+        sq_innovations, variances = [residual.square().sum(-1)], [var_fwd]  # level r: (B, T - r), front-padded to T
+        for r in range(1, levels):
+            f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = _lattice_inner(states[-1], psi, r)
+            fwd = torch.addcmul(f_inner, gain_f[..., None], g_inner, value=-1)
+            bwd = torch.addcmul(g_inner, gain_g[..., None], f_inner, value=-1)
+            var_fwd = torch.addcmul(var_f_inner, gain_f, delta, value=-1)
+            var_bwd = torch.addcmul(var_g_inner, gain_g, delta, value=-1)
+            states.append((fwd, bwd, var_fwd, var_bwd))
+            sq_innovations.append(F.pad(fwd[..., n_phi:].square().sum(-1), (r, 0)))
+            variances.append(F.pad(var_fwd, (r, 0), value=1.0))
+        ctx.save_for_backward(psi)
+        ctx.states = states  # intermediates, kept as attributes (save_for_backward is for inputs and outputs)
+        return torch.stack(sq_innovations, -1), torch.stack(variances, -1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_sq: Tensor, grad_var: Tensor) -> tuple[Tensor, Tensor, None]:
+        (psi,), states = ctx.saved_tensors, ctx.states
+        n_phi, steps = psi.shape[-1], psi.shape[1]
+        grad_psi = torch.zeros_like(psi)
+        # Adjoints of the top level's states; lower levels get theirs from the level above plus their readout.
+        fwd_top = states[-1][0]
+        grad_fwd, grad_bwd = torch.zeros_like(fwd_top), torch.zeros_like(fwd_top)
+        grad_var_fwd, grad_var_bwd = torch.zeros_like(fwd_top[..., 0]), torch.zeros_like(fwd_top[..., 0])
+        for r in range(len(states) - 1, 0, -1):
+            fwd = states[r][0]
+            grad_fwd[..., n_phi:] += 2 * fwd[..., n_phi:] * grad_sq[:, r:, r, None]  # readout |.|^2 of level r
+            grad_var_fwd = grad_var_fwd + grad_var[:, r:, r]
+            f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = _lattice_inner(states[r - 1], psi, r)
+            # fwd = f - gain_f g, bwd = g - gain_g f, var_fwd = vf - gain_f delta, var_bwd = vg - gain_g delta
+            grad_gain_f = -torch.linalg.vecdot(grad_fwd, g_inner) - grad_var_fwd * delta
+            grad_gain_g = -torch.linalg.vecdot(grad_bwd, f_inner) - grad_var_bwd * delta
+            grad_f = torch.addcmul(grad_fwd, gain_g[..., None], grad_bwd, value=-1)
+            grad_g = torch.addcmul(grad_bwd, gain_f[..., None], grad_fwd, value=-1)
+            # gain_f = delta / vg, gain_g = delta / vf
+            grad_delta = (
+                grad_gain_f / var_g_inner + grad_gain_g / var_f_inner - grad_var_fwd * gain_f - grad_var_bwd * gain_g
+            )
+            grad_vf = grad_var_fwd - grad_gain_g * gain_g / var_f_inner
+            grad_vg = grad_var_bwd - grad_gain_f * gain_f / var_g_inner
+            # delta = f[:n_phi] . psi_a
+            grad_f[..., :n_phi] += grad_delta[..., None] * psi[:, : steps - r]
+            grad_psi[:, : steps - r] += grad_delta[..., None] * f_inner[..., :n_phi]
+            # f_inner = fwd_{r-1}[:, 1:], g_inner = bwd_{r-1}[:, :-1]
+            grad_fwd, grad_bwd = F.pad(grad_f, (0, 0, 1, 0)), F.pad(grad_g, (0, 0, 0, 1))
+            grad_var_fwd, grad_var_bwd = F.pad(grad_vf, (1, 0)), F.pad(grad_vg, (0, 1))
+        # Level 0: fwd = bwd = [psi, residual], var_fwd = var_bwd = 1 + |psi|^2, readout |residual|^2.
+        grad_state = grad_fwd + grad_bwd
+        grad_psi += grad_state[..., :n_phi] + 2 * psi * (grad_var_fwd + grad_var_bwd + grad_var[:, :, 0])[..., None]
+        residual = states[0][0][..., n_phi:]
+        grad_residual = grad_state[..., n_phi:] + 2 * residual * grad_sq[:, :, 0, None]
+        return grad_psi, grad_residual, None
+
+
+def _lattice_inner(below: tuple[Tensor, Tensor, Tensor, Tensor], psi: Tensor, r: int) -> tuple[Tensor, ...]:
+    """Level r's inputs from level r - 1: f(a+1, b), g(a, b-1), their variances, Delta and the two gains."""
+    fwd, bwd, var_fwd, var_bwd = below
+    f_inner, g_inner = fwd[:, 1:], bwd[:, :-1]  # (B, T - r, D)
+    var_f_inner, var_g_inner = var_fwd[:, 1:], var_bwd[:, :-1]  # (B, T - r)
+    delta = torch.linalg.vecdot(f_inner[..., : psi.shape[-1]], psi[:, : psi.shape[1] - r])  # <f(a+1, b), y_a>
+    return f_inner, g_inner, var_f_inner, var_g_inner, delta, delta / var_g_inner, delta / var_f_inner
+
+
 def _banded_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, _block: int) -> Tensor | None:
     window = _segment_chain_rule(prior, phi, y, max_run_length)
     return None if window is None else window_to_time(window)
@@ -200,6 +314,7 @@ def _banded_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_
 
 # Each form returns ll (B, T, R), or None where a factorisation fails in the input's precision.
 _FORMS = {
+    "lattice": _lattice_log_predictive,
     "blocked": _blocked_log_predictive,
     "banded": _banded_log_predictive,
     "recursive": lambda prior, phi, y, runs, _block: _recursive_log_predictive(prior, phi, y, runs),
@@ -212,7 +327,7 @@ def run_length_log_predictive(
     y: Tensor,
     max_run_length: int,
     *,
-    method: PredictiveMethod = "blocked",
+    method: PredictiveMethod = "lattice",
     mask: Tensor | None = None,
     block_size: int = DEFAULT_BLOCK_SIZE,
 ) -> Tensor:
@@ -229,7 +344,7 @@ def run_length_log_predictive(
     if mask is not None:
         phi, y = phi * mask[..., None], y * mask[..., None]
     if method not in _FORMS:
-        raise ValueError(f"method: expected 'blocked', 'banded' or 'recursive', got {method!r}")
+        raise ValueError(f"method: expected one of {sorted(_FORMS)}, got {method!r}")
     if block_size < 1:
         raise ValueError(f"block_size: expected >= 1, got {block_size}")
     form = _FORMS[method]
@@ -266,10 +381,17 @@ def _hazard_logs(hazard_logit: Tensor | float, batch: int, like: Tensor) -> tupl
 
 def _grow(log_posterior: Tensor, log_hazard: Tensor, log_stay: Tensor) -> Tensor:
     """Prior belief of the next step, (B, R): a changepoint with prob lambda, else r -> r + 1 (last bin absorbs)."""
-    grown = torch.cat(
-        [log_posterior[:, :-2], torch.logaddexp(log_posterior[:, -2:-1], log_posterior[:, -1:])], 1
-    )  # post(r) moved to r + 1, for r + 1 = 1..R-1
-    return torch.cat([log_hazard, log_stay + grown], 1)
+    absorbed = torch.logaddexp(log_posterior[:, -2:-1], log_posterior[:, -1:])  # R-2 and R-1 both go to R-1
+    return torch.cat([log_hazard, log_stay + log_posterior[:, :-2], log_stay + absorbed], 1)
+
+
+def _finite_logsumexp(x: Tensor) -> Tensor:
+    """logsumexp over the last dim, keepdim, for finite x (log 0 is LOG_ZERO here, never -inf).
+
+    torch.logsumexp also guards against infinite maxima, which costs a third of the filter's time per step;
+    the shift is a constant, so it is detached (the gradient is softmax(x) either way)."""
+    shift = x.detach().amax(-1, keepdim=True)
+    return shift + (x - shift).exp().sum(-1, keepdim=True).log()
 
 
 def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask: Tensor | None = None) -> FilterOutput:
@@ -291,14 +413,14 @@ def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask
     # unbind, not log_predictive[:, t]: the backward of T slices would write T zero-filled (B, T, R) gradients.
     for t, ll_t in enumerate(log_predictive.unbind(1)):
         joint = ll_t + log_belief  # log p(y_t, r_t | y_{1:t-1}), (B, R)
-        log_evidence = torch.logsumexp(joint, -1)  # log p(y_t | y_{1:t-1}), (B,)
-        log_posterior = joint - log_evidence[:, None]
+        log_evidence = _finite_logsumexp(joint)  # log p(y_t | y_{1:t-1}), (B, 1)
+        log_posterior = joint - log_evidence
         beliefs.append(log_belief)
         posteriors.append(log_posterior)
-        nlls.append(-log_evidence)
+        nlls.append(log_evidence)
         next_belief = _grow(log_posterior, log_hazard, log_stay)
         log_belief = next_belief if mask is None else torch.where(mask[:, t, None], next_belief, log_belief)
-    nll = torch.stack(nlls, 1)
+    nll = -torch.cat(nlls, 1)
     if mask is not None:
         nll = torch.where(mask, nll, torch.zeros((), dtype=nll.dtype))
     return FilterOutput(nll, torch.stack(beliefs, 1), torch.stack(posteriors, 1))
@@ -335,7 +457,7 @@ def run_length_smoother(
         restart = log_hazard + ahead[:, :1]  # (B, 1)
         grow = log_stay + torch.cat([ahead[:, 1:], ahead[:, -1:]], 1)  # r -> min(r + 1, R - 1)
         step_beta = torch.logaddexp(restart, grow)
-        step_beta = step_beta - torch.logsumexp(step_beta, -1, keepdim=True)
+        step_beta = step_beta - _finite_logsumexp(step_beta)
         if mask is not None:  # beyond the end the future is empty: beta = 1
             step_beta = torch.where(mask[:, t + 1, None], step_beta, torch.zeros((), dtype=step_beta.dtype))
         log_beta = step_beta
@@ -363,7 +485,7 @@ class Moca(nn.Module):
         *,
         hazard: float = 0.05,
         learn_hazard: bool = False,
-        method: PredictiveMethod = "blocked",
+        method: PredictiveMethod = "lattice",
     ):
         super().__init__()
         if not 0.0 < hazard < 1.0:

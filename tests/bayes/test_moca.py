@@ -10,7 +10,7 @@ from lerobot_maseil.bayes import moca
 from .brute_force import log_evidence_and_marginals
 from .conftest import random_prior
 
-METHODS = ("blocked", "banded", "recursive")
+METHODS = ("lattice", "blocked", "banded", "recursive")
 
 
 def _sequences(batch, steps, n_phi=3, n_y=2, seed=0, scale=1.0):
@@ -30,7 +30,7 @@ def test_all_three_forms_of_the_run_length_predictive_agree(max_run_length, bloc
     prior = random_prior(3, 2, seed=2)
     phi, y = _sequences(2, 11)
     reference = moca.run_length_log_predictive(prior, phi, y, max_run_length, method="recursive")
-    for method in ("blocked", "banded"):
+    for method in ("lattice", "blocked", "banded"):
         got = moca.run_length_log_predictive(prior, phi, y, max_run_length, method=method, block_size=block_size)
         assert torch.allclose(got, reference, atol=1e-10), method
 
@@ -111,6 +111,24 @@ def test_gradcheck_through_predictive_and_filter():
         assert torch.autograd.gradcheck(total_nll, (phi, logit, *params)), method
 
 
+@pytest.mark.parametrize("max_run_length", [2, 4, 9])
+def test_lattice_hand_written_backward_matches_finite_differences(max_run_length):
+    """The lattice's adjoint recursion against numerical Jacobians of every ll[b, t, r], padding included."""
+    from lerobot_maseil.bayes import alpaca
+
+    module = alpaca.AlpacaPrior(3, 2, mean_init_std=0.5).double()
+    phi, y = _sequences(2, 7, seed=12)
+    phi.requires_grad_(True)
+    y.requires_grad_(True)
+    mask = torch.tensor([[True] * 7, [True] * 5 + [False] * 2])
+    params = (module.mean, module.cov_factor, module.log_cov_diag, module.log_noise_var)
+
+    def ll(phi_in, y_in, *_params):
+        return moca.run_length_log_predictive(module(), phi_in, y_in, max_run_length, method="lattice", mask=mask)
+
+    assert torch.autograd.gradcheck(ll, (phi, y, *params))
+
+
 def test_learnable_hazard_gets_a_gradient_and_fixed_one_does_not():
     from lerobot_maseil.bayes import alpaca
 
@@ -168,6 +186,25 @@ def test_float32_inputs_too_ill_conditioned_for_float32_get_the_float64_answer(m
         want = moca.run_length_log_predictive(prior64, phi.double(), y.double(), 8, method=method)
     assert got.dtype == torch.float32
     assert torch.allclose(got.double(), want, rtol=1e-5, atol=1e-3)
+
+
+@pytest.mark.parametrize("scale", [1.0, 3.0, 6.0, 9.0])
+def test_float32_lattice_error_stays_within_its_stated_precision(scale):
+    """The lattice downdates from F0 = 1 + |psi|^2: float32 error ~ eps F0 nats, float64 past its limit."""
+    from lerobot_maseil.bayes import alpaca
+
+    prior = alpaca.AlpacaPrior(3, 2)()
+    g = torch.Generator().manual_seed(1)
+    phi, y = scale * torch.randn(4, 60, 3, generator=g), torch.randn(4, 60, 2, generator=g)
+    with torch.no_grad():
+        got = moca.run_length_log_predictive(prior, phi, y, 30, method="lattice")
+        want = moca.run_length_log_predictive(prior.double(), phi.double(), y.double(), 30, method="recursive")
+        prior_var = float((1 + (phi @ prior.cov_cholesky).square().sum(-1)).max())
+    error = float((got.double() - want).abs().max())
+    if prior_var > moca._LATTICE_FLOAT32_MAX_PRIOR_VAR:  # scale 9: past the limit, computed in float64
+        assert error < 1e-4
+    else:
+        assert error < 5e-5 * prior_var
 
 
 @pytest.mark.parametrize(
