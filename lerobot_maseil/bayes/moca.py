@@ -220,7 +220,11 @@ def _lattice_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run
     residual = (y - phi @ prior.mean) * prior.noise_var.rsqrt()  # whitened prior residuals, (B, T, n_y)
     if phi.dtype == torch.float32 and bool((1 + psi.detach().square().sum(-1)).max() > _LATTICE_FLOAT32_MAX_PRIOR_VAR):
         return None
-    sq_innovation, variance = _Lattice.apply(psi, residual, min(max_run_length, steps))  # (B, T, min(R, T)) each
+    levels = min(max_run_length, steps)
+    if torch.is_grad_enabled() and (psi.requires_grad or residual.requires_grad):
+        sq_innovation, variance = _Lattice.apply(psi, residual, levels)  # (B, T, min(R, T)) each
+    else:
+        sq_innovation, variance, _ = _lattice_levels(psi, residual, levels, keep_states=False)
     if bool(variance.detach().min() < 0.5):
         return None  # F >= 1 exactly: precision ran out (float32), retry in float64
     log_norm = -0.5 * (alpaca.LOG_2PI + prior.noise_var.log()).sum()
@@ -240,70 +244,103 @@ class _Lattice(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, psi: Tensor, residual: Tensor, levels: int) -> tuple[Tensor, Tensor]:
-        n_phi = psi.shape[-1]
-        fwd = bwd = torch.cat([psi, residual], -1)  # f(b, b), g(b, b): (feature part, residual part), (B, T, D)
-        var_fwd = var_bwd = 1 + psi.square().sum(-1)  # F(b, b) = G(b, b), (B, T)
-        states = [(fwd, bwd, var_fwd, var_bwd)]
-        sq_innovations, variances = [residual.square().sum(-1)], [var_fwd]  # level r: (B, T - r), front-padded to T
-        for r in range(1, levels):
-            f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = _lattice_inner(states[-1], psi, r)
-            fwd = torch.addcmul(f_inner, gain_f[..., None], g_inner, value=-1)
-            bwd = torch.addcmul(g_inner, gain_g[..., None], f_inner, value=-1)
-            var_fwd = torch.addcmul(var_f_inner, gain_f, delta, value=-1)
-            var_bwd = torch.addcmul(var_g_inner, gain_g, delta, value=-1)
-            states.append((fwd, bwd, var_fwd, var_bwd))
-            sq_innovations.append(F.pad(fwd[..., n_phi:].square().sum(-1), (r, 0)))
-            variances.append(F.pad(var_fwd, (r, 0), value=1.0))
+        sq_innovation, variance, states = _lattice_levels(psi, residual, levels, keep_states=True)
         ctx.save_for_backward(psi)
         ctx.states = states  # intermediates, kept as attributes (save_for_backward is for inputs and outputs)
-        return torch.stack(sq_innovations, -1), torch.stack(variances, -1)
+        return sq_innovation, variance
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_sq: Tensor, grad_var: Tensor) -> tuple[Tensor, Tensor, None]:
         (psi,), states = ctx.saved_tensors, ctx.states
-        n_phi, steps = psi.shape[-1], psi.shape[1]
+        batch, steps, n_phi = psi.shape
         grad_psi = torch.zeros_like(psi)
-        # Adjoints of the top level's states; lower levels get theirs from the level above plus their readout.
-        fwd_top = states[-1][0]
-        grad_fwd, grad_bwd = torch.zeros_like(fwd_top), torch.zeros_like(fwd_top)
-        grad_var_fwd, grad_var_bwd = torch.zeros_like(fwd_top[..., 0]), torch.zeros_like(fwd_top[..., 0])
+        # Adjoints of level r's states f(b - r, b), g(b - r, b), held at their last point b: buffers [:, r:].
+        # f_inner = fwd_{r-1} at the same b, g_inner = bwd_{r-1} at b - 1, so the bwd adjoint moves down one
+        # step per level (two buffers take turns) and the fwd adjoint stays in place.
+        grad_fwd_all = psi.new_zeros(batch, steps, states[0][0].shape[-1])
+        grad_bwd_all, grad_bwd_next = torch.zeros_like(grad_fwd_all), torch.zeros_like(grad_fwd_all)
+        scratch = torch.empty_like(grad_fwd_all)
+        grad_var_fwd = grad_var_bwd = psi.new_zeros(batch, steps - len(states) + 1)
         for r in range(len(states) - 1, 0, -1):
+            grad_fwd, grad_bwd, products = grad_fwd_all[:, r:], grad_bwd_all[:, r:], scratch[:, r:]
             fwd = states[r][0]
-            grad_fwd[..., n_phi:] += 2 * fwd[..., n_phi:] * grad_sq[:, r:, r, None]  # readout |.|^2 of level r
+            grad_fwd[..., n_phi:].addcmul_(fwd[..., n_phi:], grad_sq[:, r:, r, None], value=2)  # readout |.|^2
             grad_var_fwd = grad_var_fwd + grad_var[:, r:, r]
-            f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = _lattice_inner(states[r - 1], psi, r)
+            f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = _lattice_inner(states[r - 1], psi, r, scratch[..., :n_phi])
             # fwd = f - gain_f g, bwd = g - gain_g f, var_fwd = vf - gain_f delta, var_bwd = vg - gain_g delta
-            grad_gain_f = -torch.linalg.vecdot(grad_fwd, g_inner) - grad_var_fwd * delta
-            grad_gain_g = -torch.linalg.vecdot(grad_bwd, f_inner) - grad_var_bwd * delta
-            grad_f = torch.addcmul(grad_fwd, gain_g[..., None], grad_bwd, value=-1)
-            grad_g = torch.addcmul(grad_bwd, gain_f[..., None], grad_fwd, value=-1)
+            grad_gain_f = -torch.mul(grad_fwd, g_inner, out=products).sum(-1) - grad_var_fwd * delta
+            grad_gain_g = -torch.mul(grad_bwd, f_inner, out=products).sum(-1) - grad_var_bwd * delta
+            torch.addcmul(grad_bwd, gain_f[..., None], grad_fwd, value=-1, out=grad_bwd_next[:, r - 1 : steps - 1])
+            grad_bwd_next[:, steps - 1] = 0
+            grad_fwd.addcmul_(gain_g[..., None], grad_bwd, value=-1)  # now the adjoint of f_inner
             # gain_f = delta / vg, gain_g = delta / vf
             grad_delta = (
                 grad_gain_f / var_g_inner + grad_gain_g / var_f_inner - grad_var_fwd * gain_f - grad_var_bwd * gain_g
             )
-            grad_vf = grad_var_fwd - grad_gain_g * gain_g / var_f_inner
-            grad_vg = grad_var_bwd - grad_gain_f * gain_f / var_g_inner
-            # delta = f[:n_phi] . psi_a
-            grad_f[..., :n_phi] += grad_delta[..., None] * psi[:, : steps - r]
-            grad_psi[:, : steps - r] += grad_delta[..., None] * f_inner[..., :n_phi]
-            # f_inner = fwd_{r-1}[:, 1:], g_inner = bwd_{r-1}[:, :-1]
-            grad_fwd, grad_bwd = F.pad(grad_f, (0, 0, 1, 0)), F.pad(grad_g, (0, 0, 0, 1))
-            grad_var_fwd, grad_var_bwd = F.pad(grad_vf, (1, 0)), F.pad(grad_vg, (0, 1))
+            grad_var_fwd = F.pad(grad_var_fwd - grad_gain_g * gain_g / var_f_inner, (1, 0))
+            grad_var_bwd = F.pad(grad_var_bwd - grad_gain_f * gain_f / var_g_inner, (0, 1))
+            # delta = f_inner[:n_phi] . psi_a
+            grad_fwd[..., :n_phi].addcmul_(grad_delta[..., None], psi[:, : steps - r])
+            grad_psi[:, : steps - r].addcmul_(grad_delta[..., None], f_inner[..., :n_phi])
+            grad_bwd_all, grad_bwd_next = grad_bwd_next, grad_bwd_all
         # Level 0: fwd = bwd = [psi, residual], var_fwd = var_bwd = 1 + |psi|^2, readout |residual|^2.
-        grad_state = grad_fwd + grad_bwd
+        grad_state = grad_fwd_all + grad_bwd_all
         grad_psi += grad_state[..., :n_phi] + 2 * psi * (grad_var_fwd + grad_var_bwd + grad_var[:, :, 0])[..., None]
         residual = states[0][0][..., n_phi:]
         grad_residual = grad_state[..., n_phi:] + 2 * residual * grad_sq[:, :, 0, None]
         return grad_psi, grad_residual, None
 
 
-def _lattice_inner(below: tuple[Tensor, Tensor, Tensor, Tensor], psi: Tensor, r: int) -> tuple[Tensor, ...]:
+def _lattice_levels(
+    psi: Tensor, residual: Tensor, levels: int, *, keep_states: bool
+) -> tuple[Tensor, Tensor, list[tuple[Tensor, Tensor, Tensor, Tensor]] | None]:
+    """The lattice's forward recursion: (sq_innovation, variance) (B, T, L) and, if kept, every level's states.
+
+    Without autograd only two levels are alive at a time, so the states ping-pong between two sets of
+    buffers: on CPU a fresh (B, T, D) tensor per level costs page faults that ~12 % of the time goes to.
+    """
+    batch, steps, n_phi = psi.shape
+    sq_innovation = psi.new_zeros(batch, steps, levels)  # |residual part of f(b - r, b)|^2, 0 where r > b
+    variance = psi.new_ones(batch, steps, levels)  # F(b - r, b) = predictive variance / sigma_k^2, 1 where r > b
+    fwd = torch.cat([psi, residual], -1)  # f(b, b) = y_b: (feature part, residual part), (B, T, D)
+    var_fwd = 1 + psi.square().sum(-1)  # F(b, b) = G(b, b), (B, T)
+    below = (fwd, fwd if keep_states else fwd.clone(), var_fwd, var_fwd if keep_states else var_fwd.clone())
+    sq_innovation[..., 0], variance[..., 0] = residual.square().sum(-1), var_fwd
+    states, spare, scratch = [below], None, torch.empty_like(psi)
+    for r in range(1, levels):
+        f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = _lattice_inner(below, psi, r, scratch)
+        if keep_states or spare is None:
+            out = (torch.empty_like(f_inner), torch.empty_like(g_inner), torch.empty_like(delta), torch.empty_like(delta))
+        else:
+            out = tuple(x[:, : steps - r] for x in spare)  # level r - 2's buffers, no longer read
+        fwd, bwd, var_fwd, var_bwd = out
+        torch.addcmul(f_inner, gain_f[..., None], g_inner, value=-1, out=fwd)  # f(a, b)
+        torch.addcmul(g_inner, gain_g[..., None], f_inner, value=-1, out=bwd)  # g(a, b)
+        torch.addcmul(var_f_inner, gain_f, delta, value=-1, out=var_fwd)  # F(a, b)
+        torch.addcmul(var_g_inner, gain_g, delta, value=-1, out=var_bwd)  # G(a, b)
+        sq_innovation[:, r:, r] = fwd[..., n_phi:].square().sum(-1)
+        variance[:, r:, r] = var_fwd
+        if keep_states:
+            states.append(out)
+        else:
+            spare = below
+        below = out
+    return sq_innovation, variance, states if keep_states else None
+
+
+def _lattice_inner(
+    below: tuple[Tensor, Tensor, Tensor, Tensor], psi: Tensor, r: int, scratch: Tensor | None = None
+) -> tuple[Tensor, ...]:
     """Level r's inputs from level r - 1: f(a+1, b), g(a, b-1), their variances, Delta and the two gains."""
     fwd, bwd, var_fwd, var_bwd = below
-    f_inner, g_inner = fwd[:, 1:], bwd[:, :-1]  # (B, T - r, D)
-    var_f_inner, var_g_inner = var_fwd[:, 1:], var_bwd[:, :-1]  # (B, T - r)
-    delta = torch.linalg.vecdot(f_inner[..., : psi.shape[-1]], psi[:, : psi.shape[1] - r])  # <f(a+1, b), y_a>
+    steps, n_phi = psi.shape[1], psi.shape[-1]
+    f_inner, g_inner = fwd[:, 1 : steps - r + 1], bwd[:, : steps - r]  # (B, T - r, D)
+    var_f_inner, var_g_inner = var_fwd[:, 1 : steps - r + 1], var_bwd[:, : steps - r]  # (B, T - r)
+    if scratch is None:
+        delta = torch.linalg.vecdot(f_inner[..., :n_phi], psi[:, : steps - r])  # <f(a+1, b), y_a>
+    else:
+        delta = torch.mul(f_inner[..., :n_phi], psi[:, : steps - r], out=scratch[:, : steps - r]).sum(-1)
     return f_inner, g_inner, var_f_inner, var_g_inner, delta, delta / var_g_inner, delta / var_f_inner
 
 
@@ -389,9 +426,14 @@ def _finite_logsumexp(x: Tensor) -> Tensor:
     """logsumexp over the last dim, keepdim, for finite x (log 0 is LOG_ZERO here, never -inf).
 
     torch.logsumexp also guards against infinite maxima, which costs a third of the filter's time per step;
-    the shift is a constant, so it is detached (the gradient is softmax(x) either way)."""
+    the shift is a constant, so it is detached (the gradient is softmax(x) either way). Terms more than
+    _EXP_FLOOR below the maximum are clamped there: they weigh < e^-80 against the maximum's 1 (far below
+    float64 resolution), and exp of huge negative or underflowing arguments runs ~10x slower on CPU."""
     shift = x.detach().amax(-1, keepdim=True)
-    return shift + (x - shift).exp().sum(-1, keepdim=True).log()
+    return shift + (x - shift).clamp(min=-_EXP_FLOOR).exp().sum(-1, keepdim=True).log()
+
+
+_EXP_FLOOR = 80.0
 
 
 def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask: Tensor | None = None) -> FilterOutput:
