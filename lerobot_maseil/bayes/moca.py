@@ -222,20 +222,20 @@ def _lattice_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run
         return None
     levels = min(max_run_length, steps)
     if torch.is_grad_enabled() and (psi.requires_grad or residual.requires_grad):
-        sq_innovation, variance = _Lattice.apply(psi, residual, levels)  # (B, T, min(R, T)) each
+        sq_innovation, variance = _Lattice.apply(psi, residual, levels)  # (L, B, T) each, L = min(R, T)
     else:
         sq_innovation, variance, _ = _lattice_levels(psi, residual, levels, keep_states=False)
     if bool(variance.detach().min() < 0.5):
         return None  # F >= 1 exactly: precision ran out (float32), retry in float64
     log_norm = -0.5 * (alpaca.LOG_2PI + prior.noise_var.log()).sum()
-    ll = log_norm - 0.5 * sq_innovation / variance - 0.5 * n_y * variance.log()
-    ll = F.pad(ll, (0, max_run_length - ll.shape[-1]))
-    reachable = torch.arange(max_run_length, device=phi.device)[None, :] <= torch.arange(steps, device=phi.device)[:, None]
-    return torch.where(reachable, ll, torch.zeros((), dtype=ll.dtype))
+    ll = torch.addcdiv(torch.add(log_norm, variance.log(), alpha=-0.5 * n_y), sq_innovation, variance, value=-0.5)
+    reachable = torch.arange(levels, device=phi.device)[:, None, None] <= torch.arange(steps, device=phi.device)
+    ll = torch.where(reachable, ll, torch.zeros((), dtype=ll.dtype)).permute(1, 2, 0).contiguous()  # (B, T, L)
+    return ll if levels == max_run_length else F.pad(ll, (0, max_run_length - levels))
 
 
 class _Lattice(torch.autograd.Function):
-    """(psi, whitened residuals) -> (|residual part of f(b - r, b)|^2, F(b - r, b)), each (B, T, L), front-padded.
+    """(psi, whitened residuals) -> (|residual part of f(b - r, b)|^2, F(b - r, b)), each (L, B, T) at [r, :, b].
 
     Level r holds the intervals of r + 1 points, indexed by their last point b = r..T-1 (a = b - r). The
     backward is the adjoint of the same recursion, run from the top level down: autograd would do the same
@@ -265,8 +265,8 @@ class _Lattice(torch.autograd.Function):
         for r in range(len(states) - 1, 0, -1):
             grad_fwd, grad_bwd, products = grad_fwd_all[:, r:], grad_bwd_all[:, r:], scratch[:, r:]
             fwd = states[r][0]
-            grad_fwd[..., n_phi:].addcmul_(fwd[..., n_phi:], grad_sq[:, r:, r, None], value=2)  # readout |.|^2
-            grad_var_fwd = grad_var_fwd + grad_var[:, r:, r]
+            grad_fwd[..., n_phi:].addcmul_(fwd[..., n_phi:], grad_sq[r, :, r:, None], value=2)  # readout |.|^2
+            grad_var_fwd = grad_var_fwd + grad_var[r, :, r:]
             f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = _lattice_inner(states[r - 1], psi, r, scratch[..., :n_phi])
             # fwd = f - gain_f g, bwd = g - gain_g f, var_fwd = vf - gain_f delta, var_bwd = vg - gain_g delta
             grad_gain_f = -torch.mul(grad_fwd, g_inner, out=products).sum(-1) - grad_var_fwd * delta
@@ -286,27 +286,30 @@ class _Lattice(torch.autograd.Function):
             grad_bwd_all, grad_bwd_next = grad_bwd_next, grad_bwd_all
         # Level 0: fwd = bwd = [psi, residual], var_fwd = var_bwd = 1 + |psi|^2, readout |residual|^2.
         grad_state = grad_fwd_all + grad_bwd_all
-        grad_psi += grad_state[..., :n_phi] + 2 * psi * (grad_var_fwd + grad_var_bwd + grad_var[:, :, 0])[..., None]
+        grad_psi += grad_state[..., :n_phi] + 2 * psi * (grad_var_fwd + grad_var_bwd + grad_var[0])[..., None]
         residual = states[0][0][..., n_phi:]
-        grad_residual = grad_state[..., n_phi:] + 2 * residual * grad_sq[:, :, 0, None]
+        grad_residual = grad_state[..., n_phi:] + 2 * residual * grad_sq[0, ..., None]
         return grad_psi, grad_residual, None
 
 
 def _lattice_levels(
     psi: Tensor, residual: Tensor, levels: int, *, keep_states: bool
 ) -> tuple[Tensor, Tensor, list[tuple[Tensor, Tensor, Tensor, Tensor]] | None]:
-    """The lattice's forward recursion: (sq_innovation, variance) (B, T, L) and, if kept, every level's states.
+    """The lattice's forward recursion: (sq_innovation, variance) (L, B, T) and, if kept, every level's states.
+
+    Level-major outputs: level r's values are then one contiguous row [r, :, r:] per sequence, where a
+    (B, T, L) layout would scatter them L apart (a cache line each).
 
     Without autograd only two levels are alive at a time, so the states ping-pong between two sets of
     buffers: on CPU a fresh (B, T, D) tensor per level costs page faults that ~12 % of the time goes to.
     """
     batch, steps, n_phi = psi.shape
-    sq_innovation = psi.new_zeros(batch, steps, levels)  # |residual part of f(b - r, b)|^2, 0 where r > b
-    variance = psi.new_ones(batch, steps, levels)  # F(b - r, b) = predictive variance / sigma_k^2, 1 where r > b
+    sq_innovation = psi.new_zeros(levels, batch, steps)  # [r, :, b] = |residual part of f(b - r, b)|^2, 0 if r > b
+    variance = psi.new_ones(levels, batch, steps)  # [r, :, b] = F(b - r, b), predictive var / sigma_k^2, 1 if r > b
     fwd = torch.cat([psi, residual], -1)  # f(b, b) = y_b: (feature part, residual part), (B, T, D)
     var_fwd = 1 + psi.square().sum(-1)  # F(b, b) = G(b, b), (B, T)
     below = (fwd, fwd if keep_states else fwd.clone(), var_fwd, var_fwd if keep_states else var_fwd.clone())
-    sq_innovation[..., 0], variance[..., 0] = residual.square().sum(-1), var_fwd
+    sq_innovation[0], variance[0] = residual.square().sum(-1), var_fwd
     states, spare, scratch = [below], None, torch.empty_like(psi)
     for r in range(1, levels):
         f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = _lattice_inner(below, psi, r, scratch)
@@ -319,8 +322,8 @@ def _lattice_levels(
         torch.addcmul(g_inner, gain_g[..., None], f_inner, value=-1, out=bwd)  # g(a, b)
         torch.addcmul(var_f_inner, gain_f, delta, value=-1, out=var_fwd)  # F(a, b)
         torch.addcmul(var_g_inner, gain_g, delta, value=-1, out=var_bwd)  # G(a, b)
-        sq_innovation[:, r:, r] = fwd[..., n_phi:].square().sum(-1)
-        variance[:, r:, r] = var_fwd
+        torch.linalg.vector_norm(fwd[..., n_phi:], dim=-1, out=sq_innovation[r, :, r:]).square_()
+        variance[r, :, r:] = var_fwd
         if keep_states:
             states.append(out)
         else:
