@@ -3,7 +3,8 @@
 Shape of the issue: B=32 sequences, T=250 steps, R=100 run lengths, n_phi=32 features, n_y=9 actions.
 Modes: forward (run-length predictive + filter, no autograd), forward+backward (autograd through both,
 gradient w.r.t. features and prior), smoother (forward + backward smoothing pass, no autograd).
-Steps/s = B*T / median wall time. Each case runs in its own subprocess so that its peak RSS is its own.
+Steps/s = B*T / median wall time of the repeats after one untimed warm-up call. Each case runs in its own
+subprocess so that its peak RSS is its own.
 
     python benchmarks/bench_moca.py --out benchmarks/results            # full
     python benchmarks/bench_moca.py --out /tmp/bench --quick             # small shapes, seconds
@@ -62,6 +63,8 @@ def _run_case(method: str, block: int, mode: str, shape: dict, repeats: int) -> 
                 moca.run_length_smoother(ll, filtered, -3.0)
 
     baseline_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if repeats > 1:
+        once()  # warm-up, not timed: the first call pays for allocator growth and page faults
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
@@ -82,25 +85,55 @@ def _run_case(method: str, block: int, mode: str, shape: dict, repeats: int) -> 
     }
 
 
-def _markdown(results: list[dict], shape: dict) -> str:
+def _machine_probe() -> dict:
+    """How fast this machine is right now: shared 2-core VMs drift by ~2x between runs (and within one), so
+    the table records a fixed compute-bound and a fixed memory-bound workload beside its timings."""
+    import torch
+
+    a = torch.randn(1024, 1024)
+    x, y = torch.randn(8 * 2**20), torch.randn(8 * 2**20)
+
+    def best(fn, n):
+        fn()
+        times = []
+        for _ in range(n):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+        return min(times)
+
+    return {
+        "sgemm_gflops": 2 * 1024**3 / best(lambda: a @ a, 10) / 1e9,
+        "add_gbytes_per_s": 3 * 4 * x.numel() / best(lambda: x + y, 10) / 1e9,
+    }
+
+
+def _markdown(results: list[dict], shape: dict, probes: list[dict]) -> str:
     lines = [
         f"# MOCA filter on CPU: B={shape['B']}, T={shape['T']}, R={shape['R']}, n_phi={shape['n_phi']}, n_y={shape['n_y']}",
         "",
-        "Steps/s = B*T per second (median of repeats); peak = peak RSS of the case's own process.",
+        "Steps/s = B*T per second (median of the repeats after one untimed warm-up); peak = peak RSS of the case's own process.",
         f"Reference (StanfordASL MOCA, measured for the issue on this machine type): {REFERENCE['forward']:,.0f} steps/s "
         f"forward, {REFERENCE['forward+backward']:,.0f} forward+backward, {REFERENCE['peak_gib']} GiB peak.",
         f"Targets: >= {TARGETS['forward']:,.0f} forward, >= {TARGETS['forward+backward']:,.0f} forward+backward, "
         f"<= {TARGETS['peak_gib']} GiB.",
+        "Machine probe (before / after the cases): sgemm 1024^2 "
+        + " / ".join(f"{p['sgemm_gflops']:.0f}" for p in probes)
+        + " GFLOP/s, elementwise add of 8M floats into a fresh tensor "
+        + " / ".join(f"{p['add_gbytes_per_s']:.1f}" for p in probes)
+        + " GB/s. 'x blocked 16' compares forms within this run, which holds across machine drift.",
         "",
-        "| form | block | mode | seconds | steps/s | x reference | peak RSS GiB |",
-        "|---|---|---|---|---|---|---|",
+        "| form | block | mode | seconds | steps/s | x reference | x blocked 16 | peak RSS GiB |",
+        "|---|---|---|---|---|---|---|---|",
     ]
+    same_run = {r["mode"]: r["steps_per_s"] for r in results if r["method"] == "blocked" and r["block_size"] == 16}
     for res in results:
         ref = REFERENCE.get(res["mode"])
         ratio = f"{res['steps_per_s'] / ref:.1f}" if ref else "-"
+        versus = f"{res['steps_per_s'] / same_run[res['mode']]:.2f}" if res["mode"] in same_run else "-"
         lines.append(
             f"| {res['method']} | {res['block_size'] or '-'} | {res['mode']} | {res['seconds']:.3f} | "
-            f"{res['steps_per_s']:,.0f} | {ratio} | {res['peak_rss_gib']:.2f} |"
+            f"{res['steps_per_s']:,.0f} | {ratio} | {versus} | {res['peak_rss_gib']:.2f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -109,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     parser.add_argument("--quick", action="store_true", help="small shapes, to check the script runs")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--case", help=argparse.SUPPRESS)  # internal: run one case in this process
     args = parser.parse_args(argv)
     shape = {"B": 32, "T": 250, "R": 100, "n_phi": 32, "n_y": 9}
@@ -121,6 +154,7 @@ def main(argv: list[str] | None = None) -> None:
         print(json.dumps(_run_case(method, int(block), mode, shape, repeats)))
         return
 
+    probes = [_machine_probe()]
     results = []
     for method, block in CASES:
         for mode in MODES:
@@ -134,6 +168,7 @@ def main(argv: list[str] | None = None) -> None:
             results.append(res)
             print(f"{method:9s} block={block or '-':>2} {mode:17s} {res['steps_per_s']:>10,.0f} steps/s  peak {res['peak_rss_gib']:.2f} GiB", flush=True)
 
+    probes.append(_machine_probe())
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 
@@ -143,10 +178,11 @@ def main(argv: list[str] | None = None) -> None:
         "machine": {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count()},
         "reference": REFERENCE,
         "targets": TARGETS,
+        "machine_probe": {"before": probes[0], "after": probes[1]},
         "results": results,
     }
     write_json_atomic(args.out / f"{name}.json", payload)
-    write_text_atomic(args.out / f"{name}.md", _markdown(results, shape))
+    write_text_atomic(args.out / f"{name}.md", _markdown(results, shape, probes))
     print(f"wrote {args.out / (name + '.json')} and {args.out / (name + '.md')}")
 
 
