@@ -218,13 +218,14 @@ def _lattice_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run
     steps, n_y = phi.shape[1], y.shape[-1]
     psi = phi @ prior.cov_cholesky  # whitened features, (B, T, n_phi)
     residual = (y - phi @ prior.mean) * prior.noise_var.rsqrt()  # whitened prior residuals, (B, T, n_y)
-    if phi.dtype == torch.float32 and bool((1 + psi.detach().square().sum(-1)).max() > _LATTICE_FLOAT32_MAX_PRIOR_VAR):
+    prior_var = 1 + psi.detach().square().sum(-1)  # F(b, b) = G(b, b), (B, T); its gradient is _Lattice's job
+    if phi.dtype == torch.float32 and bool(prior_var.max() > _LATTICE_FLOAT32_MAX_PRIOR_VAR):
         return None
     levels = min(max_run_length, steps)
     if torch.is_grad_enabled() and (psi.requires_grad or residual.requires_grad):
-        sq_innovation, variance = _Lattice.apply(psi, residual, levels)  # (L, B, T) each, L = min(R, T)
+        sq_innovation, variance = _Lattice.apply(psi, residual, prior_var, levels)  # (L, B, T) each, L = min(R, T)
     else:
-        sq_innovation, variance, _ = _lattice_levels(psi, residual, levels, keep_states=False)
+        sq_innovation, variance, _ = _lattice_levels(psi, residual, prior_var, levels, keep_states=False)
     if bool(variance.detach().min() < 0.5):
         return None  # F >= 1 exactly: precision ran out (float32), retry in float64
     log_norm = -0.5 * (alpaca.LOG_2PI + prior.noise_var.log()).sum()
@@ -243,15 +244,15 @@ class _Lattice(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, psi: Tensor, residual: Tensor, levels: int) -> tuple[Tensor, Tensor]:
-        sq_innovation, variance, states = _lattice_levels(psi, residual, levels, keep_states=True)
+    def forward(ctx, psi: Tensor, residual: Tensor, prior_var: Tensor, levels: int) -> tuple[Tensor, Tensor]:
+        sq_innovation, variance, states = _lattice_levels(psi, residual, prior_var, levels, keep_states=True)
         ctx.save_for_backward(psi)
         ctx.states = states  # intermediates, kept as attributes (save_for_backward is for inputs and outputs)
         return sq_innovation, variance
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_sq: Tensor, grad_var: Tensor) -> tuple[Tensor, Tensor, None]:
+    def backward(ctx, grad_sq: Tensor, grad_var: Tensor) -> tuple[Tensor, Tensor, None, None]:
         (psi,), states = ctx.saved_tensors, ctx.states
         batch, steps, n_phi = psi.shape
         grad_psi = torch.zeros_like(psi)
@@ -267,7 +268,8 @@ class _Lattice(torch.autograd.Function):
             fwd = states[r][0]
             grad_fwd[..., n_phi:].addcmul_(fwd[..., n_phi:], grad_sq[r, :, r:, None], value=2)  # readout |.|^2
             grad_var_fwd = grad_var_fwd + grad_var[r, :, r:]
-            f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = _lattice_inner(states[r - 1], psi, r, scratch[..., :n_phi])
+            inner = _lattice_inner(states[r - 1], psi, r, scratch[..., :n_phi])
+            f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = inner
             # fwd = f - gain_f g, bwd = g - gain_g f, var_fwd = vf - gain_f delta, var_bwd = vg - gain_g delta
             grad_gain_f = -torch.mul(grad_fwd, g_inner, out=products).sum(-1) - grad_var_fwd * delta
             grad_gain_g = -torch.mul(grad_bwd, f_inner, out=products).sum(-1) - grad_var_bwd * delta
@@ -289,11 +291,11 @@ class _Lattice(torch.autograd.Function):
         grad_psi += grad_state[..., :n_phi] + 2 * psi * (grad_var_fwd + grad_var_bwd + grad_var[0])[..., None]
         residual = states[0][0][..., n_phi:]
         grad_residual = grad_state[..., n_phi:] + 2 * residual * grad_sq[0, ..., None]
-        return grad_psi, grad_residual, None
+        return grad_psi, grad_residual, None, None  # prior_var = 1 + |psi|^2: its share is in grad_psi
 
 
 def _lattice_levels(
-    psi: Tensor, residual: Tensor, levels: int, *, keep_states: bool
+    psi: Tensor, residual: Tensor, prior_var: Tensor, levels: int, *, keep_states: bool
 ) -> tuple[Tensor, Tensor, list[tuple[Tensor, Tensor, Tensor, Tensor]] | None]:
     """The lattice's forward recursion: (sq_innovation, variance) (L, B, T) and, if kept, every level's states.
 
@@ -307,7 +309,7 @@ def _lattice_levels(
     sq_innovation = psi.new_zeros(levels, batch, steps)  # [r, :, b] = |residual part of f(b - r, b)|^2, 0 if r > b
     variance = psi.new_ones(levels, batch, steps)  # [r, :, b] = F(b - r, b), predictive var / sigma_k^2, 1 if r > b
     fwd = torch.cat([psi, residual], -1)  # f(b, b) = y_b: (feature part, residual part), (B, T, D)
-    var_fwd = 1 + psi.square().sum(-1)  # F(b, b) = G(b, b), (B, T)
+    var_fwd = prior_var  # F(b, b) = G(b, b) = 1 + |psi_b|^2, (B, T)
     below = (fwd, fwd if keep_states else fwd.clone(), var_fwd, var_fwd if keep_states else var_fwd.clone())
     sq_innovation[0], variance[0] = residual.square().sum(-1), var_fwd
     states, spare, scratch = [below], None, torch.empty_like(psi)
@@ -333,17 +335,16 @@ def _lattice_levels(
 
 
 def _lattice_inner(
-    below: tuple[Tensor, Tensor, Tensor, Tensor], psi: Tensor, r: int, scratch: Tensor | None = None
+    below: tuple[Tensor, Tensor, Tensor, Tensor], psi: Tensor, r: int, scratch: Tensor
 ) -> tuple[Tensor, ...]:
-    """Level r's inputs from level r - 1: f(a+1, b), g(a, b-1), their variances, Delta and the two gains."""
+    """Level r's inputs from level r - 1: f(a+1, b), g(a, b-1), their variances, Delta and the two gains.
+
+    scratch: (B, T, n_phi), for the products of Delta (a buffer, not a fresh tensor per level)."""
     fwd, bwd, var_fwd, var_bwd = below
     steps, n_phi = psi.shape[1], psi.shape[-1]
     f_inner, g_inner = fwd[:, 1 : steps - r + 1], bwd[:, : steps - r]  # (B, T - r, D)
     var_f_inner, var_g_inner = var_fwd[:, 1 : steps - r + 1], var_bwd[:, : steps - r]  # (B, T - r)
-    if scratch is None:
-        delta = torch.linalg.vecdot(f_inner[..., :n_phi], psi[:, : steps - r])  # <f(a+1, b), y_a>
-    else:
-        delta = torch.mul(f_inner[..., :n_phi], psi[:, : steps - r], out=scratch[:, : steps - r]).sum(-1)
+    delta = torch.mul(f_inner[..., :n_phi], psi[:, : steps - r], out=scratch[:, : steps - r]).sum(-1)  # <f(a+1, b), y_a>
     return f_inner, g_inner, var_f_inner, var_g_inner, delta, delta / var_g_inner, delta / var_f_inner
 
 
@@ -425,6 +426,9 @@ def _grow(log_posterior: Tensor, log_hazard: Tensor, log_stay: Tensor) -> Tensor
     return torch.cat([log_hazard, log_stay + log_posterior[:, :-2], log_stay + absorbed], 1)
 
 
+_EXP_FLOOR = 80.0
+
+
 def _finite_logsumexp(x: Tensor) -> Tensor:
     """logsumexp over the last dim, keepdim, for finite x (log 0 is LOG_ZERO here, never -inf).
 
@@ -435,8 +439,6 @@ def _finite_logsumexp(x: Tensor) -> Tensor:
     shift = x.detach().amax(-1, keepdim=True)
     return shift + (x - shift).clamp(min=-_EXP_FLOOR).exp().sum(-1, keepdim=True).log()
 
-
-_EXP_FLOOR = 80.0
 
 
 def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask: Tensor | None = None) -> FilterOutput:
@@ -454,7 +456,7 @@ def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask
     log_hazard, log_stay = _hazard_logs(hazard_logit, batch, log_predictive)
     log_belief = torch.full((batch, runs), LOG_ZERO, dtype=log_predictive.dtype, device=log_predictive.device)
     log_belief[:, 0] = 0.0
-    nlls, beliefs, posteriors = [], [], []
+    log_evidences, beliefs, posteriors = [], [], []
     # unbind, not log_predictive[:, t]: the backward of T slices would write T zero-filled (B, T, R) gradients.
     for t, ll_t in enumerate(log_predictive.unbind(1)):
         joint = ll_t + log_belief  # log p(y_t, r_t | y_{1:t-1}), (B, R)
@@ -462,10 +464,10 @@ def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask
         log_posterior = joint - log_evidence
         beliefs.append(log_belief)
         posteriors.append(log_posterior)
-        nlls.append(log_evidence)
+        log_evidences.append(log_evidence)
         next_belief = _grow(log_posterior, log_hazard, log_stay)
         log_belief = next_belief if mask is None else torch.where(mask[:, t, None], next_belief, log_belief)
-    nll = -torch.cat(nlls, 1)
+    nll = -torch.cat(log_evidences, 1)
     if mask is not None:
         nll = torch.where(mask, nll, torch.zeros((), dtype=nll.dtype))
     return FilterOutput(nll, torch.stack(beliefs, 1), torch.stack(posteriors, 1))
