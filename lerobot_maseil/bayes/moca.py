@@ -48,7 +48,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from . import alpaca
+from . import _native, alpaca
 from ._validate import LOG_ZERO, check_prefix_mask, check_tensor
 
 PredictiveMethod = Literal["lattice", "blocked", "banded", "recursive"]
@@ -63,6 +63,8 @@ def _check_sequence(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length:
     check_tensor("y", y, shape=(None, None, n_y))
     if phi.ndim != 3 or y.ndim != 3 or phi.shape[:2] != y.shape[:2]:
         raise ValueError(f"phi, y: expected (B, T, n_phi) and (B, T, n_y), got {tuple(phi.shape)} and {tuple(y.shape)}")
+    if phi.shape[0] == 0:
+        raise ValueError("phi: expected at least one sequence (B >= 1), got an empty batch")
     if phi.dtype != y.dtype or phi.dtype != prior.mean.dtype:
         raise ValueError(f"dtype mismatch: phi {phi.dtype}, y {y.dtype}, prior {prior.mean.dtype}")
     if max_run_length < 2:
@@ -218,17 +220,20 @@ def _lattice_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run
     steps, n_y = phi.shape[1], y.shape[-1]
     psi = phi @ prior.cov_cholesky  # whitened features, (B, T, n_phi)
     residual = (y - phi @ prior.mean) * prior.noise_var.rsqrt()  # whitened prior residuals, (B, T, n_y)
+    levels = min(max_run_length, steps)
+    log_norm = -0.5 * (alpaca.LOG_2PI + prior.noise_var.log()).sum()
+    if _native.serves(psi, residual):
+        ll = _native.lattice_log_predictive(psi, residual, levels, max_run_length, float(log_norm))
+        return None if ll is None else ll.to(phi.dtype)  # computed in float64: no float32 rule
     prior_var = 1 + psi.detach().square().sum(-1)  # F(b, b) = G(b, b), (B, T); its gradient is _Lattice's job
     if phi.dtype == torch.float32 and bool(prior_var.max() > _LATTICE_FLOAT32_MAX_PRIOR_VAR):
         return None
-    levels = min(max_run_length, steps)
     if torch.is_grad_enabled() and (psi.requires_grad or residual.requires_grad):
         sq_innovation, variance = _Lattice.apply(psi, residual, prior_var, levels)  # (L, B, T) each, L = min(R, T)
     else:
         sq_innovation, variance, _ = _lattice_levels(psi, residual, prior_var, levels, keep_states=False)
     if bool(variance.detach().min() < 0.5):
         return None  # F >= 1 exactly: precision ran out (float32), retry in float64
-    log_norm = -0.5 * (alpaca.LOG_2PI + prior.noise_var.log()).sum()
     ll = torch.addcdiv(torch.add(log_norm, variance.log(), alpha=-0.5 * n_y), sq_innovation, variance, value=-0.5)
     reachable = torch.arange(levels, device=phi.device)[:, None, None] <= torch.arange(steps, device=phi.device)
     ll = torch.where(reachable, ll, torch.zeros((), dtype=ll.dtype)).permute(1, 2, 0).contiguous()  # (B, T, L)
@@ -454,6 +459,9 @@ def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask
     batch, steps, runs = log_predictive.shape
     mask = check_prefix_mask("mask", mask, (batch, steps))
     log_hazard, log_stay = _hazard_logs(hazard_logit, batch, log_predictive)
+    if _native.serves(log_predictive, log_hazard):
+        outputs = _native.run_length_filter(log_predictive, log_hazard, log_stay, mask, LOG_ZERO, _EXP_FLOOR)
+        return FilterOutput(*(x.to(log_predictive.dtype) for x in outputs))
     log_belief = torch.full((batch, runs), LOG_ZERO, dtype=log_predictive.dtype, device=log_predictive.device)
     log_belief[:, 0] = 0.0
     log_evidences, beliefs, posteriors = [], [], []
@@ -497,6 +505,9 @@ def run_length_smoother(
         )
     mask = check_prefix_mask("mask", mask, (batch, steps))
     log_hazard, log_stay = _hazard_logs(hazard_logit, batch, log_predictive)
+    if _native.serves(log_predictive, filtered.log_posterior, log_hazard):
+        outputs = _native.run_length_smoother(log_predictive, filtered.log_posterior, log_hazard, log_stay, mask, _EXP_FLOOR)
+        return SmootherOutput(*(x.to(log_predictive.dtype) for x in outputs))
     log_beta = torch.zeros(batch, runs, dtype=log_predictive.dtype, device=log_predictive.device)
     betas = [log_beta]
     for t in range(steps - 2, -1, -1):

@@ -1,7 +1,25 @@
+import contextlib
+
 import pytest
 import torch
 
-from lerobot_maseil.bayes import alpaca
+from lerobot_maseil.bayes import _native, alpaca
+
+
+def kernels_context(kernels: str):
+    """MOCA inference through the compiled kernels ("compiled", the default path) or torch alone ("torch")."""
+    if kernels == "torch":
+        return _native.torch_only()
+    if not _native.available():
+        pytest.skip("no working C compiler: the compiled MOCA kernels cannot be built here")
+    return contextlib.nullcontext()
+
+
+@pytest.fixture(params=["compiled", "torch"])
+def kernels(request):
+    """Runs the test once through each inference path (they must give the same numbers)."""
+    with kernels_context(request.param):
+        yield request.param
 
 
 def random_prior(n_phi: int, n_y: int, *, heads=None, seed: int = 0, dtype=torch.float64) -> alpaca.Prior:

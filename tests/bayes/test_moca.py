@@ -8,7 +8,7 @@ from hypothesis import strategies as st
 from lerobot_maseil.bayes import moca
 
 from .brute_force import log_evidence_and_marginals
-from .conftest import random_prior
+from .conftest import kernels_context, random_prior
 
 METHODS = ("lattice", "blocked", "banded", "recursive")
 
@@ -26,7 +26,7 @@ def _logit(p):
 
 @pytest.mark.parametrize("max_run_length", [2, 3, 7, 12])
 @pytest.mark.parametrize("block_size", [1, 4, 16])
-def test_all_three_forms_of_the_run_length_predictive_agree(max_run_length, block_size):
+def test_all_three_forms_of_the_run_length_predictive_agree(max_run_length, block_size, kernels):
     prior = random_prior(3, 2, seed=2)
     phi, y = _sequences(2, 11)
     reference = moca.run_length_log_predictive(prior, phi, y, max_run_length, method="recursive")
@@ -37,7 +37,7 @@ def test_all_three_forms_of_the_run_length_predictive_agree(max_run_length, bloc
 
 @pytest.mark.parametrize("hazard", [0.05, 0.3, 0.7])
 @pytest.mark.parametrize("steps", [1, 4, 8])
-def test_filter_nll_is_exact_log_evidence_by_enumeration(hazard, steps):
+def test_filter_nll_is_exact_log_evidence_by_enumeration(hazard, steps, kernels):
     prior = random_prior(3, 2, seed=steps)
     phi, y = _sequences(2, steps, seed=steps)
     ll = moca.run_length_log_predictive(prior, phi, y, max(steps, 2))
@@ -47,7 +47,7 @@ def test_filter_nll_is_exact_log_evidence_by_enumeration(hazard, steps):
         assert torch.allclose(-out.nll[b].sum(), total, atol=1e-9)
 
 
-def test_truncated_run_lengths_differ_and_enough_run_lengths_are_exact():
+def test_truncated_run_lengths_differ_and_enough_run_lengths_are_exact(kernels):
     steps, hazard = 9, 0.1
     prior = random_prior(3, 2, seed=5)
     phi, y = _sequences(1, steps, seed=5)
@@ -60,7 +60,7 @@ def test_truncated_run_lengths_differ_and_enough_run_lengths_are_exact():
 
 
 @pytest.mark.parametrize("hazard", [0.1, 0.5])
-def test_smoother_gives_exact_changepoint_marginals(hazard):
+def test_smoother_gives_exact_changepoint_marginals(hazard, kernels):
     steps = 9
     prior = random_prior(3, 2, seed=11)
     phi, y = _sequences(2, steps, seed=11)
@@ -75,7 +75,7 @@ def test_smoother_gives_exact_changepoint_marginals(hazard):
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_padded_batch_gives_each_sequence_its_own_result(method):
+def test_padded_batch_gives_each_sequence_its_own_result(method, kernels):
     prior = random_prior(3, 2, seed=4)
     phi, y = _sequences(3, 10, seed=4)
     lengths = [10, 6, 3]
@@ -149,19 +149,24 @@ def test_learnable_hazard_gets_a_gradient_and_fixed_one_does_not():
     log10_prior_var=st.floats(-8, 2),
     method=st.sampled_from(METHODS),
     dtype=st.sampled_from([torch.float32, torch.float64]),
+    kernels=st.sampled_from(["compiled", "torch"]),
 )
 # Found by CI: huge features under a broad prior make float32 covariance downdates indefinite.
-@example(steps=4, runs=2, log10_scale=2.5, hazard_logit=0.0, log10_prior_var=2.0, method="blocked", dtype=torch.float32)
-@example(steps=12, runs=8, log10_scale=2.5, hazard_logit=0.0, log10_prior_var=2.0, method="recursive", dtype=torch.float32)
+@example(
+    steps=4, runs=2, log10_scale=2.5, hazard_logit=0.0, log10_prior_var=2.0, method="blocked", dtype=torch.float32, kernels="torch"
+)
+@example(
+    steps=12, runs=8, log10_scale=2.5, hazard_logit=0.0, log10_prior_var=2.0, method="recursive", dtype=torch.float32, kernels="torch"
+)
 def test_beliefs_are_normalised_and_finite_for_extreme_but_valid_inputs(
-    steps, runs, log10_scale, hazard_logit, log10_prior_var, method, dtype
+    steps, runs, log10_scale, hazard_logit, log10_prior_var, method, dtype, kernels
 ):
     from lerobot_maseil.bayes import alpaca
 
     module = alpaca.AlpacaPrior(3, 2, prior_var=10**log10_prior_var).to(dtype)
     phi, y = _sequences(2, steps, scale=10**log10_scale, seed=steps)
     phi, y = phi.to(dtype), y.to(dtype)
-    with torch.no_grad():
+    with torch.no_grad(), kernels_context(kernels):
         ll = moca.run_length_log_predictive(module(), phi, y, runs, method=method)
         out = moca.run_length_filter(ll, hazard_logit)
         smoothed = moca.run_length_smoother(ll, out, hazard_logit)
@@ -174,7 +179,7 @@ def test_beliefs_are_normalised_and_finite_for_extreme_but_valid_inputs(
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_float32_inputs_too_ill_conditioned_for_float32_get_the_float64_answer(method):
+def test_float32_inputs_too_ill_conditioned_for_float32_get_the_float64_answer(method, kernels):
     from lerobot_maseil.bayes import alpaca
 
     prior = alpaca.AlpacaPrior(3, 2, prior_var=100.0)()
@@ -190,14 +195,16 @@ def test_float32_inputs_too_ill_conditioned_for_float32_get_the_float64_answer(m
 
 @pytest.mark.parametrize("scale", [1.0, 3.0, 6.0, 9.0])
 def test_float32_lattice_error_stays_within_its_stated_precision(scale):
-    """The lattice downdates from F0 = 1 + |psi|^2: float32 error ~ eps F0 nats, float64 past its limit."""
-    from lerobot_maseil.bayes import alpaca
+    """The torch lattice downdates from F0 = 1 + |psi|^2: float32 error ~ eps F0 nats, float64 past its limit.
+    (The compiled one computes in float64: tests/bayes/test_moca_native.py.)"""
+    from lerobot_maseil.bayes import _native, alpaca
 
     prior = alpaca.AlpacaPrior(3, 2)()
     g = torch.Generator().manual_seed(1)
     phi, y = scale * torch.randn(4, 60, 3, generator=g), torch.randn(4, 60, 2, generator=g)
     with torch.no_grad():
-        got = moca.run_length_log_predictive(prior, phi, y, 30, method="lattice")
+        with _native.torch_only():
+            got = moca.run_length_log_predictive(prior, phi, y, 30, method="lattice")
         want = moca.run_length_log_predictive(prior.double(), phi.double(), y.double(), 30, method="recursive")
         prior_var = float((1 + (phi @ prior.cov_cholesky).square().sum(-1)).max())
     error = float((got.double() - want).abs().max())
@@ -217,6 +224,7 @@ def test_float32_lattice_error_stays_within_its_stated_precision(scale):
         (dict(mask=torch.tensor([[True, False, True, True, True]] * 2)), "padding must be at the end"),
         (dict(mask=torch.ones(2, 5)), "bool"),
         (dict(y=torch.full((2, 5, 2), float("inf"))), "NaN or inf"),
+        (dict(phi=torch.zeros(0, 5, 3), y=torch.zeros(0, 5, 2)), "empty batch"),
     ],
 )
 def test_bad_inputs_raise_value_errors(kwargs, message):

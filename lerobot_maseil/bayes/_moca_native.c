@@ -1,0 +1,194 @@
+/* MOCA inference kernels, for when no gradient is asked for: the lattice run-length predictive and the
+ * run-length filter of moca.py, which stays the specification (tests hold the two to 1e-10 in float64).
+ *
+ * Why compiled: in torch each of the lattice's R - 1 levels is ~10 elementwise passes over the whole
+ * (B, T, n_phi + n_y) state, and each of the filter's T steps ~13 kernels on (B, R), so both pay for memory
+ * traffic and dispatch. Here one sequence's state (T x D doubles, ~80 KB at T = 250) stays in cache for all
+ * its levels, and each interval or step is one pass. Everything is float64 whatever the caller's dtype, so
+ * the torch lattice's float32 precision rule does not apply.
+ *
+ * Built with -ffast-math (so that exp and log vectorise): nothing here may rely on infinities or NaN. The
+ * inputs are finite (moca.py checks them; log 0 is LOG_ZERO = -1e30, finite), and so is every value below.
+ */
+#include <float.h>
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+/* The lattice recursion (moca.py's _lattice_levels, whose docstring has the equations), in place over
+ * levels: level r's f(a, b) and g(a, b) are stored at their last point b and need level r-1's f at b and g
+ * at b - 1, so sweeping b downwards reads every input before it is overwritten.
+ *
+ * psi (B, T, n_phi) and residual (B, T, n_y): contiguous float64, the whitened features and residuals.
+ * ll (B, T, runs): float64, zero-filled by the caller; ll[s, b, r] is written for r < levels and r <= b.
+ * log_norm: -0.5 * sum_k (log 2 pi + log sigma_k^2).
+ * *min_var: the smallest conditional variance F or G met (>= 1 in exact arithmetic).
+ * Returns 0, or -1 when the state buffer cannot be allocated. */
+int maseil_lattice_log_predictive(const double *psi, const double *residual, double *ll, int64_t batch,
+                                  int64_t steps, int64_t n_phi, int64_t n_y, int64_t levels, int64_t runs,
+                                  double log_norm, double *min_var_out)
+{
+    const int64_t dim = n_phi + n_y;
+    double *fwd = malloc(sizeof(double) * (size_t)(steps * (2 * dim + 2)));
+    if (fwd == NULL)
+        return -1;
+    double *bwd = fwd + steps * dim, *var_fwd = bwd + steps * dim, *var_bwd = var_fwd + steps;
+    const double half_n_y = 0.5 * (double)n_y;
+    double min_var = DBL_MAX;
+
+    for (int64_t s = 0; s < batch; ++s) {
+        const double *psi_s = psi + s * steps * n_phi, *residual_s = residual + s * steps * n_y;
+        double *ll_s = ll + s * steps * runs;
+
+        /* Level 0: f(b, b) = g(b, b) = y_b, F = G = 1 + |psi_b|^2, readout |residual_b|^2. */
+        for (int64_t b = 0; b < steps; ++b) {
+            double *f = fwd + b * dim, *g = bwd + b * dim;
+            double var = 1.0, sq = 0.0;
+            for (int64_t p = 0; p < n_phi; ++p) {
+                f[p] = g[p] = psi_s[b * n_phi + p];
+                var += f[p] * f[p];
+            }
+            for (int64_t k = 0; k < n_y; ++k) {
+                f[n_phi + k] = g[n_phi + k] = residual_s[b * n_y + k];
+                sq += f[n_phi + k] * f[n_phi + k];
+            }
+            var_fwd[b] = var_bwd[b] = var;
+            ll_s[b * runs] = log_norm - half_n_y * log(var) - 0.5 * sq / var;
+        }
+
+        for (int64_t r = 1; r < levels; ++r) {
+            for (int64_t b = steps - 1; b >= r; --b) {
+                double *f = fwd + b * dim;                  /* f(a+1, b), becomes f(a, b) */
+                const double *g_inner = bwd + (b - 1) * dim; /* g(a, b-1) */
+                double *g = bwd + b * dim;                  /* becomes g(a, b) */
+                const double *psi_a = psi_s + (b - r) * n_phi;
+                double delta = 0.0; /* <f(a+1, b), g(a, b-1)> = f_psi(a+1, b) . psi_a */
+#pragma omp simd reduction(+ : delta)
+                for (int64_t p = 0; p < n_phi; ++p)
+                    delta += f[p] * psi_a[p];
+                const double var_f_inner = var_fwd[b], var_g_inner = var_bwd[b - 1];
+                const double gain_f = delta / var_g_inner, gain_g = delta / var_f_inner;
+#pragma omp simd
+                for (int64_t d = 0; d < dim; ++d) {
+                    const double f_old = f[d], g_old = g_inner[d];
+                    f[d] = f_old - gain_f * g_old;
+                    g[d] = g_old - gain_g * f_old;
+                }
+                double sq = 0.0;
+#pragma omp simd reduction(+ : sq)
+                for (int64_t k = n_phi; k < dim; ++k)
+                    sq += f[k] * f[k];
+                const double var_f = var_f_inner - gain_f * delta, var_g = var_g_inner - gain_g * delta;
+                var_fwd[b] = var_f;
+                var_bwd[b] = var_g;
+                min_var = fmin(min_var, fmin(var_f, var_g));
+                ll_s[b * runs + r] = log_norm - half_n_y * log(var_f) - 0.5 * sq / var_f;
+            }
+        }
+    }
+    free(fwd);
+    *min_var_out = min_var;
+    return 0;
+}
+
+static inline double logaddexp(double a, double b)
+{
+    return fmax(a, b) + log1p(exp(-fabs(a - b)));
+}
+
+/* Terms exp_floor below the maximum are clamped there, as in moca.py's _finite_logsumexp. */
+static double finite_logsumexp(const double *x, int64_t n, double exp_floor)
+{
+    double peak = x[0], total = 0.0;
+    for (int64_t i = 1; i < n; ++i)
+        peak = fmax(peak, x[i]);
+    for (int64_t i = 0; i < n; ++i)
+        total += exp(fmax(x[i] - peak, -exp_floor));
+    return peak + log(total);
+}
+
+/* The run-length filter (moca.py's run_length_filter): b_1 = delta(r = 0), then per step
+ *   joint = ll_t + log b_t,  log p(y_t | past) = logsumexp(joint),  log post_t = joint - logsumexp,
+ *   b_{t+1}(0) = lambda, b_{t+1}(r+1) = (1 - lambda) post_t(r), the last bin absorbing,
+ * the belief carried unchanged across padded steps (mask 0).
+ * ll, log_belief, log_posterior: (B, T, R); nll: (B, T); log_hazard, log_stay: (B,); mask: (B, T) or NULL. */
+void maseil_run_length_filter(const double *ll, const double *log_hazard, const double *log_stay,
+                              const uint8_t *mask, double *nll, double *log_belief, double *log_posterior,
+                              int64_t batch, int64_t steps, int64_t runs, double log_zero, double exp_floor)
+{
+    for (int64_t s = 0; s < batch; ++s) {
+        const double lh = log_hazard[s], ls = log_stay[s];
+        const double *belief = NULL; /* the current b_t: a row of log_belief once written */
+        for (int64_t t = 0; t < steps; ++t) {
+            const int64_t row = (s * steps + t) * runs;
+            const double *ll_t = ll + row;
+            double *b = log_belief + row, *post = log_posterior + row;
+            if (t == 0) {
+                b[0] = 0.0;
+                for (int64_t r = 1; r < runs; ++r)
+                    b[r] = log_zero;
+            } else if (mask != NULL && !mask[s * steps + t - 1]) {
+                for (int64_t r = 0; r < runs; ++r)
+                    b[r] = belief[r];
+            } else {
+                const double *prev = log_posterior + row - runs;
+                b[0] = lh;
+                for (int64_t r = 1; r < runs - 1; ++r)
+                    b[r] = ls + prev[r - 1];
+                b[runs - 1] = ls + logaddexp(prev[runs - 2], prev[runs - 1]); /* both go to R-1 */
+            }
+            belief = b;
+            for (int64_t r = 0; r < runs; ++r)
+                post[r] = ll_t[r] + b[r];
+            const double log_evidence = finite_logsumexp(post, runs, exp_floor);
+            for (int64_t r = 0; r < runs; ++r)
+                post[r] -= log_evidence;
+            nll[s * steps + t] = (mask == NULL || mask[s * steps + t]) ? -log_evidence : 0.0;
+        }
+    }
+}
+
+/* The backward pass (moca.py's run_length_smoother): log beta_t(r) = log p(y_{t+1:T} | r_t = r, y_{1:t}),
+ * normalised each step, then log p(r_t | y_{1:T}) = normalised log post_t + log beta_t. beta = 1 beyond the
+ * last real step. log_posterior (the filter's), log_marginal: (B, T, R); changepoint_prob: (B, T), 0 where
+ * padded. beta: scratch, (B, 2 R). */
+void maseil_run_length_smoother(const double *ll, const double *log_posterior, const double *log_hazard,
+                                const double *log_stay, const uint8_t *mask, double *log_marginal,
+                                double *changepoint_prob, double *beta, int64_t batch, int64_t steps,
+                                int64_t runs, double exp_floor)
+{
+    for (int64_t s = 0; s < batch; ++s) {
+        const double lh = log_hazard[s], ls = log_stay[s];
+        double *beta_s = beta + 2 * s * runs;
+        for (int64_t r = 0; r < runs; ++r)
+            beta_s[r] = 0.0;
+        for (int64_t t = steps - 1; t >= 0; --t) {
+            const int64_t row = (s * steps + t) * runs;
+            if (t < steps - 1) {
+                if (mask != NULL && !mask[s * steps + t + 1]) {
+                    for (int64_t r = 0; r < runs; ++r)
+                        beta_s[r] = 0.0;
+                } else {
+                    const double *ll_next = ll + row + runs;
+                    double *ahead = beta_s + runs; /* log of ll_{t+1} beta_{t+1}, apart so the loops vectorise */
+                    for (int64_t r = 0; r < runs; ++r)
+                        ahead[r] = ll_next[r] + beta_s[r];
+                    const double restart = lh + ahead[0];
+                    for (int64_t r = 0; r < runs - 1; ++r) /* r -> r + 1 */
+                        beta_s[r] = logaddexp(restart, ls + ahead[r + 1]);
+                    beta_s[runs - 1] = logaddexp(restart, ls + ahead[runs - 1]); /* the last bin absorbs */
+                    const double norm = finite_logsumexp(beta_s, runs, exp_floor);
+                    for (int64_t r = 0; r < runs; ++r)
+                        beta_s[r] -= norm;
+                }
+            }
+            double *marginal = log_marginal + row;
+            for (int64_t r = 0; r < runs; ++r)
+                marginal[r] = log_posterior[row + r] + beta_s[r];
+            const double norm = finite_logsumexp(marginal, runs, exp_floor);
+            for (int64_t r = 0; r < runs; ++r)
+                marginal[r] -= norm;
+            changepoint_prob[s * steps + t] = (mask == NULL || mask[s * steps + t]) ? exp(marginal[0]) : 0.0;
+        }
+    }
+}

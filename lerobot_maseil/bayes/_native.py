@@ -1,0 +1,248 @@
+"""MOCA's compiled inference kernels (`_moca_native.c`): built on first use with the system C compiler, loaded
+by ctypes.
+
+They serve the lattice run-length predictive, the run-length filter and the smoother when no gradient is
+asked for (segmentation, test-time adaptation, evaluation, the E-step's cuts during training); the training
+loss keeps the torch forms and the lattice's hand-written backward. Where no compiler works, or LEROBOT_MASEIL_NATIVE=0, `available()` is False and the
+torch forms run instead, with the same result (tests hold the two to 1e-10 in float64).
+
+The shared object goes to a per-user cache (LEROBOT_MASEIL_CACHE, else $XDG_CACHE_HOME/lerobot_maseil, else
+~/.cache/lerobot_maseil), named by a hash of the source, the flags and the machine, written to a temporary
+name and renamed, so concurrent first uses (pytest workers, accelerate processes) never load half a file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+_SOURCE = Path(__file__).with_name("_moca_native.c")
+# -march=native: the per-interval loops are short (n_phi + n_y numbers); wide vector units matter. The
+# cache key carries the CPU's model and flags, so a cache shared between machines never serves another's.
+# -ffast-math lets exp and log vectorise. It is given to the compile step only: linking with it adds
+# crtfastmath.o, whose constructor turns on flush-to-zero for the whole process (torch included).
+_COMPILE_FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-ffast-math", "-fPIC", "-c")
+_LINK_FLAGS = ("-shared", "-lm")
+_DISABLE_ENV = "LEROBOT_MASEIL_NATIVE"
+logger = logging.getLogger(__name__)
+
+
+def _cache_dir() -> Path:
+    if explicit := os.environ.get("LEROBOT_MASEIL_CACHE"):
+        return Path(explicit)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "lerobot_maseil"
+
+
+def _cpu_signature() -> str:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor()
+    return "\n".join(sorted({line for line in lines if line.startswith(("model name", "flags", "Features"))}))
+
+
+def _compiler() -> str | None:
+    return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+
+
+def _build(compiler: str) -> Path:
+    source = _SOURCE.read_bytes()
+    version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
+    parts = [source.decode(), " ".join(_COMPILE_FLAGS + _LINK_FLAGS), version, platform.machine(), _cpu_signature()]
+    key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
+    target = _cache_dir() / f"moca-native-{key}.so"
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, partial = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    obj = partial[: -len(".tmp")] + ".o"
+    try:
+        for command in ([compiler, *_COMPILE_FLAGS, str(_SOURCE), "-o", obj], [compiler, obj, *_LINK_FLAGS, "-o", partial]):
+            proc = subprocess.run(command, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"{' '.join(command)} failed:\n{proc.stderr[-2000:]}")
+        os.replace(partial, target)
+    finally:
+        for leftover in (obj, partial):
+            if os.path.exists(leftover):
+                os.unlink(leftover)
+    return target
+
+
+@functools.cache
+def _library() -> ctypes.CDLL | None:
+    if os.environ.get(_DISABLE_ENV, "1") == "0":
+        return None
+    compiler = _compiler()
+    if compiler is None:
+        logger.warning("no C compiler found: MOCA inference runs in torch (slower, same result)")
+        return None
+    try:
+        path = _build(compiler)
+        try:
+            lib = ctypes.CDLL(str(path))
+        except OSError:  # a cached file that does not load (truncated by a crash, say): build it again
+            path.unlink(missing_ok=True)
+            lib = ctypes.CDLL(str(_build(compiler)))
+    except (OSError, RuntimeError, subprocess.SubprocessError) as err:
+        logger.warning("compiled MOCA kernels unavailable, inference runs in torch: %s", err)
+        return None
+    lattice = lib.maseil_lattice_log_predictive
+    lattice.restype = ctypes.c_int
+    lattice.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 6 + [ctypes.c_double, ctypes.POINTER(ctypes.c_double)]
+    filter_ = lib.maseil_run_length_filter
+    filter_.restype = None
+    filter_.argtypes = [ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_double] * 2
+    smoother = lib.maseil_run_length_smoother
+    smoother.restype = None
+    smoother.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_int64] * 3 + [ctypes.c_double]
+    return lib
+
+
+def available() -> bool:
+    """Whether the compiled kernels are built and loaded (builds them on the first call)."""
+    return _library() is not None
+
+
+_switched_off = False
+
+
+@contextlib.contextmanager
+def torch_only():
+    """Run MOCA inference in torch inside this block (to compare the two forms side by side)."""
+    global _switched_off
+    before, _switched_off = _switched_off, True
+    try:
+        yield
+    finally:
+        _switched_off = before
+
+
+def serves(*tensors: Tensor) -> bool:
+    """Whether a call on these tensors can take the compiled path: CPU, no gradient asked for, kernels built."""
+    if _switched_off or any(t.device.type != "cpu" for t in tensors):
+        return False
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return False
+    return available()
+
+
+@functools.cache
+def _pool(workers: int, pid: int) -> ThreadPoolExecutor:
+    # Keyed by process: a forked child (a DataLoader worker, say) inherits the pool without its threads.
+    return ThreadPoolExecutor(workers, thread_name_prefix="maseil-moca")
+
+
+def _over_batch(batch: int, run) -> list:
+    """run(lo, hi) on chunks of the batch, one per torch intra-op thread: ctypes releases the GIL during the
+    call, so the chunks run in parallel."""
+    if batch == 0:
+        return []
+    bounds = torch.linspace(0, batch, min(torch.get_num_threads(), batch) + 1).round().long().tolist()
+    chunks = [(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
+    if len(chunks) == 1:
+        return [run(*chunks[0])]
+    return list(_pool(len(chunks), os.getpid()).map(lambda chunk: run(*chunk), chunks))
+
+
+def _float64(x: Tensor) -> Tensor:
+    return x.detach().to(torch.float64).contiguous()
+
+
+def lattice_log_predictive(psi: Tensor, residual: Tensor, levels: int, runs: int, log_norm: float) -> Tensor | None:
+    """ll[b, t, r] for r < levels (0 where r > t or r >= levels), (B, T, runs) float64; None if a variance < 0.5.
+
+    psi: (B, T, n_phi), residual: (B, T, n_y), CPU.
+    """
+    lib = _library()
+    if lib is None:
+        raise RuntimeError("the compiled MOCA kernels are unavailable; check available() first")
+    psi, residual = _float64(psi), _float64(residual)
+    batch, steps, n_phi = psi.shape
+    n_y = residual.shape[-1]
+    ll = psi.new_zeros(batch, steps, runs)
+
+    def run(lo: int, hi: int) -> float:
+        min_var = ctypes.c_double()
+        status = lib.maseil_lattice_log_predictive(
+            psi.data_ptr() + lo * steps * n_phi * 8,
+            residual.data_ptr() + lo * steps * n_y * 8,
+            ll.data_ptr() + lo * steps * runs * 8,
+            hi - lo, steps, n_phi, n_y, levels, runs, log_norm, ctypes.byref(min_var),
+        )  # fmt: skip
+        if status != 0:
+            raise MemoryError("compiled lattice: no memory for one sequence's (T, n_phi + n_y) state")
+        return min_var.value
+
+    return None if min(_over_batch(batch, run), default=1.0) < 0.5 else ll
+
+
+def run_length_filter(
+    log_predictive: Tensor, log_hazard: Tensor, log_stay: Tensor, mask: Tensor | None, log_zero: float, exp_floor: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """(nll (B, T), log_belief (B, T, R), log_posterior (B, T, R)) in float64, as moca.run_length_filter.
+
+    log_predictive: (B, T, R); log_hazard, log_stay: (B, 1); mask: (B, T) bool or None.
+    """
+    lib = _library()
+    if lib is None:
+        raise RuntimeError("the compiled MOCA kernels are unavailable; check available() first")
+    ll = _float64(log_predictive)
+    batch, steps, runs = ll.shape
+    log_hazard, log_stay = _float64(log_hazard.reshape(batch)), _float64(log_stay.reshape(batch))
+    mask_bytes = None if mask is None else mask.to(torch.uint8).contiguous()
+    nll, log_belief, log_posterior = ll.new_empty(batch, steps), torch.empty_like(ll), torch.empty_like(ll)
+
+    def run(lo: int, hi: int) -> None:
+        row, cell = lo * steps * runs * 8, lo * steps * 8
+        lib.maseil_run_length_filter(
+            ll.data_ptr() + row, log_hazard.data_ptr() + lo * 8, log_stay.data_ptr() + lo * 8,
+            None if mask_bytes is None else mask_bytes.data_ptr() + lo * steps,
+            nll.data_ptr() + cell, log_belief.data_ptr() + row, log_posterior.data_ptr() + row,
+            hi - lo, steps, runs, log_zero, exp_floor,
+        )  # fmt: skip
+
+    _over_batch(batch, run)
+    return nll, log_belief, log_posterior
+
+
+def run_length_smoother(
+    log_predictive: Tensor, log_posterior: Tensor, log_hazard: Tensor, log_stay: Tensor, mask: Tensor | None, exp_floor: float
+) -> tuple[Tensor, Tensor]:
+    """(log_marginal (B, T, R), changepoint_prob (B, T)) in float64, as moca.run_length_smoother."""
+    lib = _library()
+    if lib is None:
+        raise RuntimeError("the compiled MOCA kernels are unavailable; check available() first")
+    ll, log_posterior = _float64(log_predictive), _float64(log_posterior)
+    batch, steps, runs = ll.shape
+    log_hazard, log_stay = _float64(log_hazard.reshape(batch)), _float64(log_stay.reshape(batch))
+    mask_bytes = None if mask is None else mask.to(torch.uint8).contiguous()
+    log_marginal, changepoint_prob, beta = torch.empty_like(ll), ll.new_empty(batch, steps), ll.new_empty(batch, 2 * runs)
+
+    def run(lo: int, hi: int) -> None:
+        row, cell = lo * steps * runs * 8, lo * steps * 8
+        lib.maseil_run_length_smoother(
+            ll.data_ptr() + row, log_posterior.data_ptr() + row,
+            log_hazard.data_ptr() + lo * 8, log_stay.data_ptr() + lo * 8,
+            None if mask_bytes is None else mask_bytes.data_ptr() + lo * steps,
+            log_marginal.data_ptr() + row, changepoint_prob.data_ptr() + cell, beta.data_ptr() + lo * 2 * runs * 8,
+            hi - lo, steps, runs, exp_floor,
+        )  # fmt: skip
+
+    _over_batch(batch, run)
+    return log_marginal, changepoint_prob

@@ -1,0 +1,184 @@
+"""The compiled MOCA inference kernels against the torch forms they implement (moca.py is the specification)."""
+
+import logging
+import os
+import sys
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lerobot_maseil.bayes import _native, alpaca, moca
+
+from .conftest import random_prior
+
+pytestmark = pytest.mark.skipif(not _native.available(), reason="no working C compiler: kernels not built")
+
+
+def _inference(prior, phi, y, runs, hazard_logit, mask):
+    with torch.no_grad():
+        ll = moca.run_length_log_predictive(prior, phi, y, runs, mask=mask)
+        filtered = moca.run_length_filter(ll, hazard_logit, mask)
+        smoothed = moca.run_length_smoother(ll, filtered, hazard_logit, mask)
+    return ll, filtered, smoothed
+
+
+def _outputs(ll, filtered, smoothed):
+    return {
+        "ll": ll,
+        "nll": filtered.nll,
+        "log_belief": filtered.log_belief,
+        "log_posterior": filtered.log_posterior,
+        "log_marginal": smoothed.log_marginal,
+        "changepoint_prob": smoothed.changepoint_prob,
+    }
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    batch=st.integers(1, 5),
+    steps=st.integers(1, 30),
+    runs=st.integers(2, 40),
+    n_phi=st.integers(1, 6),
+    n_y=st.integers(1, 3),
+    padded=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_compiled_kernels_give_the_torch_forms_numbers(batch, steps, runs, n_phi, n_y, padded, seed):
+    g = torch.Generator().manual_seed(seed)
+    prior = random_prior(n_phi, n_y, seed=seed)
+    phi = torch.randn(batch, steps, n_phi, generator=g, dtype=torch.float64)
+    y = torch.randn(batch, steps, n_y, generator=g, dtype=torch.float64)
+    hazard_logit = torch.randn(batch, generator=g, dtype=torch.float64) - 2  # one hazard per sequence
+    mask = None
+    if padded:
+        lengths = torch.randint(1, steps + 1, (batch,), generator=g)
+        mask = torch.arange(steps)[None, :] < lengths[:, None]
+    compiled = _outputs(*_inference(prior, phi, y, runs, hazard_logit, mask))
+    with _native.torch_only():
+        reference = _outputs(*_inference(prior, phi, y, runs, hazard_logit, mask))
+    for name, want in reference.items():
+        assert compiled[name].dtype == want.dtype, name
+        assert torch.allclose(compiled[name], want, rtol=1e-10, atol=1e-10), name
+
+
+def test_float32_in_float32_out_with_float64_accuracy():
+    prior = alpaca.AlpacaPrior(4, 2)()
+    g = torch.Generator().manual_seed(3)
+    phi, y = 3 * torch.randn(3, 80, 4, generator=g), torch.randn(3, 80, 2, generator=g)
+    got = _outputs(*_inference(prior, phi, y, 40, -3.0, None))
+    with _native.torch_only():
+        want = _outputs(*_inference(prior.double(), phi.double(), y.double(), 40, -3.0, None))
+    for name in ("ll", "nll", "changepoint_prob"):
+        assert got[name].dtype == torch.float32, name
+        # float32 rounding of float64 results: |ll| reaches ~1e2 here, float32 keeps ~7 digits
+        assert torch.allclose(got[name].double(), want[name], rtol=1e-6, atol=1e-5), name
+
+
+def test_splitting_the_batch_over_threads_changes_no_bit():
+    prior = random_prior(3, 2, seed=9)
+    g = torch.Generator().manual_seed(9)
+    phi, y = torch.randn(7, 25, 3, generator=g, dtype=torch.float64), torch.randn(7, 25, 2, generator=g, dtype=torch.float64)
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for n in (1, 3):
+            torch.set_num_threads(n)
+            results.append(_outputs(*_inference(prior, phi, y, 10, -2.0, None)))
+    finally:
+        torch.set_num_threads(threads)
+    for name in results[0]:
+        assert torch.equal(results[0][name], results[1][name]), name
+
+
+def test_gradients_still_flow_through_the_torch_forms():
+    module = alpaca.AlpacaPrior(3, 2).double()
+    phi = torch.randn(2, 12, 3, dtype=torch.float64, requires_grad=True)
+    y = torch.randn(2, 12, 2, dtype=torch.float64)
+    ll = moca.run_length_log_predictive(module(), phi, y, 6)
+    nll = moca.run_length_filter(ll, -2.0).nll.sum()
+    nll.backward()
+    assert phi.grad is not None and bool(phi.grad.abs().sum() > 0)
+    with torch.no_grad():
+        compiled_nll = moca.run_length_filter(moca.run_length_log_predictive(module(), phi, y, 6), -2.0).nll.sum()
+    assert torch.allclose(compiled_nll, nll.detach(), atol=1e-10)
+
+
+def test_loading_the_kernels_leaves_subnormal_floats_alone():
+    # A library linked with -ffast-math would turn on flush-to-zero for the whole process when loaded.
+    assert _native.available()
+    assert sys.float_info.min / 4 != 0.0
+    tiny = torch.tensor(sys.float_info.min, dtype=torch.float64) / 4
+    assert float(tiny) != 0.0
+
+
+@pytest.fixture
+def fresh_build(tmp_path, monkeypatch):
+    """An empty kernel cache, and a library handle that is rebuilt on first use (restored afterwards)."""
+    monkeypatch.setenv("LEROBOT_MASEIL_CACHE", str(tmp_path / "cache"))
+    _native._library.cache_clear()
+    yield tmp_path / "cache"
+    _native._library.cache_clear()
+
+
+def test_without_a_compiler_inference_runs_in_torch_with_a_warning(fresh_build, monkeypatch, caplog):
+    monkeypatch.setenv("CC", str(fresh_build / "no-such-compiler"))
+    prior = random_prior(3, 2, seed=1)
+    phi, y = torch.randn(2, 15, 3, dtype=torch.float64), torch.randn(2, 15, 2, dtype=torch.float64)
+    with caplog.at_level(logging.WARNING, logger=_native.__name__):
+        assert not _native.available()
+        got = _outputs(*_inference(prior, phi, y, 8, -2.0, None))
+    assert "inference runs in torch" in caplog.text
+    with _native.torch_only():
+        want = _outputs(*_inference(prior, phi, y, 8, -2.0, None))
+    for name in want:
+        assert torch.equal(got[name], want[name]), name
+
+
+def test_switched_off_by_environment(fresh_build, monkeypatch):
+    monkeypatch.setenv("LEROBOT_MASEIL_NATIVE", "0")
+    assert not _native.available()
+
+
+def test_build_leaves_only_the_library_and_a_corrupt_one_is_rebuilt(fresh_build):
+    path = _native._build(_native._compiler())
+    assert sorted(fresh_build.iterdir()) == [path]  # no temporary or object file left behind
+    # A broken file under the library's name (a new file: the loaded one must not be truncated under a mapping).
+    broken = fresh_build / "broken"
+    broken.write_bytes(b"truncated")
+    os.replace(broken, path)
+    assert _native.available()
+    assert path.stat().st_size > 1000
+
+
+def _kernels_only(queue):
+    # The kernels alone: torch's own LAPACK calls (the prior's Cholesky) can hang in a forked child by themselves.
+    psi, residual = torch.ones(4, 10, 3, dtype=torch.float64), torch.ones(4, 10, 2, dtype=torch.float64)
+    ll = _native.lattice_log_predictive(psi, residual, 5, 5, -1.0)
+    hazard = torch.full((4, 1), -2.0, dtype=torch.float64)
+    nll, _, _ = _native.run_length_filter(ll, hazard, hazard, None, -1e30, 80.0)
+    queue.put(float(nll.sum()))
+
+
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded")
+def test_a_forked_child_runs_the_kernels_after_the_parent_did():
+    import multiprocessing
+
+    context = multiprocessing.get_context("fork")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # two chunks per call: the thread pool is used
+    try:
+        _kernels_only(parent := context.Queue())  # the parent's pool exists now, with its threads
+        child_queue = context.Queue()
+        child = context.Process(target=_kernels_only, args=(child_queue,), daemon=True)
+        child.start()
+        child.join(timeout=60)
+        hung = child.is_alive()
+        if hung:
+            child.kill()
+        assert not hung, "the forked child hung in the kernels' thread pool"
+        assert child.exitcode == 0
+        assert child_queue.get(timeout=5) == parent.get(timeout=5)
+    finally:
+        torch.set_num_threads(threads)
