@@ -2,7 +2,8 @@
 
 Shape of the issue: B=32 sequences, T=250 steps, R=100 run lengths, n_phi=32 features, n_y=9 actions.
 Modes: forward (run-length predictive + filter, no autograd), forward+backward (autograd through both,
-gradient w.r.t. features and prior), smoother (forward + backward smoothing pass, no autograd).
+gradient w.r.t. features and prior), smoother (forward + backward smoothing pass, no autograd). Without
+autograd the default path runs MOCA's compiled C kernels; the "torch" rows run the same maths in torch alone.
 Steps/s = B*T / median wall time of the repeats after one untimed warm-up call. Each case runs in its own
 subprocess so that its peak RSS is its own.
 
@@ -27,21 +28,30 @@ from pathlib import Path
 # Measured on this 2-core machine for the issue (not re-run here): the StanfordASL MOCA reference.
 REFERENCE = {"forward": 1034.0, "forward+backward": 418.0, "peak_gib": 15.7}
 TARGETS = {"forward": 50_000.0, "forward+backward": 10_000.0, "peak_gib": 4.0}
+# (form, block size, kernels): "compiled" is the default path (the C inference kernels of
+# lerobot_maseil/bayes/_moca_native.c wherever no gradient is asked for); "torch" runs everything in torch.
 CASES = [
-    ("lattice", 0),
-    ("blocked", 8),
-    ("blocked", 16),
-    ("blocked", 32),
-    ("banded", 0),
-    ("recursive", 0),
+    ("lattice", 0, "compiled"),
+    ("lattice", 0, "torch"),
+    ("blocked", 8, "torch"),
+    ("blocked", 16, "torch"),
+    ("blocked", 32, "torch"),
+    ("banded", 0, "torch"),
+    ("recursive", 0, "torch"),
 ]
 MODES = ("forward", "forward+backward", "smoother")
 
 
-def _run_case(method: str, block: int, mode: str, shape: dict, repeats: int) -> dict:
+def _run_case(method: str, block: int, mode: str, kernels: str, shape: dict, repeats: int) -> dict:
+    import contextlib
+
     import torch
 
-    from lerobot_maseil.bayes import alpaca, moca
+    from lerobot_maseil.bayes import _native, alpaca, moca
+
+    if kernels == "compiled" and not _native.available():
+        raise SystemExit("the compiled MOCA kernels are unavailable here (no working C compiler?)")
+    path = _native.torch_only if kernels == "torch" else contextlib.nullcontext
 
     torch.manual_seed(0)
     b, t, r, n_phi, n_y = shape["B"], shape["T"], shape["R"], shape["n_phi"], shape["n_y"]
@@ -51,6 +61,10 @@ def _run_case(method: str, block: int, mode: str, shape: dict, repeats: int) -> 
     kwargs = dict(method=method, block_size=block or moca.DEFAULT_BLOCK_SIZE)
 
     def once():
+        with path():
+            _once()
+
+    def _once():
         if mode == "forward+backward":
             features = phi.clone().requires_grad_(True)
             ll = moca.run_length_log_predictive(prior_module(), features, y, r, **kwargs)
@@ -75,6 +89,7 @@ def _run_case(method: str, block: int, mode: str, shape: dict, repeats: int) -> 
     return {
         "method": method,
         "block_size": block or None,
+        "kernels": kernels,
         "mode": mode,
         "seconds": seconds,
         "steps_per_s": b * t / seconds,
@@ -123,8 +138,8 @@ def _markdown(results: list[dict], shape: dict, probes: list[dict]) -> str:
         + " / ".join(f"{p['add_gbytes_per_s']:.1f}" for p in probes)
         + " GB/s. 'x blocked 16' compares forms within this run, which holds across machine drift.",
         "",
-        "| form | block | mode | seconds | steps/s | x reference | x blocked 16 | peak RSS GiB |",
-        "|---|---|---|---|---|---|---|---|",
+        "| form | block | kernels | mode | seconds | steps/s | x reference | x blocked 16 | peak RSS GiB |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     same_run = {r["mode"]: r["steps_per_s"] for r in results if r["method"] == "blocked" and r["block_size"] == 16}
     for res in results:
@@ -132,7 +147,7 @@ def _markdown(results: list[dict], shape: dict, probes: list[dict]) -> str:
         ratio = f"{res['steps_per_s'] / ref:.1f}" if ref else "-"
         versus = f"{res['steps_per_s'] / same_run[res['mode']]:.2f}" if res["mode"] in same_run else "-"
         lines.append(
-            f"| {res['method']} | {res['block_size'] or '-'} | {res['mode']} | {res['seconds']:.3f} | "
+            f"| {res['method']} | {res['block_size'] or '-'} | {res['kernels']} | {res['mode']} | {res['seconds']:.3f} | "
             f"{res['steps_per_s']:,.0f} | {ratio} | {versus} | {res['peak_rss_gib']:.2f} |"
         )
     return "\n".join(lines) + "\n"
@@ -149,24 +164,29 @@ def main(argv: list[str] | None = None) -> None:
     if args.quick:
         shape = {"B": 4, "T": 40, "R": 16, "n_phi": 8, "n_y": 3}
     if args.case:
-        method, block, mode = args.case.split(":")
+        method, block, mode, kernels = args.case.split(":")
         repeats = 1 if method == "recursive" and not args.quick else args.repeats
-        print(json.dumps(_run_case(method, int(block), mode, shape, repeats)))
+        print(json.dumps(_run_case(method, int(block), mode, kernels, shape, repeats)))
         return
 
     probes = [_machine_probe()]
     results = []
-    for method, block in CASES:
+    for method, block, kernels in CASES:
         for mode in MODES:
-            cmd = [sys.executable, __file__, "--case", f"{method}:{block}:{mode}", "--repeats", str(args.repeats)]
+            case = f"{method}:{block}:{mode}:{kernels}"
+            cmd = [sys.executable, __file__, "--case", case, "--repeats", str(args.repeats)]
             if args.quick:
                 cmd.append("--quick")
             proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
             if proc.returncode != 0:
-                raise SystemExit(f"case {method}:{block}:{mode} failed:\n{proc.stderr[-2000:]}")
+                raise SystemExit(f"case {case} failed:\n{proc.stderr[-2000:]}")
             res = json.loads(proc.stdout.strip().splitlines()[-1])
             results.append(res)
-            print(f"{method:9s} block={block or '-':>2} {mode:17s} {res['steps_per_s']:>10,.0f} steps/s  peak {res['peak_rss_gib']:.2f} GiB", flush=True)
+            print(
+                f"{method:9s} block={block or '-':>2} {kernels:8s} {mode:17s} {res['steps_per_s']:>10,.0f} steps/s  "
+                f"peak {res['peak_rss_gib']:.2f} GiB",
+                flush=True,
+            )
 
     probes.append(_machine_probe())
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
