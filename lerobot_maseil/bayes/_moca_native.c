@@ -1,5 +1,5 @@
-/* MOCA inference kernels, for when no gradient is asked for: the lattice run-length predictive and the
- * run-length filter of moca.py, which stays the specification (tests hold the two to 1e-10 in float64).
+/* MOCA kernels: the lattice run-length predictive, the run-length filter and its adjoint, and the smoother
+ * of moca.py, which stays the specification (tests hold the two to 1e-10 in float64).
  *
  * Why compiled: in torch each of the lattice's R - 1 levels is ~10 elementwise passes over the whole
  * (B, T, n_phi + n_y) state, and each of the filter's T steps ~13 kernels on (B, R), so both pay for memory
@@ -145,6 +145,62 @@ void maseil_run_length_filter(const double *ll, const double *log_hazard, const 
                 post[r] -= log_evidence;
             nll[s * steps + t] = (mask == NULL || mask[s * steps + t]) ? -log_evidence : 0.0;
         }
+    }
+}
+
+/* The adjoint of maseil_run_length_filter, for training through the compiled filter: given the gradients
+ * of a loss with respect to its outputs nll, log_belief and log_posterior (any of them NULL: zero), the
+ * gradients with respect to ll (B, T, R) and to log lambda, log(1 - lambda) (B,). From the last step back,
+ * with adj_next the adjoint of b_{t+1}:
+ *   adj post_t  = g_post_t + grow^T(adj_next)     (or adj_next carried to b_t past a padded step)
+ *   adj joint_t = adj post_t - softmax(joint_t) (sum_r adj post_t + g_nll_t)   (nll_t = -logsumexp joint_t)
+ *   adj ll_t = adj joint_t,  adj b_t = adj joint_t + g_belief_t (+ the carried adj_next)
+ * softmax(joint_t) = exp(log post_t), so only the filter's log_posterior is needed. scratch: (B, 2 R). */
+void maseil_run_length_filter_backward(const double *log_posterior, const uint8_t *mask, const double *grad_nll,
+                                       const double *grad_belief, const double *grad_posterior, double *grad_ll,
+                                       double *grad_log_hazard, double *grad_log_stay, double *scratch,
+                                       int64_t batch, int64_t steps, int64_t runs)
+{
+    for (int64_t s = 0; s < batch; ++s) {
+        double *adj_next = scratch + 2 * s * runs, *adj_post = adj_next + runs;
+        double adj_hazard = 0.0, adj_stay = 0.0;
+        for (int64_t r = 0; r < runs; ++r)
+            adj_next[r] = 0.0;
+        for (int64_t t = steps - 1; t >= 0; --t) {
+            const int64_t row = (s * steps + t) * runs;
+            const double *post = log_posterior + row;
+            const int real = mask == NULL || mask[s * steps + t];
+            for (int64_t r = 0; r < runs; ++r)
+                adj_post[r] = grad_posterior != NULL ? grad_posterior[row + r] : 0.0;
+            int carried = 0; /* b_{t+1} = b_t past a padded step t */
+            if (t < steps - 1) {
+                if (real) {
+                    adj_hazard += adj_next[0];
+                    for (int64_t r = 1; r < runs; ++r)
+                        adj_stay += adj_next[r];
+                    for (int64_t r = 0; r < runs - 2; ++r)
+                        adj_post[r] += adj_next[r + 1];
+                    /* b_{t+1}(R-1) = log(1 - lambda) + logaddexp(post(R-2), post(R-1)): weights as a sigmoid of
+                     * the difference, which stays exact where both are near LOG_ZERO (-1e30 + log 2 rounds) */
+                    const double share = 1.0 / (1.0 + exp(fmin(post[runs - 1] - post[runs - 2], 700.0)));
+                    adj_post[runs - 2] += adj_next[runs - 1] * share;
+                    adj_post[runs - 1] += adj_next[runs - 1] * (1.0 - share);
+                } else {
+                    carried = 1;
+                }
+            }
+            double total = real && grad_nll != NULL ? grad_nll[s * steps + t] : 0.0;
+            for (int64_t r = 0; r < runs; ++r)
+                total += adj_post[r];
+            double *adj_ll = grad_ll + row;
+            for (int64_t r = 0; r < runs; ++r)
+                adj_ll[r] = adj_post[r] - exp(post[r]) * total;
+            /* adj b_t = adj joint_t + g_belief_t (+ carried), the adj_next of step t - 1 */
+            for (int64_t r = 0; r < runs; ++r)
+                adj_next[r] = adj_ll[r] + (grad_belief != NULL ? grad_belief[row + r] : 0.0) + (carried ? adj_next[r] : 0.0);
+        }
+        grad_log_hazard[s] = adj_hazard;
+        grad_log_stay[s] = adj_stay;
     }
 }
 

@@ -1,10 +1,10 @@
-"""MOCA's compiled inference kernels (`_moca_native.c`): built on first use with the system C compiler, loaded
-by ctypes.
+"""MOCA's compiled kernels (`_moca_native.c`): built on first use with the system C compiler, loaded by ctypes.
 
-They serve the lattice run-length predictive, the run-length filter and the smoother when no gradient is
-asked for (segmentation, test-time adaptation, evaluation, the E-step's cuts during training); the training
-loss keeps the torch forms and the lattice's hand-written backward. Where no compiler works, or LEROBOT_MASEIL_NATIVE=0, `available()` is False and the
-torch forms run instead, with the same result (tests hold the two to 1e-10 in float64).
+The lattice run-length predictive and the smoother run compiled when no gradient is asked for
+(segmentation, test-time adaptation, evaluation, the E-step's cuts during training); the run-length filter
+always does on CPU, with a compiled adjoint for training. The training loss's lattice keeps the torch form
+and its hand-written backward. Where no compiler works, or LEROBOT_MASEIL_NATIVE=0, `available()` is False
+and the torch forms run instead, with the same result (tests hold the two to 1e-10 in float64).
 
 The shared object goes to a per-user cache (LEROBOT_MASEIL_CACHE, else $XDG_CACHE_HOME/lerobot_maseil, else
 ~/.cache/lerobot_maseil), named by a hash of the source, the flags and the machine, written to a temporary
@@ -108,6 +108,9 @@ def _library() -> ctypes.CDLL | None:
     filter_ = lib.maseil_run_length_filter
     filter_.restype = None
     filter_.argtypes = [ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_double] * 2
+    adjoint = lib.maseil_run_length_filter_backward
+    adjoint.restype = None
+    adjoint.argtypes = [ctypes.c_void_p] * 9 + [ctypes.c_int64] * 3
     smoother = lib.maseil_run_length_smoother
     smoother.restype = None
     smoother.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_int64] * 3 + [ctypes.c_double]
@@ -133,11 +136,12 @@ def torch_only():
         _switched_off = before
 
 
-def serves(*tensors: Tensor) -> bool:
-    """Whether a call on these tensors can take the compiled path: CPU, no gradient asked for, kernels built."""
+def serves(*tensors: Tensor, differentiable: bool = False) -> bool:
+    """Whether a call on these tensors can take the compiled path: CPU, kernels built, and no gradient asked
+    for unless the kernel has its adjoint (differentiable=True)."""
     if _switched_off or any(t.device.type != "cpu" for t in tensors):
         return False
-    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+    if not differentiable and torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         return False
     return available()
 
@@ -164,14 +168,28 @@ def _float64(x: Tensor) -> Tensor:
     return x.detach().to(torch.float64).contiguous()
 
 
+def _mask_bytes(mask: Tensor | None) -> Tensor | None:
+    return None if mask is None else mask.to(torch.uint8).contiguous()
+
+
+def _address(x: Tensor | None, offset: int = 0) -> int | None:
+    """Address of element `offset` of a contiguous tensor, None (NULL) for no tensor."""
+    return None if x is None else x.data_ptr() + offset * x.element_size()
+
+
+def _loaded() -> ctypes.CDLL:
+    lib = _library()
+    if lib is None:
+        raise RuntimeError("the compiled MOCA kernels are unavailable; check available() first")
+    return lib
+
+
 def lattice_log_predictive(psi: Tensor, residual: Tensor, levels: int, runs: int, log_norm: float) -> Tensor | None:
     """ll[b, t, r] for r < levels (0 where r > t or r >= levels), (B, T, runs) float64; None if a variance < 0.5.
 
     psi: (B, T, n_phi), residual: (B, T, n_y), CPU.
     """
-    lib = _library()
-    if lib is None:
-        raise RuntimeError("the compiled MOCA kernels are unavailable; check available() first")
+    lib = _loaded()
     psi, residual = _float64(psi), _float64(residual)
     batch, steps, n_phi = psi.shape
     n_y = residual.shape[-1]
@@ -180,9 +198,7 @@ def lattice_log_predictive(psi: Tensor, residual: Tensor, levels: int, runs: int
     def run(lo: int, hi: int) -> float:
         min_var = ctypes.c_double()
         status = lib.maseil_lattice_log_predictive(
-            psi.data_ptr() + lo * steps * n_phi * 8,
-            residual.data_ptr() + lo * steps * n_y * 8,
-            ll.data_ptr() + lo * steps * runs * 8,
+            _address(psi, lo * steps * n_phi), _address(residual, lo * steps * n_y), _address(ll, lo * steps * runs),
             hi - lo, steps, n_phi, n_y, levels, runs, log_norm, ctypes.byref(min_var),
         )  # fmt: skip
         if status != 0:
@@ -195,53 +211,80 @@ def lattice_log_predictive(psi: Tensor, residual: Tensor, levels: int, runs: int
 def run_length_filter(
     log_predictive: Tensor, log_hazard: Tensor, log_stay: Tensor, mask: Tensor | None, log_zero: float, exp_floor: float
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """(nll (B, T), log_belief (B, T, R), log_posterior (B, T, R)) in float64, as moca.run_length_filter.
+    """(nll (B, T), log_belief (B, T, R), log_posterior (B, T, R)) as moca.run_length_filter, in the input's
+    dtype, differentiable with respect to log_predictive, log_hazard and log_stay (the compiled adjoint).
 
     log_predictive: (B, T, R); log_hazard, log_stay: (B, 1); mask: (B, T) bool or None.
     """
-    lib = _library()
-    if lib is None:
-        raise RuntimeError("the compiled MOCA kernels are unavailable; check available() first")
-    ll = _float64(log_predictive)
-    batch, steps, runs = ll.shape
-    log_hazard, log_stay = _float64(log_hazard.reshape(batch)), _float64(log_stay.reshape(batch))
-    mask_bytes = None if mask is None else mask.to(torch.uint8).contiguous()
-    nll, log_belief, log_posterior = ll.new_empty(batch, steps), torch.empty_like(ll), torch.empty_like(ll)
+    return _Filter.apply(log_predictive, log_hazard, log_stay, mask, log_zero, exp_floor)
 
-    def run(lo: int, hi: int) -> None:
-        row, cell = lo * steps * runs * 8, lo * steps * 8
-        lib.maseil_run_length_filter(
-            ll.data_ptr() + row, log_hazard.data_ptr() + lo * 8, log_stay.data_ptr() + lo * 8,
-            None if mask_bytes is None else mask_bytes.data_ptr() + lo * steps,
-            nll.data_ptr() + cell, log_belief.data_ptr() + row, log_posterior.data_ptr() + row,
-            hi - lo, steps, runs, log_zero, exp_floor,
-        )  # fmt: skip
 
-    _over_batch(batch, run)
-    return nll, log_belief, log_posterior
+class _Filter(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, log_predictive, log_hazard, log_stay, mask, log_zero, exp_floor):
+        lib = _loaded()
+        ll = _float64(log_predictive)
+        batch, steps, runs = ll.shape
+        log_hazard64, log_stay64 = _float64(log_hazard.reshape(batch)), _float64(log_stay.reshape(batch))
+        mask_bytes = _mask_bytes(mask)
+        nll, log_belief, log_posterior = ll.new_empty(batch, steps), torch.empty_like(ll), torch.empty_like(ll)
+
+        def run(lo: int, hi: int) -> None:
+            row, cell = lo * steps * runs, lo * steps
+            lib.maseil_run_length_filter(
+                _address(ll, row), _address(log_hazard64, lo), _address(log_stay64, lo), _address(mask_bytes, cell),
+                _address(nll, cell), _address(log_belief, row), _address(log_posterior, row),
+                hi - lo, steps, runs, log_zero, exp_floor,
+            )  # fmt: skip
+
+        _over_batch(batch, run)
+        ctx.save_for_backward(log_posterior)
+        ctx.mask_bytes, ctx.dtype, ctx.hazard_shape = mask_bytes, log_predictive.dtype, log_hazard.shape
+        ctx.set_materialize_grads(False)  # an unused output's gradient stays None and is skipped (NULL)
+        return tuple(x.to(log_predictive.dtype) for x in (nll, log_belief, log_posterior))
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_nll, grad_belief, grad_posterior):
+        lib = _loaded()
+        (log_posterior,) = ctx.saved_tensors
+        batch, steps, runs = log_posterior.shape
+        grads = [None if g is None else _float64(g) for g in (grad_nll, grad_belief, grad_posterior)]
+        grad_ll = torch.empty_like(log_posterior)
+        grad_hazard, grad_stay = log_posterior.new_empty(batch), log_posterior.new_empty(batch)
+        scratch = log_posterior.new_empty(batch, 2 * runs)
+
+        def run(lo: int, hi: int) -> None:
+            row, cell = lo * steps * runs, lo * steps
+            lib.maseil_run_length_filter_backward(
+                _address(log_posterior, row), _address(ctx.mask_bytes, cell), _address(grads[0], cell),
+                _address(grads[1], row), _address(grads[2], row), _address(grad_ll, row),
+                _address(grad_hazard, lo), _address(grad_stay, lo), _address(scratch, lo * 2 * runs),
+                hi - lo, steps, runs,
+            )  # fmt: skip
+
+        _over_batch(batch, run)
+        grad_hazard, grad_stay = (g.reshape(ctx.hazard_shape).to(ctx.dtype) for g in (grad_hazard, grad_stay))
+        return grad_ll.to(ctx.dtype), grad_hazard, grad_stay, None, None, None
 
 
 def run_length_smoother(
     log_predictive: Tensor, log_posterior: Tensor, log_hazard: Tensor, log_stay: Tensor, mask: Tensor | None, exp_floor: float
 ) -> tuple[Tensor, Tensor]:
-    """(log_marginal (B, T, R), changepoint_prob (B, T)) in float64, as moca.run_length_smoother."""
-    lib = _library()
-    if lib is None:
-        raise RuntimeError("the compiled MOCA kernels are unavailable; check available() first")
+    """(log_marginal (B, T, R), changepoint_prob (B, T)) in float64, as moca.run_length_smoother (no autograd)."""
+    lib = _loaded()
     ll, log_posterior = _float64(log_predictive), _float64(log_posterior)
     batch, steps, runs = ll.shape
     log_hazard, log_stay = _float64(log_hazard.reshape(batch)), _float64(log_stay.reshape(batch))
-    mask_bytes = None if mask is None else mask.to(torch.uint8).contiguous()
+    mask_bytes = _mask_bytes(mask)
     log_marginal, changepoint_prob, beta = torch.empty_like(ll), ll.new_empty(batch, steps), ll.new_empty(batch, 2 * runs)
 
     def run(lo: int, hi: int) -> None:
-        row, cell = lo * steps * runs * 8, lo * steps * 8
+        row, cell = lo * steps * runs, lo * steps
         lib.maseil_run_length_smoother(
-            ll.data_ptr() + row, log_posterior.data_ptr() + row,
-            log_hazard.data_ptr() + lo * 8, log_stay.data_ptr() + lo * 8,
-            None if mask_bytes is None else mask_bytes.data_ptr() + lo * steps,
-            log_marginal.data_ptr() + row, changepoint_prob.data_ptr() + cell, beta.data_ptr() + lo * 2 * runs * 8,
-            hi - lo, steps, runs, exp_floor,
+            _address(ll, row), _address(log_posterior, row), _address(log_hazard, lo), _address(log_stay, lo),
+            _address(mask_bytes, cell), _address(log_marginal, row), _address(changepoint_prob, cell),
+            _address(beta, lo * 2 * runs), hi - lo, steps, runs, exp_floor,
         )  # fmt: skip
 
     _over_batch(batch, run)

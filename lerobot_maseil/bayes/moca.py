@@ -459,9 +459,8 @@ def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask
     batch, steps, runs = log_predictive.shape
     mask = check_prefix_mask("mask", mask, (batch, steps))
     log_hazard, log_stay = _hazard_logs(hazard_logit, batch, log_predictive)
-    if _native.serves(log_predictive, log_hazard):
-        outputs = _native.run_length_filter(log_predictive, log_hazard, log_stay, mask, LOG_ZERO, _EXP_FLOOR)
-        return FilterOutput(*(x.to(log_predictive.dtype) for x in outputs))
+    if _native.serves(log_predictive, log_hazard, differentiable=True):
+        return FilterOutput(*_native.run_length_filter(log_predictive, log_hazard, log_stay, mask, LOG_ZERO, _EXP_FLOOR))
     log_belief = torch.full((batch, runs), LOG_ZERO, dtype=log_predictive.dtype, device=log_predictive.device)
     log_belief[:, 0] = 0.0
     log_evidences, beliefs, posteriors = [], [], []

@@ -94,7 +94,7 @@ def test_padded_batch_gives_each_sequence_its_own_result(method, kernels):
         assert bool((smoothed.changepoint_prob[b, n:] == 0).all())
 
 
-def test_gradcheck_through_predictive_and_filter():
+def test_gradcheck_through_predictive_and_filter(kernels):
     from lerobot_maseil.bayes import alpaca
 
     module = alpaca.AlpacaPrior(2, 1, mean_init_std=0.5).double()

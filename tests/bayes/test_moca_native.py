@@ -92,17 +92,62 @@ def test_splitting_the_batch_over_threads_changes_no_bit():
         assert torch.equal(results[0][name], results[1][name]), name
 
 
-def test_gradients_still_flow_through_the_torch_forms():
+@settings(max_examples=25, deadline=None)
+@given(
+    batch=st.integers(1, 4),
+    steps=st.integers(1, 15),
+    runs=st.integers(2, 8),
+    padded=st.booleans(),
+    used=st.sets(st.sampled_from(["nll", "log_belief", "log_posterior"]), min_size=1),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+    seed=st.integers(0, 2**16),
+)
+def test_compiled_filter_adjoint_gives_torch_autograds_gradients(batch, steps, runs, padded, used, dtype, seed):
+    """Any mix of the three outputs in the loss, with weights: d/d ll and d/d the per-sequence hazard logits."""
+    g = torch.Generator().manual_seed(seed)
+    ll0 = 3 * torch.randn(batch, steps, runs, generator=g, dtype=torch.float64)
+    logit0 = torch.randn(batch, generator=g, dtype=torch.float64) - 1
+    mask = None
+    if padded:
+        mask = torch.arange(steps)[None, :] < torch.randint(1, steps + 1, (batch,), generator=g)[:, None]
+    weights = {
+        "nll": torch.randn(batch, steps, generator=g, dtype=torch.float64),
+        "log_belief": torch.randn(batch, steps, runs, generator=g, dtype=torch.float64),
+        "log_posterior": torch.randn(batch, steps, runs, generator=g, dtype=torch.float64),
+    }
+
+    def gradients():
+        ll, logit = ll0.to(dtype).requires_grad_(True), logit0.to(dtype).requires_grad_(True)
+        out = moca.run_length_filter(ll, logit, mask)
+        loss = sum((getattr(out, name).double() * weights[name]).sum() for name in used)
+        if not loss.requires_grad:  # one step: torch's log_belief is the constant b_1
+            return [torch.zeros_like(ll), torch.zeros_like(logit)]
+        grads = torch.autograd.grad(loss, (ll, logit), allow_unused=True)  # one step: the hazard is unused
+        return [torch.zeros_like(x) if g is None else g for g, x in zip(grads, (ll, logit))]
+
+    compiled = gradients()
+    with _native.torch_only():
+        reference = gradients()
+    tol = 1e-10 if dtype == torch.float64 else 1e-3
+    for got, want in zip(compiled, reference):
+        assert got.dtype == dtype
+        assert torch.allclose(got.double(), want.double(), rtol=tol, atol=tol)
+
+
+def test_training_gradients_combine_the_torch_lattice_and_the_compiled_filter():
     module = alpaca.AlpacaPrior(3, 2).double()
     phi = torch.randn(2, 12, 3, dtype=torch.float64, requires_grad=True)
     y = torch.randn(2, 12, 2, dtype=torch.float64)
-    ll = moca.run_length_log_predictive(module(), phi, y, 6)
-    nll = moca.run_length_filter(ll, -2.0).nll.sum()
-    nll.backward()
-    assert phi.grad is not None and bool(phi.grad.abs().sum() > 0)
-    with torch.no_grad():
-        compiled_nll = moca.run_length_filter(moca.run_length_log_predictive(module(), phi, y, 6), -2.0).nll.sum()
-    assert torch.allclose(compiled_nll, nll.detach(), atol=1e-10)
+
+    def grad_of_total_nll():
+        ll = moca.run_length_log_predictive(module(), phi, y, 6)
+        return torch.autograd.grad(moca.run_length_filter(ll, -2.0).nll.sum(), phi)[0]
+
+    compiled = grad_of_total_nll()
+    with _native.torch_only():
+        reference = grad_of_total_nll()
+    assert bool(compiled.abs().sum() > 0)
+    assert torch.allclose(compiled, reference, atol=1e-10)
 
 
 def test_loading_the_kernels_leaves_subnormal_floats_alone():
