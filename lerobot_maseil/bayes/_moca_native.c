@@ -3,7 +3,7 @@
  *
  * Why compiled: in torch each of the lattice's R - 1 levels is ~10 elementwise passes over the whole
  * (B, T, n_phi + n_y) state, and each of the filter's T steps ~13 kernels on (B, R), so both pay for memory
- * traffic and dispatch. Here one sequence's state (T x D doubles, ~80 KB at T = 250) stays in cache for all
+ * traffic and dispatch. Here one sequence's state (2 T D doubles, ~160 KB at T = 250) stays in cache for all
  * its levels, and each interval or step is one pass. Everything is float64 whatever the caller's dtype, so
  * the torch lattice's float32 precision rule does not apply.
  *
