@@ -93,6 +93,10 @@ class ProtocolSettings:
         bad = [s for s in self.switching if s not in SWITCHING]
         if bad or not self.switching:
             raise ValueError(f"switching: expected a non-empty subset of {SWITCHING}, got {self.switching}")
+        self.policy_overrides = tuple(self.policy_overrides)
+        for override in self.policy_overrides:
+            if (flag := override.split("=", 1)[0]) in PROTOCOL_TRAIN_FLAGS:
+                raise ValueError(f"policy_overrides: {flag} is set by the protocol (see its options), not by an override")
         positive = ("play_orders", "target_episodes", "train_steps", "batch_size", "adapt_demos",
                     "n_eval_episodes", "eval_batch_size", "episode_length", "threads")  # fmt: skip
         for name in positive:
@@ -193,6 +197,19 @@ def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
     return finish_stage(stage, {**train, **demos, "wall_s": time.perf_counter() - start})
 
 
+# lerobot-train flags the protocol decides itself (its own options set them): an override may not.
+PROTOCOL_TRAIN_FLAGS = ("--output_dir", "--steps", "--batch_size", "--seed", "--dataset.root", "--config_path")
+
+
+def lerobot_train_command(args: Sequence[str], run_dir: Path, steps: int, batch_size: int, seed: int) -> list[str]:
+    """The lerobot-train command line. Its defaults (one save at the end, ten log lines, one loader worker)
+    come before `args` so that an override such as --save_freq=500 wins (the last occurrence of a flag does);
+    the flags the protocol owns come after."""
+    defaults = [f"--save_freq={steps}", f"--log_freq={max(1, steps // 10)}", "--num_workers=1"]
+    owned = [f"--output_dir={run_dir}", f"--steps={steps}", f"--batch_size={batch_size}", f"--seed={seed}"]
+    return [str(BIN / "lerobot-train"), *defaults, *args, *owned]
+
+
 def run_lerobot_train(stage: Path, args: Sequence[str], steps: int, batch_size: int, seed: int, threads: int,
                       log_name: str = "train.log") -> dict:  # fmt: skip
     """`lerobot-train <args>` into `stage/run` for `steps` steps, saving once at the end: its checkpoint, wall
@@ -200,9 +217,7 @@ def run_lerobot_train(stage: Path, args: Sequence[str], steps: int, batch_size: 
     run_dir = stage / "run"
     if run_dir.exists():
         shutil.rmtree(run_dir)
-    full = [str(BIN / "lerobot-train"), *args, f"--output_dir={run_dir}", f"--steps={steps}", f"--batch_size={batch_size}",
-            f"--save_freq={steps}", f"--log_freq={max(1, steps // 10)}", f"--seed={seed}", "--num_workers=1"]  # fmt: skip
-    wall = run_cli(full, stage / log_name, threads)
+    wall = run_cli(lerobot_train_command(args, run_dir, steps, batch_size, seed), stage / log_name, threads)
     return {"checkpoint": str(run_dir / "checkpoints" / "last" / "pretrained_model"), "steps": steps,
             "batch_size": batch_size, "wall_s": wall, "last_log": last_train_log(stage / log_name)}  # fmt: skip
 

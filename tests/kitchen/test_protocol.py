@@ -40,6 +40,20 @@ def test_invalid_settings_name_the_field(field, value):
         ProtocolSettings(**{field: value})
 
 
+def test_a_training_override_beats_the_protocols_defaults_but_not_the_flags_it_owns(tmp_path):
+    from lerobot_maseil.kitchen.protocol import lerobot_train_command
+
+    command = lerobot_train_command(["--policy.n_skills=4", "--save_freq=500"], tmp_path / "run", 2000, 8, 1)
+
+    def last(flag):  # lerobot-train (draccus) takes a flag's last occurrence
+        return [a for a in command if a.startswith(flag + "=")][-1].split("=", 1)[1]
+
+    assert last("--save_freq") == "500"
+    assert (last("--steps"), last("--batch_size"), last("--seed"), last("--log_freq")) == ("2000", "8", "1", "200")
+    with pytest.raises(ValueError, match="policy_overrides: --steps is set by the protocol"):
+        ProtocolSettings(policy_overrides=("--steps=10",))
+
+
 @pytest.mark.slow
 def test_a_tiny_scripted_protocol_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
