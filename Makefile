@@ -10,7 +10,7 @@ OUT ?= outputs/demo
 DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
 
-.PHONY: venv test demo demo-synthetic bench bench-kitchen bench-kitchen-quick clean
+.PHONY: venv test demo demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick clean
 
 venv: $(STAMP)
 
@@ -37,6 +37,11 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_moca.py --out benchmarks/results
 	$(PY) benchmarks/bench_kitchen_replay.py
 	$(PY) benchmarks/bench_kitchen_expert.py
+
+# The E-step alone on the human demos, held out by order: why boundary F1 stays near 0.5 (~25 min on 2 cores);
+# writes benchmarks/results/segmentation.{json,md}.
+bench-segmentation: $(STAMP)
+	$(PY) benchmarks/bench_segmentation.py --out benchmarks/results
 
 # MASEIL vs goal-conditioned BC, ACT and diffusion: 2 sources x 3 orders x 3 seeds (<= 3 h on 2 cores);
 # writes benchmarks/results/kitchen.{json,md} and plots. The quick mode (<= 15 min) writes under outputs/.
