@@ -37,8 +37,8 @@ ADAPTATION_FILE = "adaptation.json"
 # task is often known, so `--policy.segmentation_rule=k_segments --policy.k_segments=4`), how the heads are
 # conditioned, how skills switch, and the device.
 SEGMENTATION_OVERRIDES = ("segmentation_rule", "k_segments", "changepoint_threshold", "min_segment_length", "map_drop_zeta")
-CONFIG_OVERRIDES = ("switching", "switch_threshold", "switch_timeout", "switch_features", "head_conditioning",
-                    "max_plan_step_length", "device",
+CONFIG_OVERRIDES = ("switching", "switch_threshold", "switch_timeout", "switch_min_fraction", "switch_features",
+                    "head_conditioning", "max_plan_step_length", "device",
                     *SEGMENTATION_OVERRIDES)  # fmt: skip
 
 
@@ -203,6 +203,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--policy.switching", dest="switching", default=None)
     parser.add_argument("--policy.switch_threshold", dest="switch_threshold", type=float, default=None)
     parser.add_argument("--policy.switch_timeout", dest="switch_timeout", type=float, default=None)
+    parser.add_argument("--policy.switch_min_fraction", dest="switch_min_fraction", type=float, default=None)
     parser.add_argument("--policy.switch_features", dest="switch_features", default=None)
     parser.add_argument("--policy.head_conditioning", dest="head_conditioning", default=None)
     parser.add_argument("--policy.max_plan_step_length", dest="max_plan_step_length", type=int, default=None)

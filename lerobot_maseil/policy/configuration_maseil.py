@@ -99,6 +99,9 @@ class MaseilConfig(PreTrainedConfig):
         switch_threshold: Root-mean-square distance per dimension, in normalised robot + object state, below
             which the closed-loop rule considers the skill done.
         switch_timeout: Time-out of the closed-loop rule as a multiple of r_max (> 0).
+        switch_min_fraction: The closed-loop rule never switches before this multiple of r_max (0: as soon as
+            the end state is reached; 1: not before the fixed rule would, so that closed loop only holds on to
+            a skill whose demo end state is not reached yet, up to the time-out). In [0, switch_timeout].
         switch_features: What the closed-loop rule compares: "robot+objects" (normalised robot + object state)
             or "robot" (normalised robot state only: on the kitchen human demos, object joints with a standard
             deviation of 3e-4 or 0 turn sensor noise into normalised distances of ~0.7 per step, which swamp the
@@ -169,6 +172,7 @@ class MaseilConfig(PreTrainedConfig):
     switching: str = "fixed"
     switch_threshold: float = 0.3
     switch_timeout: float = 1.0
+    switch_min_fraction: float = 0.0
     switch_features: str = "robot+objects"
 
     # Training preset.
@@ -240,6 +244,11 @@ class MaseilConfig(PreTrainedConfig):
         for name in ("switch_threshold", "switch_timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.switch_min_fraction <= self.switch_timeout:
+            raise ValueError(
+                f"switch_min_fraction: expected 0 <= switch_min_fraction <= switch_timeout = {self.switch_timeout}, "
+                f"got {self.switch_min_fraction}"
+            )
         for name in ("alpaca_prior_var", "alpaca_noise_var", "optimizer_lr"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")

@@ -411,8 +411,9 @@ class MaseilPolicy(PreTrainedPolicy):
             if cfg.switch_features == "robot":
                 x, end = x[..., : batch[OBS_STATE].shape[-1]], end[..., : batch[OBS_STATE].shape[-1]]
             distance = (x - end).square().mean(-1).sqrt()  # RMS per dimension, (B,)
+            earliest = torch.ceil(cfg.switch_min_fraction * r_max.to(x.dtype))
             timeout = torch.ceil(cfg.switch_timeout * r_max.to(x.dtype))
-            done = (distance < cfg.switch_threshold) | (steps >= timeout)
+            done = ((distance < cfg.switch_threshold) & (steps >= earliest)) | (steps >= timeout)
         done = done & (skill < len(plan.skills) - 1)
         return skill + done.long(), torch.where(done, torch.zeros_like(steps), steps)
 
@@ -452,7 +453,8 @@ class MaseilPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One action (B, da) from each environment's active skill, then one step on its clock. Skills switch
-        after r_max steps ("fixed") or when the state reaches the skill's demo end state ("closed_loop")."""
+        after r_max steps ("fixed") or when the state reaches the skill's demo end state, not before
+        switch_min_fraction x r_max steps and at the latest after switch_timeout x r_max ("closed_loop")."""
         self.eval()
         plan = self._require_plan()
         skill, steps = self._switch(plan, batch)

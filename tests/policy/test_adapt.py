@@ -233,6 +233,24 @@ def test_closed_loop_switches_when_the_segment_end_is_reached_or_on_time_out():
         policy.select_action(observation([0.0], g))
 
 
+def test_closed_loop_with_a_minimum_fraction_holds_each_skill_until_r_max_then_until_its_end_state():
+    policy = make_policy(switching="closed_loop", switch_threshold=0.1, switch_timeout=2.0, switch_min_fraction=1.0)
+    plan = hand_made_plan(policy)  # r_max 4, 3, 5; end states 1, 2, 3
+    policy.set_plan(plan)
+    g = torch.Generator().manual_seed(4)
+    # env 0 sits at skill 0's end state from step 1 on: it still runs skill 0 for r_max = 4 steps, then
+    # switches at once; at skill 1's end state from then on, it runs skill 1 for its r_max = 3 steps.
+    # env 1 is at skill 0's end state only from step 6: past r_max, so it holds skill 0 until then; it
+    # never reaches skill 1's end state, which times out after 2 x 3 = 6 steps.
+    trajectory_0 = [0.0] + [1.0] * 4 + [2.0] * 10
+    trajectory_1 = [0.0] * 6 + [1.0] + [0.0] * 8
+    expected_0 = [0, 0, 0, 0, 1, 1, 1, 2, 2, 2, 2, 2, 2, 2, 2]
+    expected_1 = [0] * 6 + [1] * 6 + [2] * 3
+    for t in range(len(expected_0)):
+        batch = observation([trajectory_0[t], trajectory_1[t]], g)
+        torch.testing.assert_close(policy.select_action(batch), expected_action(policy, plan, batch, [expected_0[t], expected_1[t]]))
+
+
 @pytest.mark.parametrize("features", ["robot+objects", "robot"])
 def test_closed_loop_on_robot_state_only_ignores_the_objects(features):
     policy = make_policy(switching="closed_loop", switch_threshold=0.1, switch_features=features)
@@ -248,7 +266,8 @@ def test_closed_loop_on_robot_state_only_ignores_the_objects(features):
 
 def test_switching_config_is_validated():
     for field, value in (("switching", "sometimes"), ("switch_threshold", 0.0), ("switch_timeout", -1.0),
-                         ("head_conditioning", "demo"), ("switch_features", "goal")):  # fmt: skip
+                         ("head_conditioning", "demo"), ("switch_features", "goal"), ("switch_min_fraction", -0.1),
+                         ("switch_min_fraction", 1.5)):  # fmt: skip
         with pytest.raises(ValueError, match=field):
             make_policy(**{field: value})
 
