@@ -17,6 +17,7 @@ import argparse
 import dataclasses
 import json
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,10 @@ from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilCo
 from lerobot_maseil.policy.modeling_maseil import MaseilPolicy, SkillPlan, adapt
 
 ADAPTATION_FILE = "adaptation.json"
+# A normalised input this many training standard deviations out is one the backbones never saw: e.g. a new
+# kitchen order's goal names an object that every training order (or none) has, so that goal entry was
+# constant in training and normalises to 14-32 (measured on MBLS, MKSH, MKTL held out).
+OUT_OF_RANGE_STD = 10.0
 # What may change between training and test time: how the demos are cut (the number of subtasks of a new
 # task is often known, so `--policy.segmentation_rule=k_segments --policy.k_segments=4`), how the heads are
 # conditioned, how skills switch, and the device.
@@ -113,6 +118,30 @@ def read_episodes(
     return [{key: torch.from_numpy(arrays[key][index == e]) for key in arrays} for e in episodes]
 
 
+def feature_names(dataset_root: str | Path, repo_id: str | None = None) -> dict[str, list[str]]:
+    """Entry names of the observation features of a LeRobotDataset (indices where it has none)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    root = Path(dataset_root)
+    features = LeRobotDatasetMetadata(repo_id or f"local/{root.name}", root=root).features
+    names = {}
+    for key in (OBS_STATE, OBS_ENV_STATE):
+        given, size = features[key].get("names"), int(np.prod(features[key]["shape"]))
+        names[key] = list(given) if isinstance(given, list) and len(given) == size else [str(i) for i in range(size)]
+    return names
+
+
+def inputs_out_of_range(demos: Sequence[dict[str, torch.Tensor]], names: dict[str, list[str]]) -> dict[str, dict[str, float]]:
+    """Entries of the normalised observations whose largest |value| over the demos exceeds OUT_OF_RANGE_STD."""
+    found = {}
+    for key, entry_names in names.items():
+        peak = torch.cat([d[key].reshape(-1, len(entry_names)) for d in demos]).abs().amax(0).cpu()  # (D,)
+        far = torch.nonzero(peak > OUT_OF_RANGE_STD)[:, 0].tolist()
+        if far:
+            found[key] = {entry_names[i]: round(float(peak[i]), 1) for i in far}
+    return found
+
+
 def adapt_checkpoint(
     policy_path: str | Path,
     dataset_root: str | Path,
@@ -148,6 +177,14 @@ def adapt_checkpoint(
             flags[true_boundaries(d.pop(changepoints_column))] = True
             changepoints.append(flags)
     demos = [preprocessor(dict(d)) for d in raw]  # normalised as at training time, on the policy's device
+    out_of_range = inputs_out_of_range(demos, feature_names(dataset_root, repo_id))
+    if out_of_range:
+        warnings.warn(
+            f"adaptation demos: inputs more than {OUT_OF_RANGE_STD:g} training standard deviations from the "
+            f"training mean, which the backbones never saw (feature: {{entry: max |normalised value|}}): "
+            f"{out_of_range}",
+            stacklevel=2,
+        )
     observations = [{k: d[k] for k in (OBS_STATE, OBS_ENV_STATE)} for d in demos]
     actions = [d[ACTION] for d in demos]
 
@@ -172,6 +209,7 @@ def adapt_checkpoint(
         "changepoints_column": changepoints_column,
         "plan_skills": plan.skills.tolist(),
         "plan_r_max": plan.r_max.tolist(),
+        "inputs_out_of_range": out_of_range,
     }
     with replaced_directory(out) as tmp:
         policy.save_pretrained(tmp)

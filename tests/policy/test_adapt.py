@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import warnings
 
 import numpy as np
 import pytest
@@ -305,6 +306,34 @@ def kitchen_like(tmp_path_factory):
     pre, post = make_maseil_pre_post_processors(config, meta.stats)
     pre.save_pretrained(checkpoint), post.save_pretrained(checkpoint)
     return root, checkpoint, meta.stats, episodes
+
+
+def test_adapt_checkpoint_names_inputs_far_outside_the_training_range(tmp_path, kitchen_like):
+    """A new order's goal entry that was constant in training normalises to |goal change| / eps: the adaptation
+    warns with the entry's name and records it; demos like the training data give neither."""
+    from lerobot_maseil.kitchen.dataset import KITCHEN_FEATURES, write_kitchen_dataset
+    from lerobot_maseil.kitchen.tasks import KitchenEpisode, goal_vector
+
+    root, checkpoint, _, episodes = kitchen_like
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=".*training standard deviations")  # none for training-like demos
+        adapt_checkpoint(checkpoint, root, [0, 1], tmp_path / "same")
+    assert json.loads((tmp_path / "same" / "adaptation.json").read_text())["inputs_out_of_range"] == {}
+
+    trained_order, new_order = episodes[0].task_order, ("microwave", "kettle", "top burner", "light switch")
+    moved = [KitchenEpisode(ep.states, ep.actions, new_order, "scripted") for ep in episodes[:2]]
+    new_root = write_kitchen_dataset(moved, tmp_path / "new_order", "local/new_order", progress=False)
+    eps = MaseilPolicy.from_pretrained(checkpoint).config.normalization_eps
+    jump = np.abs(goal_vector(new_order) - goal_vector(trained_order)) / eps  # the goal was constant: std 0
+    names = KITCHEN_FEATURES[OBS_ENV_STATE]["names"]
+    n_objects = len(names) - len(jump)
+    expected = {names[n_objects + i]: round(float(jump[i]), 1) for i in np.flatnonzero(jump > 10)}
+    assert expected  # the top burner's goal entries
+    with pytest.warns(UserWarning, match="training standard deviations") as caught:
+        adapt_checkpoint(checkpoint, new_root, [0, 1], tmp_path / "new")
+    assert all(name in str(caught[0].message) for name in expected)
+    record = json.loads((tmp_path / "new" / "adaptation.json").read_text())["inputs_out_of_range"]
+    assert record == {OBS_ENV_STATE: pytest.approx(expected, abs=0.11)}
 
 
 def test_adapt_checkpoint_normalises_adapts_and_writes_a_loadable_checkpoint(tmp_path, kitchen_like, capsys):
