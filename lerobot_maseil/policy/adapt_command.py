@@ -181,7 +181,8 @@ def adapt_checkpoint(
     if out_of_range:
         warnings.warn(
             f"adaptation demos: inputs more than {OUT_OF_RANGE_STD:g} training standard deviations from the "
-            f"training mean, which the backbones never saw (feature: {{entry: max |normalised value|}}): "
+            f"training mean, values that a backbone reading them (segmenter_features, primitive_features) never saw "
+            f"(feature: {{entry: max |normalised value|}}): "
             f"{out_of_range}",
             stacklevel=2,
         )
