@@ -37,12 +37,12 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from lerobot_maseil.bayes import moca, segmentation
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.dataset import KITCHEN_FEATURES, episode_frames, load_human_demos, select_orders
+from lerobot_maseil.kitchen.protocol import DEFAULT_TRAIN_CONFIG
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy
 from lerobot_maseil.policy.processor_maseil import make_maseil_pre_post_processors
 from lerobot_maseil.segment_dataset import SUBTASK_BOUNDARY, segment_episodes, true_boundaries
 
-TRAIN_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "train_maseil_kitchen.json"
 TARGETS = ("MBLS", "MKSH", "MKTL")
 KEYS = (OBS_STATE, OBS_ENV_STATE, ACTION)
 VARIANTS = {  # name -> (config overrides, training-steps multiplier)
@@ -57,7 +57,7 @@ MAX_MAP_SEGMENTS = 60
 
 
 def kitchen_config(**overrides) -> MaseilConfig:
-    policy = json.loads(TRAIN_CONFIG.read_text())["policy"]
+    policy = json.loads(DEFAULT_TRAIN_CONFIG.read_text())["policy"]
     fields = {k: v for k, v in policy.items() if k not in ("type", "push_to_hub")} | overrides
     shape = {k: tuple(KITCHEN_FEATURES[k]["shape"]) for k in KEYS}
     return MaseilConfig(
@@ -102,7 +102,7 @@ def train_e_step(config: MaseilConfig, episodes: list[dict], steps: int, seed: i
     model = policy.model
     params = list(model.segmenter.parameters())
     optimizer = torch.optim.AdamW(params, lr=config.optimizer_lr, weight_decay=config.optimizer_weight_decay)
-    last = math.nan
+    last = None  # training loss of the last step; None when no step runs (the untrained variant)
     for _ in range(steps):
         raw, mask = sample_windows(episodes, 8, config.chunk_size, rng)
         batch = preprocessor(raw)
