@@ -37,7 +37,6 @@ import argparse
 import json
 import shutil
 import time
-import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,7 +48,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from tqdm import tqdm
 
 from lerobot_maseil.bayes import moca, segmentation
-from lerobot_maseil.io_utils import replaced_directory, write_json_atomic
+from lerobot_maseil.io_utils import claim_output_dir, replaced_directory, scratch_sibling, write_json_atomic
 from lerobot_maseil.plotting import plot_run_length_belief
 from lerobot_maseil.policy.configuration_maseil import SEGMENTATION_RULES
 
@@ -66,6 +65,7 @@ NEW_FEATURES: dict[str, dict] = {
 }
 REQUIRED_FEATURES = (OBS_STATE, OBS_ENV_STATE, ACTION)
 SUMMARY_DIR = "segmentation"
+OUTPUT_KIND = "segmented dataset"  # the marker lerobot-maseil-segment leaves in (and asks of) --output_dir
 DEFAULT_TOLERANCE = 10
 DEFAULT_END_MARGIN = 40
 
@@ -328,15 +328,13 @@ def segment_dataset(
     the segmentation columns at `output_dir`. See the module docstring; returns the output and its summary."""
     from lerobot.datasets import dataset_tools
 
-    root, out = Path(dataset_root).resolve(), Path(output_dir).resolve()
+    root = Path(dataset_root).resolve()
     if plots < 0:
         raise ValueError(f"plots: expected >= 0, got {plots}")
     if tolerance < 0:
         raise ValueError(f"tolerance: expected >= 0, got {tolerance}")
-    if out == root or root in out.parents or out in root.parents:
-        raise ValueError(f"output_dir: {out} must not contain or lie inside the input dataset {root}")
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"output_dir: {out} already exists; pass --overwrite to replace it")
+    out = claim_output_dir(output_dir, OUTPUT_KIND, overwrite=overwrite,
+                           inputs={"--dataset.root": root, "--policy.path": policy_path})  # fmt: skip
     repo_id = repo_id or f"local/{root.name}"
     output_repo_id = output_repo_id or f"{repo_id}_segmented"
     began = time.perf_counter()
@@ -413,10 +411,10 @@ def segment_dataset(
     summary["episodes"] = per_episode
 
     # The new dataset: built in a temporary sibling, renamed into place at the end.
-    subset_tmp = out.parent / f".{out.name}.subset-{uuid.uuid4().hex[:8]}"
+    subset_tmp = scratch_sibling(out, "subset")
     plot_paths: list[Path] = []
     try:
-        with replaced_directory(out) as tmp:
+        with replaced_directory(out, OUTPUT_KIND) as tmp:
             base = source
             if len(selected) < n_total:
                 drop = [e for e in range(n_total) if e not in set(selected)]

@@ -254,3 +254,20 @@ def test_clear_errors(dataset, checkpoint, tmp_path):
     with pytest.raises(ValueError, match="lacks features.*observation.environment_state"):
         segment_dataset(checkpoint, lacking, tmp_path / "o6", repo_id="local/lacking", progress=False)
     assert not any((tmp_path / f"o{i}").exists() for i in range(1, 7))
+
+
+def test_overwrite_never_deletes_the_checkpoint_or_a_folder_it_did_not_write(dataset, checkpoint, tmp_path):
+    """The dataset was already guarded; the checkpoint (and its run folder) were not, nor foreign folders."""
+    from lerobot_maseil.segment_dataset import segment_dataset
+
+    before = tree_hashes(checkpoint.parent)
+    for out in (checkpoint, checkpoint.parent, dataset, dataset / "meta"):
+        with pytest.raises(ValueError, match="the input --(policy.path|dataset.root)"):
+            segment_dataset(checkpoint, dataset, out, repo_id=REPO_ID, overwrite=True, progress=False)
+    assert tree_hashes(checkpoint.parent) == before
+    foreign = tmp_path / "photos"
+    foreign.mkdir()
+    (foreign / "cat.jpg").write_bytes(b"\xff\xd8")
+    with pytest.raises(FileExistsError, match="not written by lerobot-maseil"):
+        segment_dataset(checkpoint, dataset, foreign, repo_id=REPO_ID, overwrite=True, progress=False)
+    assert (foreign / "cat.jpg").exists()

@@ -9,7 +9,8 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-from lerobot_maseil.kitchen.dataset import load_human_demos, write_kitchen_dataset
+from lerobot_maseil.io_utils import claim_output_dir
+from lerobot_maseil.kitchen.dataset import OUTPUT_KIND, default_demos_path, load_human_demos, write_kitchen_dataset
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
 
 
@@ -21,7 +22,11 @@ def convert_human_demos(
     max_episodes_per_order: int | None = None,
     overwrite: bool = False,
 ) -> Path:
-    """Load the npz demos (optionally some orders, the first n episodes of each) and write them to `out`."""
+    """Load the npz demos (optionally some orders, the first n episodes of each) and write them to `out`
+    (never over the demos, nor over a directory that is not a kitchen dataset written here)."""
+    demos = Path(demos) if demos is not None else default_demos_path()
+    guard = {"inputs": {"--demos": demos}, "flag": "--out"}
+    claim_output_dir(out, OUTPUT_KIND, overwrite=overwrite, **guard)  # before loading anything
     episodes = load_human_demos(demos, orders=orders)
     if max_episodes_per_order is not None:
         if max_episodes_per_order < 1:
@@ -32,7 +37,7 @@ def convert_human_demos(
             if seen[ep.task_order] <= max_episodes_per_order:
                 kept.append(ep)
         episodes = kept
-    return write_kitchen_dataset(episodes, out, repo_id, overwrite=overwrite)
+    return write_kitchen_dataset(episodes, out, repo_id, overwrite=overwrite, **guard)
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -26,7 +26,7 @@ from tqdm import tqdm
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from lerobot_maseil.io_utils import replaced_directory
+from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
 from lerobot_maseil.kitchen.tasks import (
     OBJECT_QPOS_DIM,
     ROBOT_QPOS_DIM,
@@ -41,6 +41,7 @@ KITCHEN_FPS = 12.5  # v1: frame_skip 40 x timestep 0.002 s = 0.08 s per step
 DEMOS_ENV_VAR = "MASEIL_KITCHEN_DEMOS"
 SUBTASK_INDEX = "subtask_index"
 SUBTASK_BOUNDARY = "subtask_boundary"
+OUTPUT_KIND = "kitchen dataset"  # the marker write_kitchen_dataset leaves in (and asks of) its root
 
 ROBOT_JOINT_NAMES = [f"panda0_joint{i}" for i in range(1, 8)] + ["r_gripper_finger_joint", "l_gripper_finger_joint"]
 OBJECT_JOINT_NAMES = [
@@ -129,11 +130,15 @@ def write_kitchen_dataset(
     overwrite: bool = False,
     fps: float = KITCHEN_FPS,
     progress: bool = True,
+    inputs: dict[str, str | Path | None] | None = None,
+    flag: str = "root",
 ) -> Path:
     """Write `episodes` (human or scripted, any mix of orders) as a local LeRobotDataset v3 at `root`.
 
     Written into a temporary sibling directory and renamed into place at the end, so `root` is either
-    absent or complete. Refuses an existing `root` unless `overwrite=True`. Nothing is pushed to the hub.
+    absent or complete. Refuses an existing `root` unless `overwrite=True`, and even then one that is not a
+    kitchen dataset written here, or that overlaps one of `inputs` ({flag: path}, e.g. the source demos; `flag`
+    names `root` in the messages), see `io_utils.claim_output_dir`. Nothing is pushed to the hub.
     Read it back with `LeRobotDataset(repo_id, root=root)`. Returns `root`.
     """
     root = Path(root)
@@ -142,9 +147,8 @@ def write_kitchen_dataset(
     bad = [i for i, ep in enumerate(episodes) if not isinstance(ep, KitchenEpisode)]
     if bad:
         raise ValueError(f"episodes: items {bad[:5]} are not KitchenEpisode")
-    if root.exists() and not overwrite:
-        raise FileExistsError(f"root: {root} already exists; pass overwrite=True to replace it")
-    with replaced_directory(root) as tmp:
+    claim_output_dir(root, OUTPUT_KIND, overwrite=overwrite, inputs=inputs, flag=flag)
+    with replaced_directory(root, OUTPUT_KIND) as tmp:
         dataset = LeRobotDataset.create(
             repo_id=repo_id, fps=fps, features=KITCHEN_FEATURES, root=tmp, robot_type="franka_kitchen",
             use_videos=False,

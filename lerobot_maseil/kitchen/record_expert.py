@@ -18,7 +18,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from lerobot_maseil.kitchen.dataset import write_kitchen_dataset
+from lerobot_maseil.io_utils import claim_output_dir
+from lerobot_maseil.kitchen.dataset import OUTPUT_KIND, write_kitchen_dataset
 from lerobot_maseil.kitchen.expert import ACTION_LABELS, infeasible_reason, make_env, rollout_expert, sample_feasible_orders
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, KitchenEpisode, resolve_task_order
 
@@ -63,6 +64,8 @@ def record(
         reason = infeasible_reason(order)
         if reason:
             raise ValueError(f"task order {list(order)} is not feasible for the scripted expert: {reason}")
+    if write:
+        claim_output_dir(out, OUTPUT_KIND, overwrite=overwrite, flag="--out")  # before minutes of rollouts
     warnings.filterwarnings("ignore", module="gymnasium")
     kept: list[KitchenEpisode] = []
     rollouts = []
@@ -94,7 +97,7 @@ def record(
         "written": False,
     }
     if write and kept:
-        write_kitchen_dataset(kept, out, repo_id, overwrite=overwrite)
+        write_kitchen_dataset(kept, out, repo_id, overwrite=overwrite, flag="--out")
         (Path(out) / "expert_rollouts.json").write_text(json.dumps(summary | {"episodes": rollouts}, indent=1))
         summary["written"] = True
     return summary

@@ -28,12 +28,13 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from lerobot_maseil.io_utils import replaced_directory
+from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
 import lerobot_maseil.plugin  # noqa: F401  (registers --policy.type=maseil for PreTrainedConfig)
 from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilConfig
 from lerobot_maseil.policy.modeling_maseil import MaseilPolicy, SkillPlan, adapt
 
 ADAPTATION_FILE = "adaptation.json"
+OUTPUT_KIND = "adapted MASEIL checkpoint"  # the marker lerobot-maseil-adapt leaves in (and asks of) --output_dir
 # A normalised input this many training standard deviations out is one the backbones never saw: e.g. a new
 # kitchen order's goal names an object that every training order (or none) has, so that goal entry was
 # constant in training and normalises to 14-32 (measured on MBLS, MKSH, MKTL held out).
@@ -84,6 +85,13 @@ def load_trained(policy_path: str | Path, **overrides):
     return policy, preprocessor, postprocessor
 
 
+def require_dataset(dataset_root: str | Path) -> Path:
+    root = Path(dataset_root)
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"--dataset.root={root}: not a LeRobotDataset (no meta/info.json)")
+    return root
+
+
 def read_episodes(
     dataset_root: str | Path, episodes: Sequence[int], repo_id: str | None = None, extra_columns: Sequence[str] = ()
 ) -> list[dict[str, torch.Tensor]]:
@@ -91,9 +99,7 @@ def read_episodes(
     any `extra_columns` (as stored)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 
-    root = Path(dataset_root)
-    if not (root / "meta" / "info.json").is_file():
-        raise FileNotFoundError(f"--dataset.root={root}: not a LeRobotDataset (no meta/info.json)")
+    root = require_dataset(dataset_root)
     episodes = [int(e) for e in episodes]
     if not 1 <= len(episodes) <= MAX_ADAPT_DEMOS:
         raise ValueError(f"--episodes: expected 1 to {MAX_ADAPT_DEMOS} episodes, got {len(episodes)}")
@@ -158,9 +164,9 @@ def adapt_checkpoint(
     changepoints_column: cut the demos at this boolean column's true boundaries (`true_boundaries`, as the
     segmentation F1 scores them) instead of the segmenter: a diagnostic of what segmentation costs, e.g.
     the kitchen's ground-truth `subtask_boundary`; the few-shot method itself never reads labels."""
-    out = Path(output_dir)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"--output_dir={out} already exists; pass --overwrite to replace it")
+    require_dataset(dataset_root)
+    out = claim_output_dir(output_dir, OUTPUT_KIND, overwrite=overwrite,
+                           inputs={"--policy.path": policy_path, "--dataset.root": dataset_root})  # fmt: skip
     policy, preprocessor, postprocessor = load_trained(policy_path, **overrides)
     raw = read_episodes(dataset_root, episodes, repo_id, [changepoints_column] if changepoints_column else [])
     shortest = max(2, policy.config.min_segment_length)
@@ -212,7 +218,7 @@ def adapt_checkpoint(
         "plan_r_max": plan.r_max.tolist(),
         "inputs_out_of_range": out_of_range,
     }
-    with replaced_directory(out) as tmp:
+    with replaced_directory(out, OUTPUT_KIND) as tmp:
         policy.save_pretrained(tmp)
         preprocessor.save_pretrained(tmp)
         postprocessor.save_pretrained(tmp)

@@ -145,3 +145,29 @@ def test_convert_cli_main(tmp_path, demos_path, capsys):
     assert set(ds.meta.tasks.index) == {task_string(NAMED_TASK_ORDERS["MKTL"]), task_string(NAMED_TASK_ORDERS["KBLH"])}
     with pytest.raises(FileExistsError):
         convert_main(["--out", str(out), "--demos", str(demos_path), "--orders", "MKTL"])
+
+
+def test_convert_overwrite_never_deletes_the_demos_or_a_folder_it_did_not_write(tmp_path):
+    """Refused before any demo is read, so a stand-in .npz is enough: --out equal to --demos or to its parent,
+    and an existing folder that is not a kitchen dataset written here."""
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    (demos / "kitchen_mbls.npz").write_bytes(b"teleop hours")
+    for out in (demos, tmp_path):
+        with pytest.raises(ValueError, match=f"--out={out} (is|contains) the input --demos"):
+            convert_main(["--out", str(out), "--demos", str(demos), "--overwrite"])
+    foreign = tmp_path / "other"
+    foreign.mkdir()
+    (foreign / "paper.pdf").write_bytes(b"%PDF")
+    with pytest.raises(FileExistsError, match="not written by lerobot-maseil"):
+        convert_main(["--out", str(foreign), "--demos", str(demos), "--overwrite"])
+    assert (demos / "kitchen_mbls.npz").read_bytes() == b"teleop hours" and (foreign / "paper.pdf").exists()
+
+
+def test_a_kitchen_dataset_written_here_can_be_overwritten(tmp_path):
+    rng = np.random.default_rng(0)
+    episode = KitchenEpisode(rng.normal(0, 0.01, (6, 30)).astype(np.float32),
+                             rng.uniform(-1, 1, (6, 9)).astype(np.float32), ("microwave",), "scripted")  # fmt: skip
+    root = write_kitchen_dataset([episode], tmp_path / "s", "local/s", progress=False)
+    write_kitchen_dataset([episode, episode], root, "local/s", overwrite=True, progress=False)
+    assert LeRobotDataset("local/s", root=root).num_episodes == 2

@@ -492,3 +492,21 @@ def test_adapt_checkpoint_can_cut_at_a_dataset_column(tmp_path, kitchen_like):
     assert record["plan_r_max"] == [30, 40, 50]
     with pytest.raises(ValueError, match="no 'nope' column"):
         adapt_checkpoint(checkpoint, root, [0], tmp_path / "bad", changepoints_column="nope")
+
+
+def test_adapt_overwrite_never_deletes_its_inputs_or_a_folder_it_did_not_write(tmp_path, kitchen_like):
+    """--output_dir equal to the dataset, the checkpoint or a parent of either is refused even with --overwrite,
+    and so is an existing folder that carries no adapted-checkpoint marker; the inputs are left as they were."""
+    root, checkpoint, _, _ = kitchen_like
+    before = {p: p.stat().st_mtime_ns for p in (*root.rglob("*"), *checkpoint.rglob("*"))}
+    for out in (root, checkpoint, checkpoint.parent, root.parent):
+        with pytest.raises(ValueError, match="input --(policy.path|dataset.root)"):
+            main([f"--policy.path={checkpoint}", f"--dataset.root={root}", "--episodes=0", f"--output_dir={out}",
+                  "--overwrite"])  # fmt: skip
+    assert {p: p.stat().st_mtime_ns for p in (*root.rglob("*"), *checkpoint.rglob("*"))} == before
+    foreign = tmp_path / "notes"
+    foreign.mkdir()
+    (foreign / "todo.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="not written by lerobot-maseil"):
+        adapt_checkpoint(checkpoint, root, [0], foreign, overwrite=True)
+    assert (foreign / "todo.txt").read_text() == "keep me"
