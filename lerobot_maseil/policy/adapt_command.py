@@ -124,6 +124,15 @@ def read_episodes(
     return [{key: torch.from_numpy(arrays[key][index == e]) for key in arrays} for e in episodes]
 
 
+def episode_tasks(dataset_root: str | Path, episodes: Sequence[int], repo_id: str | None = None) -> list[str]:
+    """The distinct `task` strings of `episodes` of a LeRobotDataset, in first-seen order."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    root = Path(dataset_root)
+    table = LeRobotDatasetMetadata(repo_id or f"local/{root.name}", root=root).episodes
+    return list(dict.fromkeys(task for e in episodes for task in table[int(e)]["tasks"]))
+
+
 def feature_names(dataset_root: str | Path, repo_id: str | None = None) -> dict[str, list[str]]:
     """Entry names of the observation features of a LeRobotDataset (indices where it has none)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
@@ -195,6 +204,7 @@ def adapt_checkpoint(
     observations = [{k: d[k] for k in (OBS_STATE, OBS_ENV_STATE)} for d in demos]
     actions = [d[ACTION] for d in demos]
 
+    policy.config.adaptation_tasks = episode_tasks(dataset_root, episodes, repo_id)  # saved in config.json
     start = time.perf_counter()
     plan = adapt(policy, observations, actions, changepoints)
     if plan.skills.is_cuda:
@@ -212,6 +222,7 @@ def adapt_checkpoint(
         "head_conditioning": policy.config.head_conditioning,
         "max_plan_step_length": policy.config.max_plan_step_length,
         "switching": policy.config.switching,
+        "tasks": policy.config.adaptation_tasks,
         "segmentation": {k: getattr(policy.config, k) for k in SEGMENTATION_OVERRIDES},
         "changepoints_column": changepoints_column,
         "plan_skills": plan.skills.tolist(),

@@ -107,6 +107,13 @@ class MaseilConfig(PreTrainedConfig):
             deviation of 3e-4 or 0 turn sensor noise into normalised distances of ~0.7 per step, which swamp the
             robot + object distance; the robot state alone goes from ~1.4 at a segment's start to ~0.3 one step
             before its end, medians over 80 labelled subtask segments).
+        adaptation_tasks: The dataset `task` strings of the demos the plan was adapted on (written by
+            `lerobot-maseil-adapt`; empty for a trained checkpoint or a plan set in Python). An environment whose
+            task is another one is refused at its first action: the plan would run another task's skills and
+            score 0 without a word.
+        allow_task_mismatch: Run the plan in such an environment anyway, with a warning
+            (`lerobot-eval --policy.allow_task_mismatch=true`: transfer experiments, or tasks that name the same
+            order in other words).
         optimizer_lr: AdamW learning rate.
         optimizer_weight_decay: AdamW weight decay.
         optimizer_grad_clip_norm: Gradient clipping norm.
@@ -174,6 +181,8 @@ class MaseilConfig(PreTrainedConfig):
     switch_timeout: float = 1.0
     switch_min_fraction: float = 0.0
     switch_features: str = "robot+objects"
+    adaptation_tasks: list[str] = field(default_factory=list)
+    allow_task_mismatch: bool = False
 
     # Training preset.
     optimizer_lr: float = 1e-3

@@ -19,6 +19,7 @@ skill's demo segment (closed loop, r_max as time-out), acting with the predictiv
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -450,6 +451,25 @@ class MaseilPolicy(PreTrainedPolicy):
         skill, steps = self._switch(plan, batch)
         return self._predictive(plan, batch, skill, steps)
 
+    def _check_task(self, batch: dict) -> None:
+        """Refuse (or, with allow_task_mismatch, warn about) an environment whose task, as LeRobot passes it in
+        `batch["task"]`, is not one the plan was adapted to."""
+        expected, given = self.config.adaptation_tasks, batch.get("task")
+        if not expected or given is None:
+            return
+        other = sorted({t for t in ([given] if isinstance(given, str) else list(given)) if t and t not in expected})
+        if not other:
+            return
+        message = (
+            f"the environment's task {other} is not the task this plan was adapted to {expected} (the demos' "
+            "dataset task, recorded by lerobot-maseil-adapt): the plan would run another task's skills. Adapt on "
+            "demos of this task (--env.task_order must match them), or pass --policy.allow_task_mismatch=true "
+            "to run it anyway"
+        )
+        if not self.config.allow_task_mismatch:
+            raise ValueError(message)
+        warnings.warn(message, stacklevel=3)
+
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         """One action (B, da) from each environment's active skill, then one step on its clock. Skills switch
@@ -457,6 +477,8 @@ class MaseilPolicy(PreTrainedPolicy):
         switch_min_fraction x r_max steps and at the latest after switch_timeout x r_max ("closed_loop")."""
         self.eval()
         plan = self._require_plan()
+        if self._skill is None:  # an episode's first action
+            self._check_task(batch)
         skill, steps = self._switch(plan, batch)
         action, _ = self._predictive(plan, batch, skill, steps)
         self._skill, self._steps = skill, steps + 1

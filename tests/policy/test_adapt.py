@@ -510,3 +510,30 @@ def test_adapt_overwrite_never_deletes_its_inputs_or_a_folder_it_did_not_write(t
     with pytest.raises(FileExistsError, match="not written by lerobot-maseil"):
         adapt_checkpoint(checkpoint, root, [0], foreign, overwrite=True)
     assert (foreign / "todo.txt").read_text() == "keep me"
+
+
+def test_a_plan_refuses_an_environment_of_another_task_unless_asked():
+    """The task recorded at adaptation against LeRobot's batch["task"] at an episode's first action."""
+    policy = make_policy(adaptation_tasks=["microwave, kettle"])
+    policy.set_plan(hand_made_plan(policy))
+    g = torch.Generator().manual_seed(0)
+    batch = observation([1.0, 3.0], g)
+    policy.select_action({**batch, "task": ["microwave, kettle"] * 2})  # the adapted task: runs
+    policy.select_action({**batch, "task": ["light switch"] * 2})  # checked once per episode, not every step
+    policy.reset()
+    with pytest.raises(ValueError, match=r"task \['light switch'\] is not the task this plan was adapted to"):
+        policy.select_action({**batch, "task": ["microwave, kettle", "light switch"]})
+    policy.reset()
+    policy.select_action(batch)  # no task given (a plain Python caller): nothing to compare
+    policy.config.allow_task_mismatch = True
+    policy.reset()
+    with pytest.warns(UserWarning, match="allow_task_mismatch"):
+        policy.select_action({**batch, "task": ["light switch"] * 2})
+
+
+def test_adapt_checkpoint_records_the_demos_task_in_the_checkpoint(tmp_path, kitchen_like):
+    root, checkpoint, _, _ = kitchen_like
+    adapt_checkpoint(checkpoint, root, [1, 0], tmp_path / "adapted")
+    task = "microwave, kettle, light switch, slide cabinet"
+    assert MaseilPolicy.from_pretrained(tmp_path / "adapted").config.adaptation_tasks == [task]
+    assert json.loads((tmp_path / "adapted" / "adaptation.json").read_text())["tasks"] == [task]

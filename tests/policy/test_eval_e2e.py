@@ -39,6 +39,17 @@ def test_train_adapt_and_eval_a_maseil_checkpoint_in_kitchen(tmp_path, demos_pat
 
     # The trained checkpoint has no plan: lerobot-eval stops with a message that says how to adapt it.
     short = [*EVAL[:3], "--env.episode_length=2", "--env.init_state=d4rl", "--eval.n_episodes=1", "--eval.batch_size=1"]
+
+    # A plan adapted on MBLS demos, evaluated on another order: refused, unless asked for.
+    other = [*short, "--env.task_order=MKSH"]  # the last occurrence of a flag wins
+    result = run([str(BIN / "lerobot-eval"), f"--policy.path={adapted}", *other, f"--output_dir={tmp_path / 'e3'}"],
+                 tmp_path, ok=False)  # fmt: skip
+    assert result.returncode != 0 and "is not the task this plan was adapted to" in result.stderr
+    assert not (tmp_path / "e3" / "eval_info.json").exists()
+    result = run([str(BIN / "lerobot-eval"), f"--policy.path={adapted}", *other, "--policy.allow_task_mismatch=true",
+                  f"--output_dir={tmp_path / 'e4'}"], tmp_path)  # fmt: skip
+    assert "allow_task_mismatch" in result.stderr and (tmp_path / "e4" / "eval_info.json").exists()
+
     result = run([str(BIN / "lerobot-eval"), f"--policy.path={trained}", *short, f"--output_dir={tmp_path / 'e2'}"],
                  tmp_path, ok=False)  # fmt: skip
     assert result.returncode != 0
