@@ -48,6 +48,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from tqdm import tqdm
 
 from lerobot_maseil.bayes import moca, segmentation
+from lerobot_maseil.dataset_checks import check_finite
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory, scratch_sibling, write_json_atomic
 from lerobot_maseil.plotting import plot_run_length_belief
 from lerobot_maseil.policy.configuration_maseil import SEGMENTATION_RULES
@@ -358,6 +359,9 @@ def segment_dataset(
     for e in selected:  # rows of an episode in frame order
         rows[e] = rows[e][np.argsort(frames["frame_index"].to_numpy()[rows[e]], kind="stable")]
     columns = {key: _column(frames, key) for key in REQUIRED_FEATURES}
+    read = np.isin(episode_of_row, selected)  # the frames the E-step will see
+    check_finite({k: v[read] for k, v in columns.items()}, episode_of_row[read], frames["frame_index"].to_numpy()[read],
+                 f"dataset.root={root}")  # fmt: skip
     data = [{key: columns[key][rows[e]] for key in REQUIRED_FEATURES} for e in selected]
     has_truth = SUBTASK_BOUNDARY in frames.columns
 

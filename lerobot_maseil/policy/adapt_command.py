@@ -28,6 +28,7 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from lerobot_maseil.dataset_checks import check_finite
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
 import lerobot_maseil.plugin  # noqa: F401  (registers --policy.type=maseil for PreTrainedConfig)
 from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilConfig
@@ -120,6 +121,7 @@ def read_episodes(
     columns = data.with_format("numpy")
     index = np.asarray(columns["episode_index"])
     arrays = {key: np.stack(columns[key]).astype(np.float32) for key in (OBS_STATE, OBS_ENV_STATE, ACTION)}
+    check_finite(arrays, index, np.asarray(columns["frame_index"]), f"--dataset.root={root}")
     arrays |= {key: np.stack(columns[key]).reshape(len(index), -1)[:, 0] for key in extra_columns}
     return [{key: torch.from_numpy(arrays[key][index == e]) for key in arrays} for e in episodes]
 

@@ -30,6 +30,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import alpaca, moca, pcoc, segmentation
+from lerobot_maseil.dataset_checks import check_dataset_finite
 from lerobot_maseil.networks import mlp
 from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilConfig
 
@@ -303,12 +304,18 @@ class MaseilPolicy(PreTrainedPolicy):
     config_class = MaseilConfig
     name = "maseil"
 
-    def __init__(self, config: MaseilConfig, **kwargs):
+    def __init__(self, config: MaseilConfig, dataset_meta=None, **kwargs):
+        """`dataset_meta`: the training dataset's LeRobotDatasetMetadata, which lerobot-train's make_policy
+        passes: its state, environment state and action columns are checked for NaN / inf once here, before
+        training, since a batch would only meet a bad frame when it samples it (hours into a run)."""
         if not isinstance(config, MaseilConfig):
             kind = getattr(config, "type", type(config).__name__)
             raise ValueError(f"config: this is a checkpoint of policy type {kind!r}, not 'maseil' (MaseilPolicy)")
         super().__init__(config)
         config.validate_features()
+        if dataset_meta is not None and getattr(dataset_meta, "root", None) is not None:
+            keys = [k for k in (OBS_STATE, OBS_ENV_STATE, ACTION) if k in dataset_meta.features]
+            check_dataset_finite(dataset_meta.root, keys, "training dataset")
         self.config = config
         self.model = Maseil(config)
         self.plan_buffers = PlanBuffers(config.n_phi, config.action_dim, config.switch_state_dim)

@@ -1,0 +1,58 @@
+"""Checks of a LeRobotDataset's columns, made once before a tool reads them for training, adaptation or
+segmentation, so that a bad frame is named (column, episode, frame) up front instead of failing deep inside
+the core when, or if, a batch happens to sample it."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+
+EPISODE_INDEX, FRAME_INDEX = "episode_index", "frame_index"
+
+
+def check_finite(
+    columns: Mapping[str, np.ndarray], episode_index: np.ndarray, frame_index: np.ndarray, source: str
+) -> None:
+    """Raise a ValueError naming the first NaN / inf of `columns` ({name: (N, ...) values of N frames}) by
+    column, episode, frame and entry, with the count of such frames and the episodes that hold them."""
+    for key, values in columns.items():
+        values = np.asarray(values).reshape(len(values), -1)  # (N, D)
+        finite = np.isfinite(values)
+        bad_rows = np.flatnonzero(~finite.all(axis=1))
+        if len(bad_rows) == 0:
+            continue
+        first = bad_rows[0]
+        entries = np.flatnonzero(~finite[first]).tolist()
+        episodes = sorted(set(np.asarray(episode_index)[bad_rows].tolist()))
+        raise ValueError(
+            f"{source}: column {key!r} is NaN or inf at episode {int(episode_index[first])}, frame "
+            f"{int(frame_index[first])} (entries {entries[:8]}{' ...' if len(entries) > 8 else ''}); "
+            f"{len(bad_rows)} such frame(s) in episode(s) {episodes[:10]}{' ...' if len(episodes) > 10 else ''}. "
+            "Fix them, or drop those episodes (lerobot-edit-dataset --operation.type delete_episodes)"
+        )
+
+
+def read_columns(root: str | Path, keys: Sequence[str]) -> dict[str, np.ndarray]:
+    """`keys` plus episode_index and frame_index of every frame of the dataset at `root`, in parquet-file
+    order, each as an (N, ...) array; only these columns are read."""
+    import pyarrow.parquet as pq
+
+    files = sorted((Path(root) / "data").rglob("*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"dataset.root: no parquet files under {Path(root) / 'data'}")
+    wanted = [*keys, EPISODE_INDEX, FRAME_INDEX]
+    tables = [pq.read_table(f, columns=wanted) for f in files]
+    out = {}
+    for key in wanted:
+        chunks = [t.column(key).to_numpy(zero_copy_only=False) for t in tables]
+        values = np.concatenate(chunks)
+        out[key] = np.stack(values) if values.dtype == object else values
+    return out
+
+
+def check_dataset_finite(root: str | Path, keys: Sequence[str], source: str = "dataset") -> None:
+    """`check_finite` over the columns `keys` of every frame of the LeRobotDataset at `root`."""
+    columns = read_columns(root, keys)
+    check_finite({k: columns[k] for k in keys}, columns[EPISODE_INDEX], columns[FRAME_INDEX], f"{source} {root}")
