@@ -8,8 +8,24 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 EPISODE_INDEX, FRAME_INDEX = "episode_index", "frame_index"
+# The columns a MASEIL policy reads, by the config property that gives each one's shape.
+POLICY_COLUMNS = {OBS_STATE: "robot_state_feature", OBS_ENV_STATE: "env_state_feature", ACTION: "action_feature"}
+
+
+def check_features(features: Mapping[str, dict], config, source: str) -> None:
+    """Raise a ValueError naming each column a policy with `config` reads that the dataset (its `features`
+    metadata) lacks or holds in another shape than the policy was trained on."""
+    missing = [k for k in POLICY_COLUMNS if k not in features]
+    if missing:
+        raise ValueError(f"{source} lacks features {missing}; the policy reads {list(POLICY_COLUMNS)}")
+    for key, attribute in POLICY_COLUMNS.items():
+        trained = tuple(getattr(config, attribute).shape)
+        if tuple(features[key]["shape"]) != trained:
+            raise ValueError(f"{source}: feature {key} has shape {tuple(features[key]['shape'])}, the policy was "
+                             f"trained on {trained}")  # fmt: skip
 
 
 def check_finite(

@@ -48,9 +48,10 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from tqdm import tqdm
 
 from lerobot_maseil.bayes import moca, segmentation
-from lerobot_maseil.dataset_checks import check_finite
+from lerobot_maseil.dataset_checks import check_features, check_finite
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory, scratch_sibling, write_json_atomic
 from lerobot_maseil.plotting import plot_run_length_belief
+from lerobot_maseil.policy.checkpoint import load_checkpoint
 from lerobot_maseil.policy.configuration_maseil import SEGMENTATION_RULES
 
 SEGMENT_INDEX = "segment_index"
@@ -96,43 +97,7 @@ class SegmentDatasetResult:
     plots: list[Path] = field(default_factory=list)
 
 
-# --- loading --------------------------------------------------------------------------------------------
-def load_segmenter(policy_path: str | Path, device: str | None = None):
-    """(policy, preprocessor) of a MASEIL checkpoint directory (a `pretrained_model` folder), in eval mode."""
-    path = Path(policy_path)
-    config_file = path / "config.json"
-    if not config_file.is_file():
-        raise FileNotFoundError(
-            f"policy.path: no checkpoint at {path} (expected a pretrained_model directory with config.json, "
-            "e.g. outputs/train/<run>/checkpoints/last/pretrained_model)"
-        )
-    policy_type = json.loads(config_file.read_text()).get("type")
-    if policy_type != "maseil":
-        raise ValueError(
-            f"policy.path: {path} is a {policy_type!r} checkpoint; segmentation needs a 'maseil' policy "
-            "(trained with --policy.type=maseil)"
-        )
-    if not (path / "policy_preprocessor.json").is_file():
-        raise FileNotFoundError(
-            f"policy.path: {path} has no policy_preprocessor.json; the segmenter needs the checkpoint's "
-            "normalisation (save the policy with its processors, as lerobot-train does)"
-        )
-    import lerobot_maseil.plugin  # noqa: F401  (registers --policy.type=maseil)
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.policies import make_pre_post_processors
-
-    from lerobot_maseil.policy import MaseilPolicy
-
-    config = PreTrainedConfig.from_pretrained(path)
-    if device is not None:
-        config.device = device
-    policy = MaseilPolicy.from_pretrained(path, config=config)
-    policy.eval()
-    overrides = {"device_processor": {"device": str(config.device)}}
-    preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(path), preprocessor_overrides=overrides)
-    return policy, preprocessor
-
-
+# --- loading ---------------------------------------------------------------------------------------------
 def configure_rule(
     config,
     rule: str | None = None,
@@ -174,24 +139,8 @@ def _open_dataset(root: Path, repo_id: str):
 
 
 def _check_features(dataset, config) -> None:
-    features = dataset.meta.features
-    missing = [k for k in REQUIRED_FEATURES if k not in features]
-    if missing:
-        raise ValueError(
-            f"dataset: {dataset.root} lacks features {missing}; the segmenter needs {list(REQUIRED_FEATURES)}"
-        )
-    expected = {
-        OBS_STATE: config.robot_state_feature,
-        OBS_ENV_STATE: config.env_state_feature,
-        ACTION: config.action_feature,
-    }
-    for key, feature in expected.items():
-        if tuple(features[key]["shape"]) != tuple(feature.shape):
-            raise ValueError(
-                f"dataset: feature {key} has shape {tuple(features[key]['shape'])}, the policy was trained on "
-                f"{tuple(feature.shape)}"
-            )
-    clash = [k for k in NEW_FEATURES if k in features]
+    check_features(dataset.meta.features, config, f"dataset.root={dataset.root}")
+    clash = [k for k in NEW_FEATURES if k in dataset.meta.features]
     if clash:
         raise ValueError(f"dataset: {dataset.root} already has columns {clash}; segment the original dataset instead")
 
@@ -340,7 +289,7 @@ def segment_dataset(
     output_repo_id = output_repo_id or f"{repo_id}_segmented"
     began = time.perf_counter()
 
-    policy, preprocessor = load_segmenter(policy_path, device)
+    policy, preprocessor, _ = load_checkpoint(policy_path, device=device)
     rule_params = configure_rule(
         policy.config, rule, threshold=threshold, min_segment_length=min_segment_length, zeta=zeta,
         k_segments=k_segments,

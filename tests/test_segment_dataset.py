@@ -169,11 +169,11 @@ def test_batched_padded_episodes_match_one_at_a_time(dataset, checkpoint):
         _column,
         _read_frames,
         configure_rule,
-        load_segmenter,
         segment_episodes,
     )
+    from lerobot_maseil.policy.checkpoint import load_checkpoint
 
-    policy, pre = load_segmenter(checkpoint)
+    policy, pre, _ = load_checkpoint(checkpoint)
     configure_rule(policy.config, "smoothed")
     df = _read_frames(dataset)
     episodes = [

@@ -18,6 +18,7 @@ pipeline after recording and drops them at record time.
 from __future__ import annotations
 
 import os
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -94,18 +95,52 @@ def load_human_demos(path: str | Path | None = None, orders: Sequence[str] | Non
     wanted = None if orders is None else {resolve_task_order(o) for o in orders}
     episodes = []
     for file in files:
-        with np.load(file) as data:
-            order = resolve_task_order([str(name) for name in data["task_order"]])
-            if wanted is not None and order not in wanted:
-                continue
-            episode_index = data["episode_index"]
-            cuts = np.flatnonzero(episode_index[1:] != episode_index[:-1]) + 1
-            states = np.split(data["observations"][:, :STATE_DIM].astype(np.float32), cuts)
-            actions = np.split(data["actions"].astype(np.float32), cuts)
+        try:
+            order, states, actions = _read_demo_file(file)
+        except (zipfile.BadZipFile, EOFError) as e:
+            raise ValueError(f"demo file {file}: not a readable .npz archive, truncated or corrupt ({e})") from e
+        except (OSError, ValueError, KeyError) as e:
+            raise ValueError(f"demo file {file}: {e}") from e
+        if wanted is not None and order not in wanted:
+            continue
         episodes += [KitchenEpisode(s, a, order, "human") for s, a in zip(states, actions, strict=True)]
     if wanted is not None and not episodes:
         raise ValueError(f"orders: none of {sorted(wanted)} found in {path}")
     return episodes
+
+
+DEMO_ARRAYS = ("observations", "actions", "episode_index", "task_order")
+
+
+def _read_demo_file(file: Path) -> tuple[tuple[str, ...], list[np.ndarray], list[np.ndarray]]:
+    """(task order, per-episode states (T, 30), per-episode actions (T, 9)) of one D4RL-layout npz, with
+    errors that say which array or episode is wrong (the caller adds the file)."""
+    with np.load(file) as data:
+        missing = [k for k in DEMO_ARRAYS if k not in data.files]
+        if missing:
+            raise ValueError(f"missing arrays {missing} (a kitchen demo file holds {list(DEMO_ARRAYS)})")
+        try:
+            arrays = {k: data[k] for k in DEMO_ARRAYS}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise ValueError(f"cannot read its arrays, the file is truncated or corrupt ({type(e).__name__}: {e})") from e
+    order = resolve_task_order([str(name) for name in arrays["task_order"]])
+    observations, actions, episode_index = arrays["observations"], arrays["actions"], arrays["episode_index"]
+    if observations.ndim != 2 or observations.shape[1] < STATE_DIM:
+        raise ValueError(f"observations: expected (N, >= {STATE_DIM}), got {observations.shape}")
+    if actions.ndim != 2 or actions.shape[1] != ROBOT_QPOS_DIM:
+        raise ValueError(f"actions: expected (N, {ROBOT_QPOS_DIM}), got {actions.shape}")
+    if not len(observations) == len(actions) == len(episode_index):
+        raise ValueError(f"observations, actions and episode_index have {len(observations)}, {len(actions)} and "
+                         f"{len(episode_index)} rows; they must have one per frame")  # fmt: skip
+    cuts = np.flatnonzero(episode_index[1:] != episode_index[:-1]) + 1
+    states = np.split(observations[:, :STATE_DIM].astype(np.float32), cuts)
+    actions = np.split(actions.astype(np.float32), cuts)
+    for k, (first, s, a) in enumerate(zip(np.r_[0, cuts], states, actions, strict=True)):
+        bad = ~(np.isfinite(s).all(1) & np.isfinite(a).all(1))
+        if bad.any():
+            raise ValueError(f"episode {k} (episode_index {episode_index[first]}): NaN or inf at frame "
+                             f"{int(np.flatnonzero(bad)[0])}")  # fmt: skip
+    return order, states, actions
 
 
 def episode_frames(episode: KitchenEpisode) -> dict[str, np.ndarray]:

@@ -321,10 +321,11 @@ def stage_latency(s: ProtocolSettings, root: Path, data: dict, adapted: dict, n_
         return result
     import torch
 
-    from lerobot_maseil.policy.adapt_command import load_trained, read_episodes
+    from lerobot_maseil.policy.adapt_command import read_episodes
+    from lerobot_maseil.policy.checkpoint import load_checkpoint
 
     torch.set_num_threads(s.threads)
-    policy, preprocessor, _ = load_trained(adapted["checkpoint"], device="cpu")
+    policy, preprocessor, _ = load_checkpoint(adapted["checkpoint"], device="cpu")
     demo = preprocessor(dict(read_episodes(data["target"], [0])[0]))
     return finish_stage(stage, {**select_action_latency(policy, demo, n_calls), "threads": s.threads})
 

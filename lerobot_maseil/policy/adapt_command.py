@@ -14,7 +14,6 @@ into a temporary sibling directory, renamed into place at the end. The result is
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
 import warnings
@@ -24,14 +23,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from lerobot.configs import PreTrainedConfig
-from lerobot.policies.factory import make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from lerobot_maseil.dataset_checks import check_finite
+from lerobot_maseil.dataset_checks import check_features, check_finite
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
-import lerobot_maseil.plugin  # noqa: F401  (registers --policy.type=maseil for PreTrainedConfig)
-from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilConfig
+from lerobot_maseil.policy.checkpoint import load_checkpoint, read_config
+from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS
 from lerobot_maseil.policy.modeling_maseil import MaseilPolicy, SkillPlan, adapt
 
 ADAPTATION_FILE = "adaptation.json"
@@ -55,35 +52,6 @@ class AdaptResult:
     plan: SkillPlan
     wall_time_s: float  # segmentation + classification + conditioning, not loading or writing
     episode_lengths: list[int]
-
-
-def load_trained(policy_path: str | Path, **overrides):
-    """(policy, preprocessor, postprocessor) of a MASEIL checkpoint (local directory or hub id).
-
-    `overrides` are config fields from CONFIG_OVERRIDES (validated by the config)."""
-    from huggingface_hub.errors import HFValidationError
-
-    path = str(policy_path)
-    try:
-        config = PreTrainedConfig.from_pretrained(path)
-    except (FileNotFoundError, HFValidationError) as e:
-        raise FileNotFoundError(f"--policy.path={path}: no config.json (not a local checkpoint directory, not in the "
-                                f"Hugging Face cache or on the hub): {str(e).strip().splitlines()[0]}") from e  # fmt: skip
-    if not isinstance(config, MaseilConfig):
-        raise ValueError(f"--policy.path={path}: a checkpoint of policy type {config.type!r}, not 'maseil'")
-    unknown = set(overrides) - set(CONFIG_OVERRIDES)
-    if unknown:
-        raise ValueError(f"overrides: only {CONFIG_OVERRIDES} can be changed at adaptation, got {sorted(unknown)}")
-    config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
-    policy = MaseilPolicy.from_pretrained(path, config=config)
-    try:
-        preprocessor, postprocessor = make_pre_post_processors(
-            config, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": str(config.device)}}
-        )
-    except FileNotFoundError as e:
-        raise FileNotFoundError(f"--policy.path={path}: no processors (policy_preprocessor.json / "
-                                f"policy_postprocessor.json, written by lerobot-train): {e}") from e  # fmt: skip
-    return policy, preprocessor, postprocessor
 
 
 def require_dataset(dataset_root: str | Path) -> Path:
@@ -135,12 +103,17 @@ def episode_tasks(dataset_root: str | Path, episodes: Sequence[int], repo_id: st
     return list(dict.fromkeys(task for e in episodes for task in table[int(e)]["tasks"]))
 
 
-def feature_names(dataset_root: str | Path, repo_id: str | None = None) -> dict[str, list[str]]:
-    """Entry names of the observation features of a LeRobotDataset (indices where it has none)."""
+def dataset_features(dataset_root: str | Path, repo_id: str | None = None) -> dict[str, dict]:
+    """The `features` metadata of a LeRobotDataset."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     root = Path(dataset_root)
-    features = LeRobotDatasetMetadata(repo_id or f"local/{root.name}", root=root).features
+    return LeRobotDatasetMetadata(repo_id or f"local/{root.name}", root=root).features
+
+
+def feature_names(dataset_root: str | Path, repo_id: str | None = None) -> dict[str, list[str]]:
+    """Entry names of the observation features of a LeRobotDataset (indices where it has none)."""
+    features = dataset_features(dataset_root, repo_id)
     names = {}
     for key in (OBS_STATE, OBS_ENV_STATE):
         given, size = features[key].get("names"), int(np.prod(features[key]["shape"]))
@@ -175,10 +148,15 @@ def adapt_checkpoint(
     changepoints_column: cut the demos at this boolean column's true boundaries (`true_boundaries`, as the
     segmentation F1 scores them) instead of the segmenter: a diagnostic of what segmentation costs, e.g.
     the kitchen's ground-truth `subtask_boundary`; the few-shot method itself never reads labels."""
+    read_config(policy_path)  # what the inputs are, before where the output goes
     require_dataset(dataset_root)
     out = claim_output_dir(output_dir, OUTPUT_KIND, overwrite=overwrite,
                            inputs={"--policy.path": policy_path, "--dataset.root": dataset_root})  # fmt: skip
-    policy, preprocessor, postprocessor = load_trained(policy_path, **overrides)
+    unknown = set(overrides) - set(CONFIG_OVERRIDES)
+    if unknown:
+        raise ValueError(f"overrides: only {CONFIG_OVERRIDES} can be changed at adaptation, got {sorted(unknown)}")
+    policy, preprocessor, postprocessor = load_checkpoint(policy_path, **overrides)
+    check_features(dataset_features(dataset_root, repo_id), policy.config, f"--dataset.root={dataset_root}")
     raw = read_episodes(dataset_root, episodes, repo_id, [changepoints_column] if changepoints_column else [])
     shortest = max(2, policy.config.min_segment_length)
     short = {e: len(d[ACTION]) for e, d in zip(episodes, raw) if len(d[ACTION]) < shortest}

@@ -18,6 +18,7 @@ skill's demo segment (closed loop, r_max as time-out), acting with the predictiv
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 from dataclasses import dataclass
@@ -336,8 +337,16 @@ class MaseilPolicy(PreTrainedPolicy):
             except HFValidationError:  # not a valid hub id either
                 return False
 
+        from safetensors import SafetensorError
+
         try:
             return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
+        except SafetensorError as e:
+            raise ValueError(f"cannot load a MASEIL checkpoint from {str(pretrained_name_or_path)!r}: model.safetensors is "
+                             f"truncated or corrupt ({e}); copy or download the checkpoint again") from e  # fmt: skip
+        except json.JSONDecodeError as e:
+            raise ValueError(f"cannot load a MASEIL checkpoint from {str(pretrained_name_or_path)!r}: config.json is not "
+                             f"valid JSON ({e}); copy or download the checkpoint again") from e  # fmt: skip
         except (FileNotFoundError, EntryNotFoundError, HfHubHTTPError, HFValidationError, OfflineModeIsEnabled) as e:
             where = str(pretrained_name_or_path)
             files = ("config.json", "model.safetensors")
@@ -436,6 +445,13 @@ class MaseilPolicy(PreTrainedPolicy):
 
     def _require_plan(self) -> SkillPlan:
         plan = self.plan
+        if plan is None and self.config.adaptation_tasks:
+            raise RuntimeError(
+                f"MaseilPolicy has no skill plan, but its config comes from a checkpoint adapted to "
+                f"{self.config.adaptation_tasks}: the policy was built without loading that checkpoint's weights. "
+                "Load it with MaseilPolicy.from_pretrained(<checkpoint>), or set config.pretrained_path = <checkpoint> "
+                "before make_policy (PreTrainedConfig.from_pretrained leaves it None, LeRobot #4647)"
+            )
         if plan is None:
             raise RuntimeError(NO_PLAN_MESSAGE)
         return plan

@@ -41,6 +41,19 @@ def make_maseil_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """The (preprocessor, postprocessor) pair of a MASEIL policy, normalising with `dataset_stats`."""
+    """The (preprocessor, postprocessor) pair of a MASEIL policy, normalising with `dataset_stats`.
+
+    Without stats there is nothing to normalise with, and LeRobot would build a pipeline that passes raw
+    values to a policy trained on normalised ones: refused. The usual way to get here is a checkpoint's
+    config read with `PreTrainedConfig.from_pretrained`, which leaves `pretrained_path` None (LeRobot issue
+    #4647), so that `make_pre_post_processors(config, pretrained_path=config.pretrained_path)` builds new
+    processors instead of loading the checkpoint's."""
+    if not dataset_stats:
+        raise ValueError(
+            "make_maseil_pre_post_processors: no dataset_stats, so the processors would not normalise and the policy "
+            "would act on raw values. To load a checkpoint's processors pass its path: "
+            "make_pre_post_processors(config, pretrained_path=<checkpoint>) (PreTrainedConfig.from_pretrained leaves "
+            "config.pretrained_path None, LeRobot #4647); to make new ones pass the training dataset's stats"
+        )
     stats = floor_observation_std(config, dataset_stats)
     return make_default_pre_post_processors(config, stats, normalizer_device=config.device)

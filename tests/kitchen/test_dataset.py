@@ -171,3 +171,30 @@ def test_a_kitchen_dataset_written_here_can_be_overwritten(tmp_path):
     root = write_kitchen_dataset([episode], tmp_path / "s", "local/s", progress=False)
     write_kitchen_dataset([episode, episode], root, "local/s", overwrite=True, progress=False)
     assert LeRobotDataset("local/s", root=root).num_episodes == 2
+
+
+def test_a_truncated_or_incomplete_demo_file_is_named_with_what_is_wrong(tmp_path):
+    """Stand-in files in the D4RL layout (no shared demos needed)."""
+    from lerobot_maseil.kitchen.dataset import load_human_demos
+
+    n = 12
+    arrays = dict(observations=np.zeros((n, 60)), actions=np.zeros((n, 9)), episode_index=np.repeat([0, 1], n // 2),
+                  task_order=np.array(["microwave", "kettle", "light switch", "slide cabinet"]))  # fmt: skip
+    file = tmp_path / "demos.npz"
+    np.savez(file, **arrays)
+    assert [len(ep.actions) for ep in load_human_demos(tmp_path)] == [6, 6]
+    whole = file.read_bytes()
+    file.write_bytes(whole[: len(whole) // 2])
+    with pytest.raises(ValueError, match=f"demo file {file}: not a readable .npz archive, truncated or corrupt"):
+        load_human_demos(tmp_path)
+    np.savez(file, **{k: v for k, v in arrays.items() if k != "actions"})
+    with pytest.raises(ValueError, match=r"demos.npz: missing arrays \['actions'\]"):
+        load_human_demos(tmp_path)
+    np.savez(file, **(arrays | {"actions": np.zeros((n - 1, 9))}))
+    with pytest.raises(ValueError, match="demos.npz: observations, actions and episode_index have 12, 11 and 12 rows"):
+        load_human_demos(tmp_path)
+    broken = arrays["observations"].copy()
+    broken[8, 3] = np.nan
+    np.savez(file, **(arrays | {"observations": broken}))
+    with pytest.raises(ValueError, match=r"demos.npz: episode 1 \(episode_index 1\): NaN or inf at frame 2"):
+        load_human_demos(tmp_path)

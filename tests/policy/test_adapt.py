@@ -537,3 +537,33 @@ def test_adapt_checkpoint_records_the_demos_task_in_the_checkpoint(tmp_path, kit
     task = "microwave, kettle, light switch, slide cabinet"
     assert MaseilPolicy.from_pretrained(tmp_path / "adapted").config.adaptation_tasks == [task]
     assert json.loads((tmp_path / "adapted" / "adaptation.json").read_text())["tasks"] == [task]
+
+
+def test_a_truncated_checkpoint_file_or_a_dataset_of_other_shapes_is_named(tmp_path, kitchen_like):
+    root, checkpoint, _, episodes = kitchen_like
+    for name, match in (("config.json", "config.json is not valid JSON"),
+                        ("model.safetensors", "model.safetensors is truncated or corrupt")):  # fmt: skip
+        broken = tmp_path / f"broken_{name}"
+        shutil.copytree(checkpoint, broken)
+        whole = (broken / name).read_bytes()
+        (broken / name).write_bytes(whole[: len(whole) // 2])
+        with pytest.raises(ValueError, match=f"{broken}.*{match}"):
+            adapt_checkpoint(broken, root, [0], tmp_path / "a")
+        with pytest.raises(ValueError, match=match):
+            MaseilPolicy.from_pretrained(broken)
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    seven = tmp_path / "seven"  # a 7-dim action where the policy was trained on 9
+    features = {OBS_STATE: {"dtype": "float32", "shape": (9,), "names": None},
+                OBS_ENV_STATE: {"dtype": "float32", "shape": (51,), "names": None},
+                ACTION: {"dtype": "float32", "shape": (7,), "names": None}}  # fmt: skip
+    ds = LeRobotDataset.create(repo_id="local/seven", fps=10, features=features, root=seven, use_videos=False)
+    for _ in range(20):
+        ds.add_frame({OBS_STATE: np.zeros(9, np.float32), OBS_ENV_STATE: np.zeros(51, np.float32),
+                      ACTION: np.zeros(7, np.float32), "task": "t"})  # fmt: skip
+    ds.save_episode()
+    ds.finalize()
+    with pytest.raises(ValueError, match=r"feature action has shape \(7,\), the policy was trained on \(9,\)"):
+        adapt_checkpoint(checkpoint, seven, [0], tmp_path / "a")
+    assert not (tmp_path / "a").exists()

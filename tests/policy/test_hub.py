@@ -111,3 +111,70 @@ def test_adapt_command_takes_a_hub_id_offline(tmp_path, kitchen_like):  # noqa: 
     record = json.loads((out / "adaptation.json").read_text())
     assert record["policy_path"] == "someone/maseil-skills" and record["episode_lengths"] == [12, 40]
     assert MaseilPolicy.from_pretrained(out).plan.skills.tolist() == record["plan_skills"]
+
+
+def test_every_way_a_user_loads_an_adapted_checkpoint_acts_with_its_training_stats(
+    tmp_path, offline_cache, kitchen_like, monkeypatch  # noqa: F811
+):
+    """LeRobot #4647: a config read with PreTrainedConfig.from_pretrained has pretrained_path None, so
+    make_pre_post_processors(config, pretrained_path=config.pretrained_path) builds new processors with
+    empty stats and make_policy a policy without the checkpoint's weights: both must refuse to act blind.
+    Every other way (a local path, a hub id from the cache, lerobot-eval's --policy.path) must normalise with
+    the training stats and run the plan."""
+    from lerobot.configs import PreTrainedConfig, parser
+    from lerobot.configs.eval import EvalPipelineConfig
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
+    from lerobot_maseil.policy.checkpoint import load_checkpoint
+
+    root, checkpoint, stats, _ = kitchen_like
+    adapted = tmp_path / "adapted"
+    adapt_checkpoint(checkpoint, root, [1, 0], adapted)
+    place_in_cache(adapted, offline_cache, "someone/adapted")
+    x = {OBS_STATE: torch.ones(1, DS), OBS_ENV_STATE: torch.full((1, DE), 0.5)}
+    eps = MaseilPolicy.from_pretrained(adapted).config.normalization_eps
+    expected = {k: (x[k] - torch.as_tensor(stats[k]["mean"]).float()) / (torch.as_tensor(stats[k]["std"]).float() + eps + 1e-8)
+                for k in x}  # fmt: skip
+    reference = MaseilPolicy.from_pretrained(adapted).select_action(expected)
+
+    def acts_with_training_stats(policy, preprocessor):
+        batch = preprocessor(dict(x))
+        for k in x:
+            torch.testing.assert_close(batch[k], expected[k])
+        policy.reset()
+        torch.testing.assert_close(policy.select_action(batch), reference)
+
+    policy, pre, _ = load_checkpoint(adapted)
+    acts_with_training_stats(policy, pre)
+    policy, pre, _ = load_checkpoint("someone/adapted")
+    acts_with_training_stats(policy, pre)
+    config = MaseilPolicy.from_pretrained("someone/adapted").config
+    acts_with_training_stats(MaseilPolicy.from_pretrained("someone/adapted"),
+                             make_pre_post_processors(config, pretrained_path="someone/adapted")[0])  # fmt: skip
+
+    # lerobot-eval --policy.path=...: its own parser, make_policy and make_pre_post_processors calls
+    monkeypatch.setattr(sys, "argv", ["lerobot-eval", f"--policy.path={adapted}", "--policy.device=cpu",
+                                      "--env.type=franka_kitchen", "--env.task_order=MBLS"])  # fmt: skip
+
+    def parsed(cfg):
+        return cfg
+
+    parsed.__annotations__ = {"cfg": EvalPipelineConfig}  # a class, not the string this module's annotations make
+    eval_config = parser.wrap()(parsed)()
+    assert str(eval_config.policy.pretrained_path) == str(adapted)
+    policy = make_policy(cfg=eval_config.policy, env_cfg=eval_config.env)
+    pre, _ = make_pre_post_processors(eval_config.policy, pretrained_path=eval_config.policy.pretrained_path)
+    acts_with_training_stats(policy, pre)
+
+    # The programmatic path of #4647, where LeRobot leaves pretrained_path None: refused, saying why.
+    config = PreTrainedConfig.from_pretrained(adapted)
+    if config.pretrained_path is None:
+        with pytest.raises(ValueError, match="no dataset_stats.*#4647"):
+            make_pre_post_processors(config, pretrained_path=config.pretrained_path)
+        blind = make_policy(cfg=config, env_cfg=FrankaKitchenEnvConfig(task_order="MBLS"))
+        with pytest.raises(RuntimeError, match="built without loading that checkpoint's weights.*#4647"):
+            blind.select_action(expected)
+    else:  # LeRobot fixed #4647: the same path then loads the checkpoint
+        acts_with_training_stats(make_policy(cfg=config, env_cfg=FrankaKitchenEnvConfig(task_order="MBLS")),
+                                 make_pre_post_processors(config, pretrained_path=config.pretrained_path)[0])  # fmt: skip

@@ -1,0 +1,53 @@
+"""The one way the tools load a MASEIL checkpoint: config, weights and processors, with errors that name the
+checkpoint and the file (a missing, truncated or foreign config.json, model.safetensors or processor file)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+from lerobot.configs import PreTrainedConfig
+from lerobot.policies.factory import make_pre_post_processors
+
+from lerobot_maseil.policy.configuration_maseil import MaseilConfig
+from lerobot_maseil.policy.modeling_maseil import MaseilPolicy
+
+
+def read_config(policy_path: str | Path) -> MaseilConfig:
+    """The MaseilConfig of a checkpoint (local directory or hub id, through the Hugging Face cache)."""
+    from huggingface_hub.errors import HFValidationError
+
+    path = str(policy_path)
+    try:
+        config = PreTrainedConfig.from_pretrained(path)
+    except (FileNotFoundError, HFValidationError) as e:
+        raise FileNotFoundError(f"--policy.path={path}: no config.json (not a local checkpoint directory, not in the "
+                                f"Hugging Face cache or on the hub): {str(e).strip().splitlines()[0]}") from e  # fmt: skip
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--policy.path={path}: config.json is not valid JSON ({e}); the file is truncated or "
+                         "corrupt: copy or download the checkpoint again") from e  # fmt: skip
+    if not isinstance(config, MaseilConfig):
+        raise ValueError(f"--policy.path={path} is a {config.type!r} checkpoint (policy type {config.type!r}, not 'maseil')")
+    return config
+
+
+def load_checkpoint(policy_path: str | Path, **overrides):
+    """(policy in eval mode, preprocessor, postprocessor) of a MASEIL checkpoint, the config's fields in
+    `overrides` replaced (None values ignored; the config validates them) and the processors on its device."""
+    path = str(policy_path)
+    config = read_config(path)
+    config = dataclasses.replace(config, **{k: v for k, v in overrides.items() if v is not None})
+    policy = MaseilPolicy.from_pretrained(path, config=config)
+    policy.eval()
+    try:
+        preprocessor, postprocessor = make_pre_post_processors(
+            config, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": str(config.device)}}
+        )
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"--policy.path={path}: no processors (policy_preprocessor.json / "
+                                f"policy_postprocessor.json, written by lerobot-train): {e}") from e  # fmt: skip
+    except (json.JSONDecodeError, OSError) as e:
+        raise ValueError(f"--policy.path={path}: its processor files (policy_*processor*.json / .safetensors) "
+                         f"cannot be read ({type(e).__name__}: {e}); copy or download the checkpoint again") from e  # fmt: skip
+    return policy, preprocessor, postprocessor
