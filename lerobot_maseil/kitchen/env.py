@@ -11,9 +11,14 @@ the dataset layout of `lerobot_maseil.kitchen.dataset`, so this env emits exactl
 Each step's reward is the increase of the ordered score, so lerobot-eval's `avg_sum_reward` is the mean
 kitchen score (0..len(task_order)) and `pc_success` the percentage of episodes that did the whole order.
 
-Rendering: lerobot-eval always tries to write videos of up to 10 episodes (unless --eval.recording=true).
-With the default render_mode=None, render() returns None and LeRobot's video-writer threads log an
-AttributeError per video (the scores and eval_info.json are unaffected; the .mp4 files stay empty).
+Rendering: lerobot-eval writes videos of the first 10 episodes (videos/<task>/eval_episode_<i>.mp4, listed
+in eval_info.json) unless --eval.recording=true, which records the rollouts as a LeRobotDataset under
+<output_dir>/recordings instead and renders nothing: that is LeRobot 0.6's only switch that turns videos
+off. The default render_mode="rgb_array" renders 160 x 160 frames offscreen (MUJOCO_GL=egl, OSMesa with
+MUJOCO_GL=osmesa), without shadows: ~0.05 s a frame under a software GL, against ~3 ms for an env step, so
+a 10-episode evaluation of 280 steps takes ~2.5 min with videos and ~15 s without (the protocol and the
+tests pass --eval.recording=true). render_mode=None makes render() return None, and LeRobot's video
+threads then fail (AttributeError) on the frames it still collects.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from dataclasses import dataclass, field  # noqa: E402
+from fractions import Fraction  # noqa: E402
 from functools import partial  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -95,6 +101,20 @@ def load_start_states(path: str | Path) -> np.ndarray:
     return np.concatenate(starts, axis=0).astype(np.float64)
 
 
+class FrameRate(float):
+    """A frame rate that is a float to every reader (JSON, LeRobotDataset's fps) and also an exact fraction:
+    PyAV, which writes lerobot-eval's videos, takes a rate's numerator and denominator, and v1's 12.5 Hz has
+    neither as a plain float (its writer threads failed with AttributeError)."""
+
+    @property
+    def numerator(self) -> int:
+        return Fraction(self).limit_denominator(1000).numerator
+
+    @property
+    def denominator(self) -> int:
+        return Fraction(self).limit_denominator(1000).denominator
+
+
 class FrankaKitchenOrderedEnv(gym.Env):
     """FrankaKitchen-v1 with the dataset observation layout and the ordered-prefix score as reward.
 
@@ -103,7 +123,7 @@ class FrankaKitchenOrderedEnv(gym.Env):
     Episodes never terminate; they truncate after `episode_length` steps, as in D4RL.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 12.5}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": FrameRate(12.5)}
 
     def __init__(
         self,
@@ -115,8 +135,9 @@ class FrankaKitchenOrderedEnv(gym.Env):
         init_state: str = "v1_default",
         start_states: np.ndarray | None = None,
         seed: int | None = None,
-        render_width: int = 480,
-        render_height: int = 480,
+        render_width: int = 160,
+        render_height: int = 160,
+        render_shadows: bool = False,
     ):
         import gymnasium_robotics
 
@@ -145,7 +166,11 @@ class FrankaKitchenOrderedEnv(gym.Env):
         )
         self._kitchen = self._env.unwrapped
         self._robot = self._kitchen.robot_env
-        self.metadata = {**self.metadata, "render_fps": 1.0 / self._robot.dt}
+        if render_mode is not None and not render_shadows:
+            # Shadow maps are ~90 % of a frame under a software GL (llvmpipe: 0.55 -> 0.055 s per frame, at any
+            # size); lights only change how frames look, never the physics.
+            self._kitchen.model.light_castshadow[:] = 0
+        self.metadata = {**self.metadata, "render_fps": FrameRate(1.0 / self._robot.dt)}
         self._goal = goal_vector(self.task_order)  # (30,)
         self._progress = OrderedProgress(self.task_order)
         self._t = 0
@@ -248,11 +273,13 @@ class FrankaKitchenEnvConfig(EnvConfig):
     task_order: list[str] | str = field(default_factory=lambda: ["MKSH"])
     fps: float = 12.5  # v1 control rate: frame_skip 40 x timestep 0.002 s = 0.08 s
     episode_length: int = 280
-    # "rgb_array" renders offscreen (MUJOCO_GL=egl); with only a software GL (llvmpipe) a 480x480 frame takes
-    # ~2 s, so on CPU machines keep None or render small. None: render() returns None (see module docs).
-    render_mode: str | None = None
-    render_width: int = 480
-    render_height: int = 480
+    # "rgb_array" renders offscreen (MUJOCO_GL=egl), so that lerobot-eval's videos of the first 10 episodes
+    # exist and play. Under a software GL (llvmpipe) a 160 x 160 frame without shadows takes ~0.05 s against
+    # ~3 ms for an env step: evaluations that need no videos pass --eval.recording=true (see module docs).
+    render_mode: str | None = "rgb_array"
+    render_width: int = 160
+    render_height: int = 160
+    render_shadows: bool = False  # shadow maps cost ~10x a frame under a software GL
     robot_noise_ratio: float = 0.01
     object_noise_ratio: float = 0.0005
     init_state: str = "v1_default"
@@ -308,6 +335,7 @@ class FrankaKitchenEnvConfig(EnvConfig):
             "init_state": self.init_state,
             "render_width": self.render_width,
             "render_height": self.render_height,
+            "render_shadows": self.render_shadows,
         }
 
     def make_env(self, index: int = 0) -> FrankaKitchenOrderedEnv:

@@ -263,7 +263,10 @@ def run_kitchen_eval(stage: Path, checkpoint: str, policy_args: Sequence[str], t
             f"--eval.batch_size={min(batch_size, n_episodes)}", f"--seed={seed}", f"--output_dir={run_dir}",
             # One process: LeRobot's default async vector env starts a worker per episode, which on 2 cores took
             # 75 s for 10 x 280 steps of BC against 22 s in process (same scores: each env keeps its seed).
-            "--eval.use_async_envs=false"]  # fmt: skip
+            "--eval.use_async_envs=false",
+            # No videos: rendering (~0.05 s a frame on CPU) would take 7x the rollouts; recording the rollouts as a
+            # dataset is LeRobot 0.6's only switch that turns lerobot-eval's 10 videos off.
+            "--eval.recording=true"]  # fmt: skip
     wall = run_cli(args, stage / "eval.log", threads)
     info = json.loads((run_dir / "eval_info.json").read_text())
     scores = [float(x) for x in info["per_task"][0]["metrics"]["sum_rewards"]]

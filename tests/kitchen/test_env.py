@@ -186,11 +186,13 @@ def test_batched_envs_seeded_and_scored():
 
 @pytest.mark.slow
 def test_rgb_array_rendering_headless():
+    """Headless rendering works where the tests run (EGL); a render error fails the test."""
     env = make_kitchen_env("MBLS", render_mode="rgb_array", render_width=64, render_height=48)
     env.reset(seed=0)
-    try:
-        frame = env.render()
-    except Exception as err:  # no usable EGL on this machine
-        pytest.skip(f"offscreen rendering unavailable: {type(err).__name__}: {err}")
+    frame = env.render()
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
-    assert make_kitchen_env("MBLS").render() is None
+    env.step(np.ones(9))
+    assert np.abs(env.render().astype(int) - frame).sum() > 0  # the arm moved
+    assert make_kitchen_env("MBLS", render_mode=None).render() is None
+    fps = env.metadata["render_fps"]  # a float, and an exact fraction for PyAV's video writer
+    assert fps == 12.5 and (fps.numerator, fps.denominator) == (25, 2)

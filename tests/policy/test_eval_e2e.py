@@ -31,14 +31,26 @@ def test_train_adapt_and_eval_a_maseil_checkpoint_in_kitchen(tmp_path, demos_pat
     assert len(record["plan_skills"]) >= 1 and record["switching"] == "closed_loop"
 
     eval_dir = tmp_path / "eval"
-    run([str(BIN / "lerobot-eval"), f"--policy.path={adapted}", *EVAL, f"--output_dir={eval_dir}"], tmp_path)
+    result = run([str(BIN / "lerobot-eval"), f"--policy.path={adapted}", *EVAL, f"--output_dir={eval_dir}"], tmp_path)
+    assert "Traceback" not in result.stderr + result.stdout
     info = json.loads((eval_dir / "eval_info.json").read_text())
     overall = info["overall"]
     assert overall["n_episodes"] == 2 and 0.0 <= overall["avg_sum_reward"] <= 4.0
     assert len(info["per_task"][0]["metrics"]["sum_rewards"]) == 2
+    # The videos eval_info.json lists exist and play: 15 frames of 160 x 160 at 12.5 fps each.
+    import av
+
+    videos = info["overall"]["video_paths"]
+    assert len(videos) == 2
+    for video in videos:
+        with av.open(str(tmp_path / video)) as container:
+            stream = container.streams.video[0]
+            assert (stream.width, stream.height, stream.average_rate) == (160, 160, 12.5)
+            assert sum(1 for _ in container.decode(video=0)) == 15
 
     # The trained checkpoint has no plan: lerobot-eval stops with a message that says how to adapt it.
-    short = [*EVAL[:3], "--env.episode_length=2", "--env.init_state=d4rl", "--eval.n_episodes=1", "--eval.batch_size=1"]
+    short = [*EVAL[:3], "--env.episode_length=2", "--env.init_state=d4rl", "--eval.n_episodes=1", "--eval.batch_size=1",
+             "--eval.recording=true"]  # no videos
 
     # A plan adapted on MBLS demos, evaluated on another order: refused, unless asked for.
     other = [*short, "--env.task_order=MKSH"]  # the last occurrence of a flag wins
