@@ -10,7 +10,7 @@ OUT ?= outputs/demo
 DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
 
-.PHONY: venv test demo demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick clean
+.PHONY: venv ffmpeg-libs test demo demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick clean
 
 venv: $(STAMP)
 
@@ -19,7 +19,22 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON312) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e ".[test]"
+	@$(PY) -c "import torchcodec" >/dev/null 2>&1 || $(MAKE) --no-print-directory ffmpeg-libs
 	@touch $@
+
+# LeRobot's video decoder (torchcodec) loads FFmpeg's shared libraries (FFmpeg 4-8). Without them every
+# LeRobot command prints ~80 lines of load errors before falling back to pyav. Where we may (root with
+# apt-get, as on CI), install the distribution's FFmpeg libraries (not the ffmpeg program); else say how.
+ffmpeg-libs:
+	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		echo "make: installing FFmpeg's shared libraries for torchcodec (apt-get)"; \
+		apt-get update -qq >/dev/null && libs=$$(apt-cache depends ffmpeg | awk '/Depends: lib(av|sw|postproc)/ {print $$2}') \
+		&& DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $$libs >/dev/null \
+		|| echo "make: could not install FFmpeg's libraries; LeRobot commands will print torchcodec load errors" >&2; \
+	else \
+		echo "make: torchcodec cannot load FFmpeg's shared libraries: install FFmpeg 4-8 (e.g. apt-get install ffmpeg)," \
+			"or every LeRobot command prints ~80 lines of load errors (videos then decode with pyav)" >&2; \
+	fi
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)

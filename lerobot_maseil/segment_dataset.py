@@ -48,6 +48,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from tqdm import tqdm
 
 from lerobot_maseil.bayes import moca, segmentation
+from lerobot_maseil.command_line import run_command
 from lerobot_maseil.dataset_checks import check_features, check_finite
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory, scratch_sibling, write_json_atomic
 from lerobot_maseil.plotting import plot_run_length_belief
@@ -451,5 +452,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(line + f", {summary['seconds_per_episode']:.3f} s per episode)")
 
 
+def cli() -> None:
+    """The console script: `main` with one-line errors (lerobot_maseil.command_line)."""
+    run_command(main, "lerobot-maseil-segment")
+
+
 if __name__ == "__main__":
-    main()
+    cli()

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from lerobot_maseil.command_line import run_command
 from lerobot_maseil.io_utils import replaced_file, write_json_atomic, write_text_atomic
 from lerobot_maseil.plotting import save_figure
 from lerobot_maseil.kitchen.protocol import (
@@ -830,5 +831,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     return run_benchmark(BenchmarkSettings(**{k: v for k, v in kwargs.items() if k in d}))
 
 
+def cli() -> None:
+    """The console script: `main` with one-line errors (lerobot_maseil.command_line)."""
+    run_command(main, "lerobot-maseil-kitchen-benchmark")
+
+
 if __name__ == "__main__":
-    main()
+    cli()

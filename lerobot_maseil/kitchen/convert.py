@@ -9,6 +9,7 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
+from lerobot_maseil.command_line import run_command
 from lerobot_maseil.io_utils import claim_output_dir
 from lerobot_maseil.kitchen.dataset import OUTPUT_KIND, default_demos_path, load_human_demos, write_kitchen_dataset
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
@@ -58,5 +59,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"wrote {root}")
 
 
+def cli() -> None:
+    """The console script: `main` with one-line errors (lerobot_maseil.command_line)."""
+    run_command(main, "lerobot-maseil-kitchen-convert")
+
+
 if __name__ == "__main__":
-    main()
+    cli()

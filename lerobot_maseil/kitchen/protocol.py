@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lerobot_maseil.command_line import run_command
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.plotting import save_figure
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, resolve_task_order
@@ -496,5 +497,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
     return run_protocol(settings)
 
 
+def cli() -> None:
+    """The console script: `main` with one-line errors (lerobot_maseil.command_line)."""
+    run_command(main, "lerobot-maseil-kitchen-protocol")
+
+
 if __name__ == "__main__":
-    main()
+    cli()

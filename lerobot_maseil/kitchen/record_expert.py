@@ -18,6 +18,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from lerobot_maseil.command_line import run_command
 from lerobot_maseil.io_utils import claim_output_dir
 from lerobot_maseil.kitchen.dataset import OUTPUT_KIND, write_kitchen_dataset
 from lerobot_maseil.kitchen.expert import ACTION_LABELS, infeasible_reason, make_env, rollout_expert, sample_feasible_orders
@@ -131,5 +132,10 @@ def main(argv=None) -> dict:
     return summary
 
 
+def cli() -> None:
+    """The console script: `main` with one-line errors (lerobot_maseil.command_line)."""
+    run_command(main, "lerobot-maseil-kitchen-record-expert")
+
+
 if __name__ == "__main__":
-    main()
+    cli()

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from lerobot_maseil.command_line import run_command
 from lerobot_maseil.dataset_checks import check_features, check_finite
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
 from lerobot_maseil.policy.checkpoint import load_checkpoint, read_config
@@ -262,5 +263,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"wrote {result.output_dir}")
 
 
+def cli() -> None:
+    """The console script: `main` with one-line errors (lerobot_maseil.command_line)."""
+    run_command(main, "lerobot-maseil-adapt")
+
+
 if __name__ == "__main__":
-    main()
+    cli()

@@ -1,0 +1,48 @@
+"""Every lerobot-maseil command ends on an error with one line and exit status 1; --debug shows the traceback."""
+
+from __future__ import annotations
+
+import pytest
+
+from lerobot_maseil.command_line import run_command
+from tests.cli import BIN, run_cli
+
+
+def test_an_error_is_one_line_and_status_1_and_debug_raises(capsys, monkeypatch):
+    def main(argv):
+        assert "--debug" not in argv
+        raise FileNotFoundError("--dataset.root=x: not a LeRobotDataset\n(no meta/info.json)")
+
+    monkeypatch.delenv("LEROBOT_MASEIL_DEBUG", raising=False)
+    with pytest.raises(SystemExit) as exit_:
+        run_command(main, "tool", ["--a=1"])
+    assert exit_.value.code == 1
+    err = capsys.readouterr().err
+    assert err == ("tool: error: --dataset.root=x: not a LeRobotDataset (no meta/info.json) (FileNotFoundError; "
+                   "--debug or LEROBOT_MASEIL_DEBUG=1 shows the traceback)\n")  # fmt: skip
+    with pytest.raises(FileNotFoundError):
+        run_command(main, "tool", ["--a=1", "--debug"])
+    monkeypatch.setenv("LEROBOT_MASEIL_DEBUG", "1")
+    with pytest.raises(FileNotFoundError):
+        run_command(main, "tool", ["--a=1"])
+    run_command(lambda argv: None, "tool", [])  # success: no exit, nothing printed
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "script, args",
+    [
+        ("lerobot-maseil-adapt", ["--policy.path={tmp}/none", "--dataset.root={tmp}", "--episodes=0", "--output_dir={tmp}/o"]),
+        ("lerobot-maseil-segment", ["--policy.path={tmp}/none", "--dataset.root={tmp}", "--output_dir={tmp}/o"]),
+        ("lerobot-maseil-kitchen-convert", ["--out", "{tmp}", "--demos", "{tmp}", "--overwrite"]),
+    ],
+)
+def test_the_console_scripts_print_one_line_errors(tmp_path, script, args):
+    args = [a.format(tmp=tmp_path) for a in args]
+    result = run_cli([str(BIN / script), *args], tmp_path, ok=False)
+    assert result.returncode == 1
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines[-1].startswith(f"{script}: error: ") and "Traceback" not in result.stderr, result.stderr
+    debug = run_cli([str(BIN / script), *args, "--debug"], tmp_path, ok=False)
+    assert debug.returncode == 1 and "Traceback (most recent call last)" in debug.stderr
