@@ -10,7 +10,7 @@ OUT ?= outputs/demo
 DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
 
-.PHONY: venv ffmpeg-libs test demo demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick clean
+.PHONY: venv ffmpeg-libs test demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick clean
 
 venv: $(STAMP)
 
@@ -65,6 +65,10 @@ bench-kitchen: $(STAMP)
 
 bench-kitchen-quick: $(STAMP)
 	$(PY) -m lerobot_maseil.kitchen.benchmark --quick
+
+# Every bad input of docs/reliability.md, run against the real tools; rewrites that table (~6 min, needs the demos).
+reliability: $(STAMP)
+	$(PY) docs/bad_inputs.py --out docs/reliability.md
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

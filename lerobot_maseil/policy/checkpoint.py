@@ -9,6 +9,7 @@ from pathlib import Path
 
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.factory import make_pre_post_processors
+from lerobot.processor.pipeline import ProcessorMigrationError
 
 from lerobot_maseil.policy.configuration_maseil import MaseilConfig
 from lerobot_maseil.policy.modeling_maseil import MaseilPolicy
@@ -28,7 +29,8 @@ def read_config(policy_path: str | Path) -> MaseilConfig:
         raise ValueError(f"--policy.path={path}: config.json is not valid JSON ({e}); the file is truncated or "
                          "corrupt: copy or download the checkpoint again") from e  # fmt: skip
     if not isinstance(config, MaseilConfig):
-        raise ValueError(f"--policy.path={path} is a {config.type!r} checkpoint (policy type {config.type!r}, not 'maseil')")
+        raise ValueError(f"--policy.path={path} holds the {config.type!r} checkpoint of another policy "
+                         f"(policy type {config.type!r}, not 'maseil')")  # fmt: skip
     return config
 
 
@@ -44,9 +46,10 @@ def load_checkpoint(policy_path: str | Path, **overrides):
         preprocessor, postprocessor = make_pre_post_processors(
             config, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": str(config.device)}}
         )
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ProcessorMigrationError) as e:  # LeRobot calls a checkpoint without them "old"
         raise FileNotFoundError(f"--policy.path={path}: no processors (policy_preprocessor.json / "
-                                f"policy_postprocessor.json, written by lerobot-train): {e}") from e  # fmt: skip
+                                "policy_postprocessor.json, which lerobot-train and lerobot-maseil-adapt write beside "
+                                "the weights): copy the whole checkpoint directory") from e  # fmt: skip
     except (json.JSONDecodeError, OSError) as e:
         raise ValueError(f"--policy.path={path}: its processor files (policy_*processor*.json / .safetensors) "
                          f"cannot be read ({type(e).__name__}: {e}); copy or download the checkpoint again") from e  # fmt: skip

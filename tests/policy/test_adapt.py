@@ -551,6 +551,12 @@ def test_a_truncated_checkpoint_file_or_a_dataset_of_other_shapes_is_named(tmp_p
             adapt_checkpoint(broken, root, [0], tmp_path / "a")
         with pytest.raises(ValueError, match=match):
             MaseilPolicy.from_pretrained(broken)
+    bare = tmp_path / "no_processors"  # LeRobot itself calls this an old checkpoint to migrate
+    shutil.copytree(checkpoint, bare)
+    for f in bare.glob("policy_*processor*"):
+        f.unlink()
+    with pytest.raises(FileNotFoundError, match=r"no_processors: no processors \(policy_preprocessor.json"):
+        adapt_checkpoint(bare, root, [0], tmp_path / "a")
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
