@@ -34,12 +34,12 @@ import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from lerobot_maseil.bayes import moca, segmentation
+from lerobot_maseil.bayes import segmentation
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.dataset import KITCHEN_FEATURES, episode_frames, load_human_demos, select_orders
 from lerobot_maseil.kitchen.protocol import DEFAULT_TRAIN_CONFIG
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
-from lerobot_maseil.policy import MaseilConfig, MaseilPolicy
+from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, estep
 from lerobot_maseil.policy.processor_maseil import make_maseil_pre_post_processors
 from lerobot_maseil.segment_dataset import SUBTASK_BOUNDARY, segment_episodes, true_boundaries
 
@@ -129,9 +129,10 @@ def held_out_evidence(policy, preprocessor, episodes: list[dict], with_map: bool
     for ep in episodes:
         n = len(ep[ACTION])
         batch = preprocessor({k: torch.from_numpy(ep[k])[None] for k in KEYS})
-        x = model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE])
-        ll = model.segmenter.log_predictive(x, batch[ACTION]).double()  # (1, n, R)
-        nll += float(moca.run_length_filter(ll, hazard_logit.double()).nll.sum())
+        mask = torch.ones(1, n, dtype=torch.bool)
+        cuts = estep.e_step(model, batch[OBS_STATE], batch[OBS_ENV_STATE], batch[ACTION], mask)
+        ll = cuts.ll.double()  # (1, n, R)
+        nll += float(cuts.filtered.nll.double().sum())
         steps += n
         if with_map:
             ks = range(math.ceil(n / config.max_run_length), min(MAX_MAP_SEGMENTS, n) + 1)

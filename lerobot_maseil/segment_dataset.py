@@ -13,8 +13,8 @@ columns plus, per frame:
     changepoint_prob  float32  smoothed p(changepoint at t | whole episode) (1 at t = 0)
 
 Whole episodes are segmented (not training windows), a batch of episodes at a time, padded with a mask:
-inputs normalised by the checkpoint's own preprocessor -> `model.segmenter` run-length predictive ->
-filter -> smoother -> `model.segment` (the configured rule or the one given here) -> `model.gather` +
+inputs normalised by the checkpoint's own preprocessor -> `policy.estep.e_step` (run-length predictive ->
+filter -> smoother -> the configured rule or the one given here; the E-step training and adaptation run) -> `model.gather` +
 `model.skill_log_posterior`. The columns are added with LeRobot's `dataset_tools.add_features` (one pass
 over the parquet files; the other files and metadata are copied as they are); with `--episodes` the other
 episodes are first dropped with `dataset_tools.delete_episodes` (episodes are re-indexed from 0; the summary
@@ -47,11 +47,12 @@ import torch
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from tqdm import tqdm
 
-from lerobot_maseil.bayes import moca, segmentation
+from lerobot_maseil.bayes import segmentation
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.dataset_checks import check_features, check_finite
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory, scratch_sibling, write_json_atomic
 from lerobot_maseil.plotting import plot_run_length_belief
+from lerobot_maseil.policy import estep
 from lerobot_maseil.policy.checkpoint import load_checkpoint
 from lerobot_maseil.policy.configuration_maseil import SEGMENTATION_RULES
 
@@ -201,10 +202,8 @@ def segment_episodes(
         mask = mask.to(device)
         state, env_state, action = (torch.where(mask[..., None], batch[k], 0.0) for k in REQUIRED_FEATURES)
 
-        ll = model.segmenter.log_predictive(model.segmenter_inputs(state, env_state), action, mask)  # (B, T, R)
-        filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
-        smoothed = moca.run_length_smoother(ll, filtered, model.segmenter.hazard_logit, mask)
-        changepoints = model.segment(ll, filtered, mask)  # (B, T) bool, the configured rule
+        cuts = estep.e_step(model, state, env_state, action, mask, smooth=True)  # the configured rule's cuts
+        filtered, smoothed, changepoints = cuts.filtered, cuts.smoothed, cuts.changepoints
         _, _, _, hier = model.gather(state, env_state, action, changepoints, mask)
         segment_skill = model.skill_log_posterior(hier).argmax(-1)  # MAP skill of each segment, (S,)
 

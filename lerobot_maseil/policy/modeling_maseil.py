@@ -32,6 +32,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import alpaca, moca, pcoc, segmentation
 from lerobot_maseil.dataset_checks import check_dataset_finite
+from lerobot_maseil.policy import estep
 from lerobot_maseil.networks import mlp
 from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilConfig
 
@@ -134,37 +135,10 @@ class Maseil(nn.Module):
         over a demo and would let q(z | h) classify the task instead of what happens in the segment."""
         return torch.cat([state, env_state[..., : self.config.n_object_dims], action], -1)
 
-    # --- E-step -------------------------------------------------------------------------------------
-    @torch.no_grad()
+    # --- E-step (policy/estep.py) -------------------------------------------------------------------
     def segment(self, ll: Tensor, filtered: moca.FilterOutput, mask: Tensor) -> Tensor:
-        """Changepoints (B, T) bool of each window from its run-length predictive ll (B, T, R), no gradients."""
-        cfg = self.config
-        ll = ll.detach()
-        if cfg.segmentation_rule == "map_drop":
-            return segmentation.map_drop_changepoints(filtered.log_posterior.detach(), cfg.map_drop_zeta, mask)
-        if cfg.segmentation_rule == "k_segments":
-            return self._k_segments(ll, mask)
-        if cfg.segmentation_rule == "filtered":  # p(r_t = 0 | y_{1:t}): online, decided min_segment_length - 1 steps later
-            online = filtered.log_posterior.detach()[..., 0].exp()
-            return segmentation.smoothed_changepoints(online, cfg.changepoint_threshold, cfg.min_segment_length, mask)
-        filtered = moca.FilterOutput(*(x.detach() for x in (filtered.nll, filtered.log_belief, filtered.log_posterior)))
-        hazard_logit = self.segmenter.hazard_logit.detach()
-        smoothed = moca.run_length_smoother(ll, filtered, hazard_logit, mask)
-        return segmentation.smoothed_changepoints(
-            smoothed.changepoint_prob, cfg.changepoint_threshold, cfg.min_segment_length, mask
-        )
-
-    def _k_segments(self, ll: Tensor, mask: Tensor) -> Tensor:
-        """k_segments rule; a window too short for K segments of min_segment_length gets as many as fit."""
-        cfg = self.config
-        lengths = mask.sum(-1)
-        k = torch.clamp(lengths // cfg.min_segment_length, min=1, max=cfg.k_segments)
-        changepoints = torch.zeros_like(mask)
-        for value in torch.unique(k).tolist():  # at most k_segments groups, not a loop over samples
-            rows = torch.nonzero(k == value)[:, 0]
-            result = segmentation.k_segment_changepoints(ll[rows], int(value), mask[rows], cfg.min_segment_length)
-            changepoints[rows] = result.changepoints
-        return changepoints
+        """Changepoints (B, T) bool of the configured rule from a run-length predictive ll (B, T, R) and its filter."""
+        return estep.cut(self.config, ll, filtered, mask, hazard_logit=self.segmenter.hazard_logit)
 
     # --- M-step -------------------------------------------------------------------------------------
     def gather(
@@ -208,10 +182,9 @@ class Maseil(nn.Module):
         n_steps = mask.sum().clamp(min=1).to(action.dtype)
 
         # E-step: MOCA negative log-likelihood, then a hard segmentation without gradients.
-        ll = self.segmenter.log_predictive(self.segmenter_inputs(state, env_state), action, mask)
-        filtered = moca.run_length_filter(ll, self.segmenter.hazard_logit, mask)
-        e_nll = filtered.nll.sum() / n_steps
-        changepoints = self.segment(ll, filtered, mask)
+        cuts = estep.e_step(self, state, env_state, action, mask)
+        e_nll = cuts.filtered.nll.sum() / n_steps
+        changepoints = cuts.changepoints
 
         # M-step: segments gathered once, every segment scored under every head in one call.
         segments, seg_phi, seg_action, hier = self.gather(state, env_state, action, changepoints, mask)
@@ -592,9 +565,7 @@ def adapt(
     state, env_state, action, mask = _demo_batch(observations, actions)
     n_demos = state.shape[0]
     if changepoints is None:
-        ll = model.segmenter.log_predictive(model.segmenter_inputs(state, env_state), action, mask)
-        filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
-        changepoints = model.segment(ll, filtered, mask)
+        changepoints = estep.e_step(model, state, env_state, action, mask).changepoints
     else:
         changepoints = _given_changepoints(changepoints, mask)
     segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)

@@ -322,3 +322,31 @@ def test_primitive_feature_choices_change_what_the_skills_see(features):
     same = features != "all"
     assert torch.allclose(*actions) == same
     assert (reconstructions[0] == pytest.approx(reconstructions[1], rel=1e-6)) == same
+
+
+@pytest.mark.parametrize("rule", ["smoothed", "filtered", "map_drop", "k_segments"])
+def test_the_one_e_step_is_the_composition_it_replaces(rule, monkeypatch):
+    """e_step = segmenter inputs -> run-length predictive -> filter -> rule, written out by hand here, with the
+    smoother run once even when both the smoothed rule and the caller want it."""
+    from lerobot_maseil.policy import estep
+
+    policy = make_policy(segmentation_rule=rule, k_segments=3)
+    model, batch = policy.model, make_batch(pad_from={2: 17})
+    mask = ~batch["action_is_pad"]
+    ll = model.segmenter.log_predictive(model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask)
+    filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
+    with torch.no_grad():  # as the E-step runs it (the compiled kernel where available)
+        smoothed = moca.run_length_smoother(ll, filtered, model.segmenter.hazard_logit, mask)
+    calls = []
+    smoother = moca.run_length_smoother
+    monkeypatch.setattr(moca, "run_length_smoother", lambda *a, **k: calls.append(1) or smoother(*a, **k))
+    result = estep.e_step(model, batch[OBS_STATE], batch[OBS_ENV_STATE], batch[ACTION], mask, smooth=True)
+    assert len(calls) == 1
+    torch.testing.assert_close(result.ll, ll)
+    torch.testing.assert_close(result.filtered.nll, filtered.nll)
+    torch.testing.assert_close(result.smoothed.changepoint_prob, smoothed.changepoint_prob)
+    assert torch.equal(result.changepoints, model.segment(ll, filtered, mask))
+    assert result.ll.requires_grad and not result.changepoints.requires_grad
+    plain = estep.e_step(model, batch[OBS_STATE], batch[OBS_ENV_STATE], batch[ACTION], mask)
+    assert (plain.smoothed is None) == (rule != "smoothed")  # the smoothed rule computes it anyway
+    assert torch.equal(plain.changepoints, result.changepoints)
