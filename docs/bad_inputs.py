@@ -25,14 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]
-TINY_POLICY = [
-    "--policy.type=maseil", "--policy.device=cpu", "--policy.push_to_hub=false", "--policy.chunk_size=32",
-    "--policy.max_run_length=16", "--policy.n_skills=3", "--policy.n_phi=8", "--policy.segmenter_hidden_dims=[16]",
-    "--policy.primitive_hidden_dims=[16]", "--policy.lstm_hidden_dim=16", "--policy.lstm_n_layers=1",
-    "--policy.embedding_dim=4",
-]  # fmt: skip
+sys.path.insert(0, str(REPO))
+from tests.cli import BIN, TINY_POLICY, run_cli  # noqa: E402  (how the tests run the real tools)
 EVAL = ["--policy.device=cpu", "--env.type=franka_kitchen", "--env.episode_length=3", "--env.init_state=d4rl",
         "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.recording=true"]  # fmt: skip
 
@@ -57,11 +52,10 @@ class Outcome:
     notes: list[str] = field(default_factory=list)
 
 
-def run(args: list[str], cwd: Path, timeout: int = 600) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(cwd / "hf_lerobot"), "WANDB_MODE": "disabled",
-           "OMP_NUM_THREADS": "1"}  # fmt: skip
-    env.pop("LEROBOT_MASEIL_DEBUG", None)
-    return subprocess.run(args, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+def run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    """As the tests run the tools (tests/cli.py): hub offline, one thread, LeRobot's cache under `cwd`."""
+    os.environ.pop("LEROBOT_MASEIL_DEBUG", None)
+    return run_cli(args, cwd, ok=False, timeout=600)
 
 
 def tree_hash(path: Path) -> str:
@@ -346,7 +340,6 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=REPO / "docs" / "reliability.md")
     parser.add_argument("--demos", type=Path, default=None, help="default: the shared kitchen demos")
     args = parser.parse_args(argv)
-    sys.path.insert(0, str(REPO))
     from lerobot_maseil.kitchen.dataset import default_demos_path
 
     demos = args.demos or default_demos_path()

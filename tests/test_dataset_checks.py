@@ -8,8 +8,7 @@ import torch
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.dataset_checks import check_dataset_finite, check_finite
-from tests.cli import BIN, run_cli
-from tests.policy.test_cli_e2e import TINY_POLICY
+from tests.cli import BIN, TINY_POLICY, run_cli
 
 BAD = "column 'action' is NaN or inf at episode 1, frame 7 (entries [2]); 1 such frame(s) in episode(s) [1]"
 

@@ -6,15 +6,9 @@ import json
 
 import pytest
 
-from tests.cli import BIN, convert_tiny_kitchen
+from tests.cli import BIN, TINY_POLICY, convert_tiny_kitchen
 from tests.cli import run_cli as run
 
-TINY_POLICY = [
-    "--policy.type=maseil", "--policy.device=cpu", "--policy.push_to_hub=false", "--policy.chunk_size=32",
-    "--policy.max_run_length=16", "--policy.n_skills=3", "--policy.n_phi=8", "--policy.segmenter_hidden_dims=[16]",
-    "--policy.primitive_hidden_dims=[16]", "--policy.lstm_hidden_dim=16", "--policy.lstm_n_layers=1",
-    "--policy.embedding_dim=4",
-]  # fmt: skip
 
 
 @pytest.mark.slow

@@ -6,9 +6,8 @@ import json
 
 import pytest
 
-from tests.cli import BIN, convert_tiny_kitchen
+from tests.cli import BIN, TINY_POLICY, convert_tiny_kitchen
 from tests.cli import run_cli as run
-from tests.policy.test_cli_e2e import TINY_POLICY
 
 EVAL = ["--policy.device=cpu", "--env.type=franka_kitchen", "--env.task_order=MBLS", "--env.episode_length=15",
         "--env.init_state=d4rl", "--eval.n_episodes=2", "--eval.batch_size=2"]  # fmt: skip
