@@ -25,7 +25,7 @@ class GoalBCConfig(PreTrainedConfig):
             diagonal Gaussian with a state-dependent log-std; the action executed is its mean).
         min_log_std, max_log_std: Range the Gaussian's log-std is squashed into (normalised action units).
         normalization_eps: Added to the observations' standard deviations before normalising, as MASEIL does
-            (processor_maseil): goal entries that every training order shares have std 0, and a new order's
+            (lerobot_maseil.normalization): goal entries that every training order shares have std 0, and a new order's
             goal would otherwise be normalised to ~1e7.
         optimizer_lr, optimizer_weight_decay, optimizer_grad_clip_norm: AdamW preset.
     """

@@ -8,7 +8,7 @@ import torch
 from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_pre_post_processors
 
 from lerobot_maseil.baselines.configuration_goal_bc import GoalBCConfig
-from lerobot_maseil.policy.processor_maseil import floor_observation_std
+from lerobot_maseil.normalization import floor_observation_std
 
 
 def make_goal_bc_pre_post_processors(

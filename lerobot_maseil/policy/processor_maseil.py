@@ -5,12 +5,10 @@ Pre: rename -> add batch dim -> device -> normalise (MEAN_STD of state, environm
 function by naming convention (`make_<type>_pre_post_processors` in the sibling `processor_*` module).
 
 The only MASEIL-specific part is in the statistics: `MaseilConfig.normalization_eps` is added to the
-standard deviation of every observation feature before the standard normaliser gets them (see the config
-field for why). It lives in the stats, not in the step's eps, so that (1) the action is untouched (LeRobot
-unnormalises with x * std + mean, without eps), (2) the pipeline stays LeRobot's own single normaliser,
-which `lerobot-train --resume` re-configures by its registry name, and (3) the saved stats carry it to every
-reload. Fine-tuning from a checkpoint on a new dataset without --resume makes lerobot-train pass that
-dataset's raw stats, which drops the floor (LeRobot's default behaviour).
+standard deviation of every observation feature before the standard normaliser gets them
+(`lerobot_maseil.normalization`, shared with the goal_bc baseline, says why and why in the stats).
+Fine-tuning from a checkpoint on a new dataset without --resume makes lerobot-train pass that dataset's raw
+stats, which drops the floor (LeRobot's default behaviour).
 """
 
 from __future__ import annotations
@@ -20,18 +18,8 @@ from typing import Any
 import torch
 from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_pre_post_processors
 
+from lerobot_maseil.normalization import floor_observation_std
 from lerobot_maseil.policy.configuration_maseil import MaseilConfig
-
-
-def floor_observation_std(config: MaseilConfig, stats: dict[str, dict[str, Any]] | None) -> dict | None:
-    """A copy of the dataset stats with `normalization_eps` added to the std of every observation feature."""
-    if stats is None:
-        return None
-    out = {key: dict(values) for key, values in stats.items()}
-    for key in config.input_features:
-        if key in out and "std" in out[key]:
-            out[key]["std"] = torch.as_tensor(out[key]["std"]) + config.normalization_eps
-    return out
 
 
 def make_maseil_pre_post_processors(
