@@ -323,18 +323,11 @@ def stage_segment(b: BenchmarkSettings, target: str, demos: dict, checkpoint: st
 
 # --- measurements (in process, one at a time) ------------------------------------------------------------
 def load_policy(checkpoint: str | Path):
-    """(policy, preprocessor) of any LeRobot checkpoint, through LeRobot's own factory."""
-    import lerobot_maseil.plugin  # noqa: F401
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    """(policy, preprocessor) on the CPU of any checkpoint the benchmark runs (MASEIL or a baseline)."""
+    import lerobot_maseil.plugin  # noqa: F401  (registers goal_bc's config, which read_config must know)
+    from lerobot_maseil.policy.checkpoint import load_checkpoint
 
-    config = PreTrainedConfig.from_pretrained(str(checkpoint))
-    config.device = "cpu"
-    policy = get_policy_class(config.type).from_pretrained(str(checkpoint), config=config)
-    preprocessor, _ = make_pre_post_processors(
-        config, pretrained_path=str(checkpoint), preprocessor_overrides={"device_processor": {"device": "cpu"}}
-    )
-    policy.eval()
+    policy, preprocessor, _ = load_checkpoint(checkpoint, policy_type=None, device="cpu")
     return policy, preprocessor
 
 
