@@ -41,7 +41,8 @@ from lerobot_maseil.kitchen.protocol import DEFAULT_TRAIN_CONFIG
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, estep
 from lerobot_maseil.policy.processor_maseil import make_maseil_pre_post_processors
-from lerobot_maseil.segment_dataset import SUBTASK_BOUNDARY, segment_episodes, true_boundaries
+from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY, true_boundaries
+from lerobot_maseil.segment_dataset import segment_episodes
 
 TARGETS = ("MBLS", "MKSH", "MKTL")
 KEYS = (OBS_STATE, OBS_ENV_STATE, ACTION)

@@ -25,10 +25,9 @@ skills, and where the dataset has `subtask_boundary` the boundary precision / re
 +-tolerance steps, with totals) and `plots/episode_XXXXXX.png` for the first `--plots` episodes (the
 run-length belief with detected boundaries in red and true ones in green, `plotting.plot_run_length_belief`).
 
-True boundaries: the frames where `subtask_boundary` is True (subtask k credited complete, so skill k + 1
-starts), except the last completion when fewer than `end_margin` steps of the episode remain after it
-(default 40 steps, 3.2 s at 12.5 Hz): then no further skill follows it, the demonstrator only stops, and no
-segmenter can place a segment there. `--end-margin 0` keeps every completion.
+True boundaries (`lerobot_maseil.ground_truth`): the frames where `subtask_boundary` is True, except frame 0
+and the last completion when fewer than `end_margin` steps follow it (default 40); `--end-margin 0` keeps
+every completion.
 """
 
 from __future__ import annotations
@@ -50,6 +49,7 @@ from tqdm import tqdm
 from lerobot_maseil.bayes import segmentation
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.dataset_checks import check_features, check_finite
+from lerobot_maseil.ground_truth import DEFAULT_END_MARGIN, SUBTASK_BOUNDARY, true_boundaries
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory, scratch_sibling, write_json_atomic
 from lerobot_maseil.plotting import plot_run_length_belief
 from lerobot_maseil.policy import estep
@@ -60,7 +60,6 @@ SEGMENT_INDEX = "segment_index"
 SEGMENT_BOUNDARY = "segment_boundary"
 SKILL_INDEX = "skill_index"
 CHANGEPOINT_PROB = "changepoint_prob"
-SUBTASK_BOUNDARY = "subtask_boundary"  # ground truth of the kitchen datasets, when present
 NEW_FEATURES: dict[str, dict] = {
     SEGMENT_INDEX: {"dtype": "int64", "shape": (1,), "names": None},
     SEGMENT_BOUNDARY: {"dtype": "bool", "shape": (1,), "names": None},
@@ -71,7 +70,6 @@ REQUIRED_FEATURES = (OBS_STATE, OBS_ENV_STATE, ACTION)
 SUMMARY_DIR = "segmentation"
 OUTPUT_KIND = "segmented dataset"  # the marker lerobot-maseil-segment leaves in (and asks of) --output_dir
 DEFAULT_TOLERANCE = 10
-DEFAULT_END_MARGIN = 40
 
 
 @dataclass(frozen=True)
@@ -226,19 +224,6 @@ def segment_episodes(
                 )
             )
     return results
-
-
-def true_boundaries(subtask_boundary: np.ndarray, end_margin: int = DEFAULT_END_MARGIN) -> list[int]:
-    """Ground-truth skill switches of one episode: frames where subtask_boundary is True, without frame 0 and
-    without the last one when fewer than `end_margin` frames follow it (see the module docstring)."""
-    if end_margin < 0:
-        raise ValueError(f"end_margin: expected >= 0, got {end_margin}")
-    flags = np.asarray(subtask_boundary)
-    flags = (np.stack(flags) if flags.dtype == object else flags).astype(bool).reshape(-1)
-    steps = [int(t) for t in np.flatnonzero(flags) if t > 0]
-    if steps and len(flags) - 1 - steps[-1] < end_margin:
-        steps = steps[:-1]
-    return steps
 
 
 def _score_dict(score: segmentation.BoundaryScore) -> dict:

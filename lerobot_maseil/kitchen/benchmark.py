@@ -324,7 +324,7 @@ def stage_segment(b: BenchmarkSettings, target: str, demos: dict, checkpoint: st
 # --- measurements (in process, one at a time) ------------------------------------------------------------
 def load_policy(checkpoint: str | Path):
     """(policy, preprocessor) on the CPU of any checkpoint the benchmark runs (MASEIL or a baseline)."""
-    import lerobot_maseil.plugin  # noqa: F401  (registers goal_bc's config, which read_config must know)
+    import lerobot_maseil.baselines  # noqa: F401  (registers goal_bc's config, which read_config must know)
     from lerobot_maseil.policy.checkpoint import load_checkpoint
 
     policy, preprocessor, _ = load_checkpoint(checkpoint, policy_type=None, device="cpu")

@@ -27,6 +27,7 @@ from tqdm import tqdm
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
 from lerobot_maseil.kitchen.tasks import (
     OBJECT_QPOS_DIM,
@@ -41,7 +42,6 @@ from lerobot_maseil.kitchen.tasks import (
 KITCHEN_FPS = 12.5  # v1: frame_skip 40 x timestep 0.002 s = 0.08 s per step
 DEMOS_ENV_VAR = "MASEIL_KITCHEN_DEMOS"
 SUBTASK_INDEX = "subtask_index"
-SUBTASK_BOUNDARY = "subtask_boundary"
 OUTPUT_KIND = "kitchen dataset"  # the marker write_kitchen_dataset leaves in (and asks of) its root
 
 ROBOT_JOINT_NAMES = [f"panda0_joint{i}" for i in range(1, 8)] + ["r_gripper_finger_joint", "l_gripper_finger_joint"]

@@ -27,6 +27,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.dataset_checks import check_features, check_finite
+from lerobot_maseil.ground_truth import true_boundaries
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
 from lerobot_maseil.policy.checkpoint import load_checkpoint, read_config
 from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS
@@ -165,8 +166,6 @@ def adapt_checkpoint(
         raise ValueError(f"--episodes: episodes {short} (episode: length) are shorter than {shortest} steps")
     changepoints = None
     if changepoints_column:
-        from lerobot_maseil.segment_dataset import true_boundaries
-
         changepoints = []
         for d in raw:
             flags = torch.zeros(len(d[ACTION]), dtype=torch.bool)
