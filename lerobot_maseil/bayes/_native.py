@@ -101,6 +101,7 @@ def _library() -> ctypes.CDLL | None:
             lib = ctypes.CDLL(str(_build(compiler)))
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
         logger.warning("compiled MOCA kernels unavailable, inference runs in torch: %s", err)
+        _build_errors.append(f"{type(err).__name__}: {err}")
         return None
     lattice = lib.maseil_lattice_log_predictive
     lattice.restype = ctypes.c_int
@@ -120,6 +121,22 @@ def _library() -> ctypes.CDLL | None:
 def available() -> bool:
     """Whether the compiled kernels are built and loaded (builds them on the first call)."""
     return _library() is not None
+
+
+_build_errors: list[str] = []  # why the build failed, when a compiler was found and it did
+
+
+def unavailable_reason() -> tuple[str, str] | None:
+    """None when the kernels are available; else (kind, detail), kind one of "switched off"
+    (LEROBOT_MASEIL_NATIVE=0), "no compiler" (none found: the torch forms serve, by design) and "build failed"
+    (a compiler was found and the source did not build or load: a bug, not an environment)."""
+    if available():
+        return None
+    if os.environ.get(_DISABLE_ENV, "1") == "0":
+        return "switched off", f"{_DISABLE_ENV}=0"
+    if _compiler() is None:
+        return "no compiler", "none of $CC, cc, gcc found"
+    return "build failed", _build_errors[-1] if _build_errors else "unknown"
 
 
 _switched_off = False

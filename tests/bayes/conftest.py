@@ -6,12 +6,23 @@ import torch
 from lerobot_maseil.bayes import _native, alpaca
 
 
+def require_compiled_kernels() -> None:
+    """Skip only where the compiled kernels cannot exist (no compiler, or switched off on purpose); a compiler
+    that fails to build them is a broken kernel, and fails the test with the compiler's message."""
+    reason = _native.unavailable_reason()
+    if reason is None:
+        return
+    kind, detail = reason
+    if kind == "build failed":
+        pytest.fail(f"the compiled MOCA kernels do not build with the compiler found here: {detail}")
+    pytest.skip(f"compiled MOCA kernels {kind} ({detail}): the torch forms serve")
+
+
 def kernels_context(kernels: str):
     """MOCA inference through the compiled kernels ("compiled", the default path) or torch alone ("torch")."""
     if kernels == "torch":
         return _native.torch_only()
-    if not _native.available():
-        pytest.skip("no working C compiler: the compiled MOCA kernels cannot be built here")
+    require_compiled_kernels()
     return contextlib.nullcontext()
 
 

@@ -11,9 +11,39 @@ from hypothesis import strategies as st
 
 from lerobot_maseil.bayes import _native, alpaca, moca
 
-from .conftest import random_prior
+from .conftest import random_prior, require_compiled_kernels
 
-pytestmark = pytest.mark.skipif(not _native.available(), reason="no working C compiler: kernels not built")
+
+@pytest.fixture(autouse=True)
+def _compiled_kernels():
+    """Every test here compares the compiled kernels with torch: skipped only without a compiler, failed when
+    one is found and the kernels do not build (was: any build failure read as "no compiler" and skipped)."""
+    require_compiled_kernels()
+
+
+def test_a_kernel_that_does_not_build_is_reported_as_a_build_failure(tmp_path, monkeypatch):
+    broken = tmp_path / "broken.c"
+    broken.write_text("int maseil_lattice_log_predictive(void) { return syntax error; }\n")
+    monkeypatch.setattr(_native, "_SOURCE", broken)
+    monkeypatch.setenv("LEROBOT_MASEIL_CACHE", str(tmp_path / "cache"))
+    _native._library.cache_clear()
+    try:
+        assert not _native.available()
+        kind, detail = _native.unavailable_reason()
+        assert kind == "build failed" and "broken.c" in detail and "error" in detail
+        with pytest.raises(pytest.fail.Exception, match="do not build with the compiler found here"):
+            require_compiled_kernels()
+        monkeypatch.setenv("LEROBOT_MASEIL_NATIVE", "0")
+        assert _native.unavailable_reason()[0] == "switched off"
+        monkeypatch.delenv("LEROBOT_MASEIL_NATIVE")
+        monkeypatch.delenv("CC", raising=False)
+        monkeypatch.setattr(_native.shutil, "which", lambda name: None)  # a machine without any compiler
+        _native._library.cache_clear()
+        assert _native.unavailable_reason()[0] == "no compiler"  # the one case that skips
+    finally:
+        monkeypatch.undo()
+        _native._library.cache_clear()
+    assert _native.available()  # the real source builds (or loads from the cache) again
 
 
 def _inference(prior, phi, y, runs, hazard_logit, mask):
