@@ -22,7 +22,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import segmentation
-from lerobot_maseil.kitchen.dataset import default_demos_path
+from tests.conftest import require_demos
 
 pytestmark = pytest.mark.slow
 BIN = Path(sys.executable).parent
@@ -34,9 +34,7 @@ NEW_COLUMNS = ["segment_index", "segment_boundary", "skill_index", "changepoint_
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    path = default_demos_path()
-    if not path.is_dir() or not any(path.glob("*.npz")):
-        pytest.skip(f"shared kitchen demos not found at {path} (set MASEIL_KITCHEN_DEMOS to run these tests)")
+    path = require_demos()
     from lerobot_maseil.kitchen.convert import convert_human_demos
 
     root = tmp_path_factory.mktemp("segment") / "kitchen3"
