@@ -279,9 +279,9 @@ def run_case(case: Case, w: Path) -> Outcome:
     result = run(case.args(w), w)
     seconds = time.perf_counter() - began
     intact = all(tree_hash(p) == h for p, h in before.items()) if before else None
-    notes = [case.check(w)] if case.check is not None and result.returncode == 0 else []
-    return Outcome(case, result.returncode, what_it_says(result), "Traceback (most recent call last)" in result.stderr,
-                   intact, seconds, notes)  # fmt: skip
+    checked = case.check is not None and result.returncode == 0
+    says = case.check(w) if checked else what_it_says(result)  # what a successful run left, where it is checked
+    return Outcome(case, result.returncode, says, "Traceback (most recent call last)" in result.stderr, intact, seconds)
 
 
 SCRATCH: list[str] = []  # the scratch folder, shown as "." in the report
