@@ -49,18 +49,21 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.io_utils import replaced_file, write_json_atomic, write_text_atomic
 from lerobot_maseil.plotting import save_figure
-from lerobot_maseil.kitchen.protocol import (
-    BIN,
-    DEFAULT_TRAIN_CONFIG,
+from lerobot_maseil.experiments.stages import (
     RESULT,
+    finish_stage,
+    relative_paths,
+    run_adapt,
+    run_segment,
+    stage_result,
+)
+from lerobot_maseil.kitchen.protocol import (
+    DEFAULT_TRAIN_CONFIG,
     SOURCES,
     ProtocolSettings,
-    finish_stage,
-    run_cli,
     run_kitchen_eval,
     run_lerobot_train,
     select_action_latency,
-    stage_result,
     switching_args,
     write_target_demos,
     write_training_data,
@@ -266,13 +269,8 @@ def stage_adapt(b: BenchmarkSettings, root: Path, target: dict, system: System, 
 
 def maseil_adapt(b: BenchmarkSettings, stage: Path, target: dict, pretrained: dict, extra_args: Sequence[str] = ()) -> dict:
     """`lerobot-maseil-adapt` on the adaptation demos into `stage/checkpoint`."""
-    out = stage / "checkpoint"
-    episodes = ",".join(str(i) for i in range(b.adapt_demos))
-    wall = run_cli([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={pretrained['checkpoint']}",
-                    f"--dataset.root={target['adapt']}", f"--episodes={episodes}", f"--output_dir={out}", "--overwrite",
-                    *extra_args], stage / "adapt.log", threads=1)  # fmt: skip
-    record = json.loads((out / "adaptation.json").read_text())
-    return finish_stage(stage, {"checkpoint": str(out), "kind": "conjugate", "cli_wall_s": wall,
+    record = run_adapt(stage, pretrained["checkpoint"], target["adapt"], b.adapt_demos, 1, extra_args)
+    return finish_stage(stage, {"checkpoint": record["checkpoint"], "kind": "conjugate", "cli_wall_s": record["cli_wall_s"],
                                 "adapt_s": record["adaptation_wall_time_s"], "plan_skills": record["plan_skills"],
                                 "plan_r_max": record["plan_r_max"]})  # fmt: skip
 
@@ -311,14 +309,10 @@ def stage_segment(b: BenchmarkSettings, target: str, demos: dict, checkpoint: st
     stage = b.out / "human" / "segmentation" / target / rule
     if (result := stage_result(stage)) is not None:
         return result
-    out = stage / "dataset"
-    wall = run_cli([str(BIN / "lerobot-maseil-segment"), f"--policy.path={checkpoint}", f"--dataset.root={demos['target']}",
-                    f"--output_dir={out}", *SEGMENTATION_RULES[rule], "--plots=1", "--overwrite"], stage / "segment.log",
-                   threads=1)  # fmt: skip
-    summary = json.loads((out / "segmentation" / "summary.json").read_text())
-    plots = sorted(str(p) for p in (out / "segmentation" / "plots").glob("*.png"))
+    run = run_segment(stage, checkpoint, demos["target"], 1, [*SEGMENTATION_RULES[rule], "--plots=1"])
+    summary = run["summary"]
     return finish_stage(stage, {**summary["boundary_score"], "rule": summary["segmentation"],
-                                "episodes": summary["n_episodes"], "plots": plots, "wall_s": wall})  # fmt: skip
+                                "episodes": summary["n_episodes"], "plots": run["plots"], "wall_s": run["wall_s"]})  # fmt: skip
 
 
 # --- measurements (in process, one at a time) ------------------------------------------------------------
@@ -549,7 +543,7 @@ def write_report(b: BenchmarkSettings, data: dict, results: dict, segmentation: 
     report = {"settings": settings, "systems": systems, "scores": table, "segmentation": segmentation,
               "cells": cells, "data": {"/".join(k): v for k, v in data.items()}, "wall_s": wall_s}  # fmt: skip
     report |= stage_times(b.out)
-    report = _relative(report, b.out)
+    report = relative_paths(report, b.out)
     b.results_dir.mkdir(parents=True, exist_ok=True)
     name = report_name(b)
     write_json_atomic(b.results_dir / f"{name}.json", report)
@@ -598,16 +592,6 @@ def update_readme(readme: Path, report_md: str) -> None:
     block = "\n".join([lines[2], "", *lines[table_start:table_end]])
     head, rest = text.split(start, 1)
     write_text_atomic(readme, f"{head}{start}\n{block}\n{end}{rest.split(end, 1)[1]}")
-
-
-def _relative(value, root: Path):
-    if isinstance(value, dict):
-        return {k: _relative(v, root) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_relative(v, root) for v in value]
-    if isinstance(value, str) and value.startswith(str(root) + "/"):
-        return value[len(str(root)) + 1 :]
-    return value
 
 
 def copy_run_length_plots(b: BenchmarkSettings, segmentation: dict, name: str) -> list[str]:

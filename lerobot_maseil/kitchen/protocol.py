@@ -25,11 +25,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import shutil
-import subprocess
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -38,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_maseil.command_line import run_command
+from lerobot_maseil.experiments.stages import BIN, relative_paths, run_adapt, run_cli, run_segment, run_stage
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.plotting import save_figure
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, resolve_task_order
@@ -45,8 +43,6 @@ from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, resolve_task_order
 SOURCES = ("human", "scripted")
 SWITCHING = ("fixed", "closed_loop")
 DEFAULT_TRAIN_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "train_maseil_kitchen.json"
-BIN = Path(sys.executable).parent  # console scripts of this environment (lerobot-train, lerobot-eval, ...)
-RESULT = "result.json"  # what a finished stage leaves in its directory
 
 
 @dataclass
@@ -117,34 +113,6 @@ class ProtocolSettings:
         return "d4rl" if self.source == "human" else "v1_default"
 
 
-# --- running the CLIs -------------------------------------------------------------------------------------
-def _env(threads: int) -> dict[str, str]:
-    return {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-
-
-def run_cli(args: list[str], log: Path, threads: int) -> float:
-    """Run a CLI with its output in `log`; returns its wall time; raises with the log's tail on failure."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    with log.open("w") as f:
-        code = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, env=_env(threads)).returncode
-    wall = time.perf_counter() - start
-    if code != 0:
-        tail = log.read_text()[-3000:]
-        raise RuntimeError(f"{Path(args[0]).name} failed (exit {code}); log {log}:\n{tail}")
-    return wall
-
-
-def stage_result(stage_dir: Path) -> dict | None:
-    path = stage_dir / RESULT
-    return json.loads(path.read_text()) if path.is_file() else None
-
-
-def finish_stage(stage_dir: Path, result: dict) -> dict:
-    write_json_atomic(stage_dir / RESULT, result)
-    return result
-
-
 # --- stages -------------------------------------------------------------------------------------------------
 def write_training_data(out: Path, source: str, excluded: Sequence[str], s: "ProtocolSettings") -> dict:
     """Training demos without the `excluded` named orders, as one LeRobotDataset at `out`.
@@ -189,13 +157,16 @@ def write_target_demos(out: Path, source: str, target: str, s: "ProtocolSettings
 
 def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
     """Training data without the target order, and the target's demos, as two LeRobotDatasets."""
-    stage = root / "data"
-    if (result := stage_result(stage)) is not None:
-        return result
-    start = time.perf_counter()
-    train = write_training_data(stage / "train", s.source, [target], s)
-    demos = write_target_demos(stage / "target", s.source, target, s, s.target_episodes)
-    return finish_stage(stage, {**train, **demos, "wall_s": time.perf_counter() - start})
+    def compute(stage: Path) -> dict:
+        start = time.perf_counter()
+        train = write_training_data(stage / "train", s.source, [target], s)
+        demos = write_target_demos(stage / "target", s.source, target, s, s.target_episodes)
+        return {**train, **demos, "wall_s": time.perf_counter() - start}
+
+    inputs = {"source": s.source, "target": target, "seed": s.seed, "demos_path": s.demos_path,
+              **({} if s.source == "human" else {"play_orders": s.play_orders, "target_episodes": s.target_episodes,
+                                                 "action_noise": s.action_noise, "action_label": s.action_label})}  # fmt: skip
+    return run_stage(root / "data", compute, inputs)
 
 
 # lerobot-train flags the protocol decides itself (its own options set them): an override may not.
@@ -224,11 +195,10 @@ def run_lerobot_train(stage: Path, args: Sequence[str], steps: int, batch_size: 
 
 
 def stage_train(s: ProtocolSettings, root: Path, data: dict) -> dict:
-    stage = root / "train"
-    if (result := stage_result(stage)) is not None:
-        return result
     args = [f"--config_path={s.train_config}", f"--dataset.root={data['train']}", *s.policy_overrides]
-    return finish_stage(stage, run_lerobot_train(stage, args, s.train_steps, s.batch_size, s.seed, s.threads))
+    return run_stage(root / "train", lambda stage: run_lerobot_train(stage, args, s.train_steps, s.batch_size, s.seed,
+                                                                     s.threads),
+                     {"args": args, "steps": s.train_steps, "batch_size": s.batch_size, "seed": s.seed})  # fmt: skip
 
 
 def last_train_log(log: Path) -> dict[str, float]:
@@ -241,15 +211,9 @@ def last_train_log(log: Path) -> dict[str, float]:
 
 
 def stage_adapt(s: ProtocolSettings, root: Path, data: dict, train: dict) -> dict:
-    stage = root / "adapt"
-    if (result := stage_result(stage)) is not None:
-        return result
-    adapted = stage / "checkpoint"
-    episodes = ",".join(str(i) for i in range(s.adapt_demos))
-    run_cli([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={train['checkpoint']}", f"--dataset.root={data['target']}",
-          f"--episodes={episodes}", f"--output_dir={adapted}", "--overwrite"], stage / "adapt.log", s.threads)  # fmt: skip
-    record = json.loads((adapted / "adaptation.json").read_text())
-    return finish_stage(stage, {"checkpoint": str(adapted), **record})
+    return run_stage(root / "adapt", lambda stage: run_adapt(stage, train["checkpoint"], data["target"], s.adapt_demos,
+                                                             s.threads),
+                     {"checkpoint": train["checkpoint"], "demos": data["target"], "n_demos": s.adapt_demos})  # fmt: skip
 
 
 def run_kitchen_eval(stage: Path, checkpoint: str, policy_args: Sequence[str], target: str, init_state: str,
@@ -280,13 +244,15 @@ def switching_args(switching: str, closed_loop_args: Sequence[str]) -> list[str]
 
 
 def stage_evaluate(s: ProtocolSettings, target: str, root: Path, adapted: dict, switching: str) -> dict:
-    stage = root / f"eval_{switching}"
-    if (result := stage_result(stage)) is not None:
-        return result
-    result = run_kitchen_eval(stage, adapted["checkpoint"], switching_args(switching, s.closed_loop_args), target,
-                              s.eval_init_state(), s.episode_length, s.n_eval_episodes, s.eval_batch_size, s.seed,
-                              s.threads)  # fmt: skip
-    return finish_stage(stage, {"switching": switching, **result})
+    policy_args = switching_args(switching, s.closed_loop_args)
+
+    def compute(stage: Path) -> dict:
+        return {"switching": switching, **run_kitchen_eval(stage, adapted["checkpoint"], policy_args, target,
+                s.eval_init_state(), s.episode_length, s.n_eval_episodes, s.eval_batch_size, s.seed, s.threads)}  # fmt: skip
+
+    inputs = {"checkpoint": adapted["checkpoint"], "policy_args": policy_args, "episode_length": s.episode_length,
+              "n_episodes": s.n_eval_episodes, "seed": s.seed}  # fmt: skip
+    return run_stage(root / f"eval_{switching}", compute, inputs)
 
 
 def score_summary(scores: Sequence[float], n_subtasks: int = 4) -> dict:
@@ -303,35 +269,32 @@ def score_summary(scores: Sequence[float], n_subtasks: int = 4) -> dict:
 
 
 def stage_segment(s: ProtocolSettings, root: Path, data: dict, train: dict) -> dict:
-    stage = root / "segment"
-    if (result := stage_result(stage)) is not None:
-        return result
-    out = stage / "dataset"
-    run_cli([str(BIN / "lerobot-maseil-segment"), f"--policy.path={train['checkpoint']}", f"--dataset.root={data['target']}",
-          f"--output_dir={out}", "--plots=2", "--overwrite"], stage / "segment.log", s.threads)  # fmt: skip
-    summary = json.loads((out / "segmentation" / "summary.json").read_text())
-    plots = sorted(str(p) for p in (out / "segmentation" / "plots").glob("*.png"))
-    if not summary["ground_truth"]:
-        raise RuntimeError(f"{data['target']}: no subtask_boundary column, so no segmentation F1")
-    return finish_stage(stage, {**summary["boundary_score"], "rule": summary["segmentation"],
-                           "tolerance": summary["tolerance"], "episodes": summary["n_episodes"],
-                           "seconds_per_episode": summary["seconds_per_episode"], "plots": plots})  # fmt: skip
+    def compute(stage: Path) -> dict:
+        run = run_segment(stage, train["checkpoint"], data["target"], s.threads, ["--plots=2"])
+        summary = run["summary"]
+        if not summary["ground_truth"]:
+            raise RuntimeError(f"{data['target']}: no subtask_boundary column, so no segmentation F1")
+        return {**summary["boundary_score"], "rule": summary["segmentation"], "tolerance": summary["tolerance"],
+                "episodes": summary["n_episodes"], "seconds_per_episode": summary["seconds_per_episode"],
+                "plots": run["plots"]}  # fmt: skip
+
+    return run_stage(root / "segment", compute, {"checkpoint": train["checkpoint"], "demos": data["target"]})
 
 
 def stage_latency(s: ProtocolSettings, root: Path, data: dict, adapted: dict, n_calls: int = 300) -> dict:
     """select_action of the adapted policy, one environment, CPU, `threads` threads; first 20 calls are warm-up."""
-    stage = root / "latency"
-    if (result := stage_result(stage)) is not None:
-        return result
-    import torch
+    def compute(stage: Path) -> dict:
+        import torch
 
-    from lerobot_maseil.policy.adapt_command import read_episodes
-    from lerobot_maseil.policy.checkpoint import load_checkpoint
+        from lerobot_maseil.policy.adapt_command import read_episodes
+        from lerobot_maseil.policy.checkpoint import load_checkpoint
 
-    torch.set_num_threads(s.threads)
-    policy, preprocessor, _ = load_checkpoint(adapted["checkpoint"], device="cpu")
-    demo = preprocessor(dict(read_episodes(data["target"], [0])[0]))
-    return finish_stage(stage, {**select_action_latency(policy, demo, n_calls), "threads": s.threads})
+        torch.set_num_threads(s.threads)
+        policy, preprocessor, _ = load_checkpoint(adapted["checkpoint"], device="cpu")
+        demo = preprocessor(dict(read_episodes(data["target"], [0])[0]))
+        return {**select_action_latency(policy, demo, n_calls), "threads": s.threads}
+
+    return run_stage(root / "latency", compute, {"checkpoint": adapted["checkpoint"], "n_calls": n_calls})
 
 
 def select_action_latency(policy, demo: dict, n_calls: int = 300, warmup: int = 20) -> dict:
@@ -373,20 +336,9 @@ def run_target(s: ProtocolSettings, target: str) -> dict:
 
 
 # --- report ---------------------------------------------------------------------------------------------------
-def _relative_paths(value, root: Path):
-    """The report with paths under `root` written relative to it, so that it still reads after a move."""
-    if isinstance(value, dict):
-        return {k: _relative_paths(v, root) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_relative_paths(v, root) for v in value]
-    if isinstance(value, str) and value.startswith(str(root.resolve()) + os.sep):
-        return str(Path(value).relative_to(root.resolve()))
-    return value
-
-
 def write_report(s: ProtocolSettings, results: dict[str, dict]) -> dict:
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()}
-    report = _relative_paths({"settings": settings, "targets": results}, s.out)
+    report = relative_paths({"settings": settings, "targets": results}, s.out)
     write_json_atomic(s.out / "report.json", report)
     write_text_atomic(s.out / "report.md", markdown_report(s, report["targets"]))
     plot_scores(s.out / "scores.png", s, results)

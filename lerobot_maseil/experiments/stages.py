@@ -1,0 +1,107 @@
+"""One resumable stage runner for every experiment (the kitchen protocol, the kitchen benchmark, ...).
+
+A stage is a directory. It is done when it holds `result.json`; `run_stage` then returns that result
+without running anything, so an interrupted experiment resumes at the first unfinished stage. A stage that
+fails leaves no result and runs again next time. A stage given `inputs` (what its result depends on: the
+command it runs, the settings it reads) records them in `inputs.json`, and runs again, from an empty
+directory, when they change, so that a resumed run never mixes results of two settings.
+
+The tools run as subprocesses (`run_cli`: hub offline, wandb off, a fixed thread count, output to a log),
+exactly as a user runs them; `run_adapt` and `run_segment` are the two MASEIL tools as stages.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from lerobot_maseil.io_utils import write_json_atomic
+
+BIN = Path(sys.executable).parent  # console scripts of this environment (lerobot-train, lerobot-eval, ...)
+RESULT = "result.json"  # what a finished stage leaves in its directory
+INPUTS = "inputs.json"  # what it was computed from, when the stage says
+
+
+def run_cli(args: list[str], log: Path, threads: int) -> float:
+    """Run a CLI with its output in `log`; returns its wall time; raises with the log's tail on failure."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+    start = time.perf_counter()
+    with log.open("w") as f:
+        code = subprocess.run(args, stdout=f, stderr=subprocess.STDOUT, env=env).returncode
+    wall = time.perf_counter() - start
+    if code != 0:
+        tail = log.read_text()[-3000:]
+        raise RuntimeError(f"{Path(args[0]).name} failed (exit {code}); log {log}:\n{tail}")
+    return wall
+
+
+def stage_result(stage_dir: Path) -> dict | None:
+    """The result of a finished stage, None while it is not."""
+    path = stage_dir / RESULT
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def finish_stage(stage_dir: Path, result: dict) -> dict:
+    write_json_atomic(stage_dir / RESULT, result)
+    return result
+
+
+def run_stage(stage_dir: Path, compute: Callable[[Path], dict], inputs: Mapping[str, Any] | None = None) -> dict:
+    """The stage's result: the recorded one when the stage is finished (with the same `inputs`, when given),
+    else `compute(stage_dir)`, recorded. Changed inputs empty the directory before computing again."""
+    if inputs is not None:
+        inputs = json.loads(json.dumps(inputs, default=str))  # as it reads back from inputs.json
+        recorded = stage_dir / INPUTS
+        if stage_dir.exists() and (not recorded.is_file() or json.loads(recorded.read_text()) != inputs):
+            shutil.rmtree(stage_dir)
+    if (result := stage_result(stage_dir)) is not None:
+        return result
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    if inputs is not None:
+        write_json_atomic(stage_dir / INPUTS, inputs)
+    return finish_stage(stage_dir, compute(stage_dir))
+
+
+def relative_paths(value, root: Path):
+    """`value` (a report: dicts, lists, strings) with the paths under `root` written relative to it, so that it
+    still reads after the run folder moves."""
+    if isinstance(value, dict):
+        return {k: relative_paths(v, root) for k, v in value.items()}
+    if isinstance(value, list):
+        return [relative_paths(v, root) for v in value]
+    if isinstance(value, str):
+        for base in {str(Path(root)) + os.sep, str(Path(root).resolve()) + os.sep}:  # as given, and resolved
+            if value.startswith(base):
+                return value[len(base):]
+    return value
+
+
+def run_adapt(stage: Path, checkpoint: str, dataset: str, n_demos: int, threads: int,
+              extra_args: Sequence[str] = ()) -> dict:  # fmt: skip
+    """`lerobot-maseil-adapt` on the first `n_demos` episodes of `dataset` into `stage/checkpoint`: its
+    adaptation.json, the checkpoint and the command's wall time."""
+    out = stage / "checkpoint"
+    episodes = ",".join(str(i) for i in range(n_demos))
+    wall = run_cli([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={checkpoint}", f"--dataset.root={dataset}",
+                    f"--episodes={episodes}", f"--output_dir={out}", "--overwrite", *extra_args], stage / "adapt.log",
+                   threads)  # fmt: skip
+    return {"checkpoint": str(out), "cli_wall_s": wall, **json.loads((out / "adaptation.json").read_text())}
+
+
+def run_segment(stage: Path, checkpoint: str, dataset: str, threads: int, extra_args: Sequence[str] = ()) -> dict:
+    """`lerobot-maseil-segment` of every episode of `dataset` into `stage/dataset`: its summary, the plots and
+    the command's wall time."""
+    out = stage / "dataset"
+    wall = run_cli([str(BIN / "lerobot-maseil-segment"), f"--policy.path={checkpoint}", f"--dataset.root={dataset}",
+                    f"--output_dir={out}", "--overwrite", *extra_args], stage / "segment.log", threads)  # fmt: skip
+    summary = json.loads((out / "segmentation" / "summary.json").read_text())
+    plots = sorted(str(p) for p in (out / "segmentation" / "plots").glob("*.png"))
+    return {"summary": summary, "plots": plots, "wall_s": wall}
