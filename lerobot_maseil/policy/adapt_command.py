@@ -31,7 +31,8 @@ from lerobot_maseil.ground_truth import true_boundaries
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
 from lerobot_maseil.policy.checkpoint import load_checkpoint, read_config
 from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS
-from lerobot_maseil.policy.modeling_maseil import MaseilPolicy, SkillPlan, adapt
+from lerobot_maseil.policy.adaptation import adapt
+from lerobot_maseil.policy.plan import SkillPlan
 
 ADAPTATION_FILE = "adaptation.json"
 OUTPUT_KIND = "adapted MASEIL checkpoint"  # the marker lerobot-maseil-adapt leaves in (and asks of) --output_dir

@@ -9,9 +9,9 @@ Training (`forward`) is Algorithm 1 of maths.md on one window per sample:
              LSTM embedding of the segment; NELBO_j = -sum_z q log pi_a + KL(q || Uniform(N)); optionally
              minus skill_information_weight x I(z; segment) of the batch, against skill collapse.
 
-Test time: `adapt` turns 1-10 demos into a `SkillPlan` (segments -> skill ids -> heads conditioned on their
-segments by conjugate update, r_max = segment length, end state of each segment), stored as buffers of the
-policy (saved with the weights, moved by .to()), and `select_action` executes the plan's skills in order,
+Test time: `adapt` (policy/adaptation.py) turns 1-10 demos into a `SkillPlan` (policy/plan.py: segments ->
+skill ids -> heads conditioned on their segments by conjugate update, r_max = segment length, end state of
+each segment), stored as buffers of the policy (saved with the weights, moved by .to()), and `select_action` executes the plan's skills in order,
 each for its fixed r_max steps (the paper's open-loop switching) or until the state reaches the end of the
 skill's demo segment (closed loop, r_max as time-out), acting with the predictive mean.
 """
@@ -32,9 +32,10 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import alpaca, moca, pcoc, segmentation
 from lerobot_maseil.dataset_checks import check_dataset_finite
-from lerobot_maseil.policy import estep
 from lerobot_maseil.networks import mlp
-from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS, MaseilConfig
+from lerobot_maseil.policy import estep
+from lerobot_maseil.policy.configuration_maseil import MaseilConfig
+from lerobot_maseil.policy.plan import PLAN_FIELDS, PlanBuffers, SkillPlan
 
 ACTION_IS_PAD = f"{ACTION}_is_pad"
 
@@ -213,55 +214,6 @@ class Maseil(nn.Module):
             "skill_information": information.item(),
         }
         return loss, info
-
-
-@dataclass(frozen=True)
-class SkillPlan:
-    """What `adapt` extracts from the demos of a new task: the skills to run in order and their conditioned heads."""
-
-    skills: Tensor  # skill id of each step of the plan, in order, (K,) long
-    cov: Tensor  # P of each step's conditioned head, (K, n_phi, n_phi)
-    natural_mean: Tensor  # Q of each step's conditioned head, (K, n_phi, n_y)
-    noise_var: Tensor  # Sigma_eps of each step's skill, (K, n_y)
-    r_max: Tensor  # steps each skill runs for (its demo segment's length), (K,) long
-    end_state: Tensor  # normalised robot + object state at the end of each step's demo segment, (K, ds + n_obj)
-
-
-PLAN_FIELDS = tuple(SkillPlan.__dataclass_fields__)
-
-
-class PlanBuffers(nn.Module):
-    """The adapted plan as buffers, so that it is saved in model.safetensors, reloaded and moved by .to().
-
-    A trained, not yet adapted policy holds an empty plan (K = 0). Loading resizes every buffer to the
-    stored shape first, since K is known only from the checkpoint.
-    """
-
-    def __init__(self, n_phi: int, n_y: int, n_state: int):
-        super().__init__()
-        empty = {
-            "skills": torch.zeros(0, dtype=torch.long),
-            "cov": torch.zeros(0, n_phi, n_phi),
-            "natural_mean": torch.zeros(0, n_phi, n_y),
-            "noise_var": torch.zeros(0, n_y),
-            "r_max": torch.zeros(0, dtype=torch.long),
-            "end_state": torch.zeros(0, n_state),
-        }
-        for name in PLAN_FIELDS:
-            self.register_buffer(name, empty[name])
-
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        for name in PLAN_FIELDS:
-            stored = state_dict.get(prefix + name)
-            if stored is not None:
-                current = self._buffers[name]
-                if stored.shape[1:] != current.shape[1:]:
-                    raise ValueError(
-                        f"{prefix}{name}: stored plan has shape {tuple(stored.shape)}, this policy expects "
-                        f"(K, {', '.join(map(str, current.shape[1:]))})"
-                    )
-                self._buffers[name] = torch.empty_like(stored, device=current.device)
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
 NO_PLAN_MESSAGE = (
@@ -479,150 +431,3 @@ class MaseilPolicy(PreTrainedPolicy):
         action, _ = self._predictive(plan, batch, skill, steps)
         self._skill, self._steps = skill, steps + 1
         return action
-
-
-Demo = dict[str, Tensor]
-
-
-def _demo_batch(observations: Demo | list[Demo], actions: Tensor | list[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Pad 1-10 demos into (state (B, T, ds), env_state (B, T, de), action (B, T, da), mask (B, T))."""
-    if isinstance(actions, Tensor):
-        observations, actions = [observations], [actions]
-    if not 1 <= len(actions) <= MAX_ADAPT_DEMOS or len(observations) != len(actions):
-        raise ValueError(
-            f"demos: expected 1 to {MAX_ADAPT_DEMOS} demos with as many observation dicts, got "
-            f"{len(actions)} actions and {len(observations)} observations"
-        )
-    lengths = [len(a) for a in actions]
-    for i, (obs, a) in enumerate(zip(observations, actions)):
-        if a.ndim != 2 or len(a) < 1 or any(obs[k].shape[0] != len(a) for k in (OBS_STATE, OBS_ENV_STATE)):
-            raise ValueError(f"demo {i}: expected (T, d) tensors of one length T >= 1 for state, environment state and action")
-    longest = max(lengths)
-
-    def pad(x: Tensor) -> Tensor:
-        return torch.cat([x, x.new_zeros(longest - len(x), *x.shape[1:])])
-
-    state = torch.stack([pad(o[OBS_STATE]) for o in observations])
-    env_state = torch.stack([pad(o[OBS_ENV_STATE]) for o in observations])
-    action = torch.stack([pad(a) for a in actions])
-    mask = torch.arange(longest, device=action.device)[None] < torch.tensor(lengths, device=action.device)[:, None]
-    return state, env_state, action, mask
-
-
-def _aligned_plan_step(model: Maseil, state: Tensor, env_state: Tensor, mask: Tensor, plan_starts: Tensor) -> Tensor:
-    """Plan step of every demo step, (B, T) long (-1 past each demo's end): demo b is aligned onto demo 0 by
-    DTW on the normalised robot + object state, and takes the step of demo 0's segment it is aligned with."""
-    features = model.select_features("robot+objects", state, env_state)  # (B, T, ds + n_obj)
-    lengths = mask.sum(-1)
-    match = segmentation.align_to_reference(features[0, : int(lengths[0])], features, lengths)  # (B, T)
-    step_of_reference = torch.bucketize(match.clamp(min=0), plan_starts, right=True) - 1
-    return torch.where(match >= 0, step_of_reference, torch.full_like(match, -1))
-
-
-def _given_changepoints(changepoints: Tensor | list[Tensor], mask: Tensor) -> Tensor:
-    """Pad 1-10 per-demo changepoint flags (T_i,) bool into (B, T) like `_demo_batch`, checking their lengths."""
-    flags = [changepoints] if isinstance(changepoints, Tensor) else list(changepoints)
-    lengths = mask.sum(-1).tolist()
-    if len(flags) != len(lengths):
-        raise ValueError(f"changepoints: expected one (T,) bool tensor per demo ({len(lengths)}), got {len(flags)}")
-    out = torch.zeros_like(mask)
-    for i, (f, n) in enumerate(zip(flags, lengths, strict=True)):
-        if f.dtype != torch.bool or f.shape != (n,):
-            raise ValueError(f"changepoints[{i}]: expected a ({n},) bool tensor (demo {i}'s length), got "
-                             f"{tuple(f.shape)} {f.dtype}")  # fmt: skip
-        out[i, :n] = f.to(mask.device)
-    return out
-
-
-@torch.no_grad()
-def adapt(
-    policy: MaseilPolicy,
-    observations: Demo | list[Demo],
-    actions: Tensor | list[Tensor],
-    changepoints: Tensor | list[Tensor] | None = None,
-) -> SkillPlan:
-    """Few-shot adaptation to 1-10 demos, in the policy's normalised space (the preprocessor's output).
-
-    observations: {observation.state: (T, ds), observation.environment_state: (T, de)} and actions (T, da),
-    or lists of those (one per demo, any lengths). All demos are segmented in one padded batch (E-step and
-    the configured rule), every segment is classified by PCOC (MAP skill) and, with `max_plan_step_length`,
-    split into pieces of at most that length that keep its skill (each piece is then a "segment" below). The plan: when all demos have the
-    same number K of segments, step k's skill is the majority over the demos of their k-th skill (ties: the
-    first demo's), r_max_k the rounded mean of their k-th segment lengths and the end state the mean of their
-    k-th end states; otherwise the first demo's segments. With `head_conditioning="aligned"` the plan is always
-    the first demo's segments, every other demo is time-warped onto the first (DTW on the normalised robot +
-    object state) and its steps go to the plan step they are aligned with; r_max_k is the rounded mean over
-    the demos of the steps aligned with step k. Each step's head is the prior of its skill conditioned by one
-    conjugate update Lambda = Lambda0 + Phi^T Phi, Q = Q0 + Phi^T A over the demo steps
-    `config.head_conditioning` assigns to it.
-
-    changepoints: (T,) bool per demo (True where a segment starts) to cut the demos with instead of the
-    segmenter; a diagnostic (e.g. the kitchen's ground-truth subtask boundaries, to measure what segmentation
-    costs), not the few-shot method, which never sees labels.
-    """
-    model, cfg = policy.model, policy.config
-    policy.eval()
-    state, env_state, action, mask = _demo_batch(observations, actions)
-    n_demos = state.shape[0]
-    if changepoints is None:
-        changepoints = estep.e_step(model, state, env_state, action, mask).changepoints
-    else:
-        changepoints = _given_changepoints(changepoints, mask)
-    segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
-    skills = model.skill_log_posterior(hier).argmax(-1)  # MAP skill of each segment, (S,)
-    if cfg.max_plan_step_length:
-        # Pieces of bounded length, each of its whole segment's skill: segments and pieces are both ordered
-        # by (demo, start), so a piece's segment is the last one starting at or before it.
-        horizon = mask.shape[1]
-        segment_key = segments.window * horizon + segments.start  # (S,)
-        changepoints = segmentation.split_long_segments(changepoints, cfg.max_plan_step_length, mask)
-        segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
-        parent = torch.searchsorted(segment_key, segments.window * horizon + segments.start, right=True) - 1
-        skills = skills[parent]
-    n_segments = skills.shape[0]
-    last = (segments.lengths - 1).clamp(min=0)
-    end_state = hier.values[torch.arange(n_segments), last, : cfg.switch_state_dim]  # (S, ds + n_obj)
-
-    # Segments are ordered by demo, then by time: position of each within its demo.
-    per_demo = torch.bincount(segments.window, minlength=n_demos)  # (B,)
-    first = per_demo.cumsum(0) - per_demo
-    position = torch.arange(n_segments, device=skills.device) - first[segments.window]  # (S,)
-    n_steps = int(per_demo[0])
-    if bool((per_demo == n_steps).all()) and cfg.head_conditioning != "aligned":
-        by_demo = skills.view(n_demos, n_steps)  # (B, K)
-        votes = nn.functional.one_hot(by_demo, cfg.n_skills).sum(0)  # (K, N)
-        first_votes = votes.gather(1, by_demo[:1].T)[:, 0]  # votes for the first demo's skill, (K,)
-        plan_skills = torch.where(first_votes == votes.max(-1).values, by_demo[0], votes.argmax(-1))
-        r_max = segments.lengths.view(n_demos, n_steps).to(end_state.dtype).mean(0).round().long()
-        plan_end = end_state.view(n_demos, n_steps, -1).mean(0)
-        step_of_segment = position
-    else:
-        plan_skills, r_max, plan_end = skills[:n_steps], segments.lengths[:n_steps], end_state[:n_steps]
-        step_of_segment = torch.where(segments.window == 0, position, torch.full_like(position, -1))
-
-    # Which demo steps condition the head of each plan step, (K, n_points).
-    point_segment, point_offset = torch.nonzero(segments.mask).unbind(-1)  # (n_points,) each
-    phi, y = seg_phi[segments.mask], seg_action[segments.mask]  # every real demo step once, (n_points, ...)
-    steps_k = torch.arange(n_steps, device=skills.device)
-    if cfg.head_conditioning == "aligned":
-        point_demo = segments.window[point_segment]
-        point_time = segments.start[point_segment] + point_offset
-        point_step = _aligned_plan_step(model, state, env_state, mask, segments.start[:n_steps])[point_demo, point_time]
-        point_mask = point_step[None, :] == steps_k[:, None]
-        aligned = torch.zeros(n_demos, n_steps, device=skills.device).index_put_((point_demo, point_step),
-                                                                                 torch.ones(()), accumulate=True)  # fmt: skip
-        r_max = aligned.mean(0).round().long().clamp(min=1)
-    else:
-        if cfg.head_conditioning == "skill":
-            uses = skills[None, :] == plan_skills[:, None]  # (K, S)
-        else:
-            uses = step_of_segment[None, :] == steps_k[:, None]
-        point_mask = uses[:, point_segment]
-    heads = model.primitive_prior().head(plan_skills)  # the prior of each step's skill, (K, ...)
-    stats = alpaca.batch_posterior(
-        heads, phi.expand(n_steps, *phi.shape), y.expand(n_steps, *y.shape), point_mask
-    )
-    fields = (plan_skills, stats.cov, stats.natural_mean, heads.noise_var, r_max, plan_end)
-    plan = SkillPlan(*(x.detach().clone().contiguous() for x in fields))  # own storage each: safetensors-safe
-    policy.set_plan(plan)
-    return plan
