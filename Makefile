@@ -10,7 +10,7 @@ OUT ?= outputs/demo
 DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
 
-.PHONY: venv ffmpeg-libs test demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick clean
+.PHONY: venv ffmpeg-libs test lint format demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick clean
 
 venv: $(STAMP)
 
@@ -38,6 +38,15 @@ ffmpeg-libs:
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+# The code's line length and lint rules are in pyproject.toml ([tool.ruff]).
+lint: $(STAMP)
+	$(PY) -m ruff check lerobot_maseil tests benchmarks docs
+	$(PY) -m ruff format --check lerobot_maseil tests benchmarks docs
+
+format: $(STAMP)
+	$(PY) -m ruff check --fix lerobot_maseil tests benchmarks docs
+	$(PY) -m ruff format lerobot_maseil tests benchmarks docs
 
 # Scripted kitchen data -> lerobot-train maseil -> lerobot-maseil-adapt -> lerobot-eval -> report (~25 min).
 demo: $(STAMP)

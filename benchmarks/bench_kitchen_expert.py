@@ -96,9 +96,13 @@ def main(argv=None):
     for key, order in NAMED_TASK_ORDERS.items():
         infos = [run(order, s, MAX_STEPS_ORDER) for s in range(args.seeds)]
         results["named_orders"][key] = _summary(infos) | {
-            "order": list(order), "feasible": infeasible_reason(order) is None,
-            "scores": [i["score"] for i in infos], "lengths": [i["length"] for i in infos]}
+            "order": list(order),
+            "feasible": infeasible_reason(order) is None,
+            "scores": [i["score"] for i in infos],
+            "lengths": [i["length"] for i in infos],
+        }
         print(key, results["named_orders"][key], flush=True)
+
     def run_many(jobs):
         nonlocal steps, wall
         if args.workers > 1:
@@ -123,12 +127,18 @@ def main(argv=None):
         for i in allr:
             by_pos["infeasible (rule)" if infeasible_reason(i["order"]) else "feasible (rule)"].append(i)
         results["all_orders"] = {k: _summary(v) for k, v in by_pos.items()} | {
-            "failures": [{"order": i["order"], "score": i["score"], "phase": i["phase"],
-                          "rule": infeasible_reason(i["order"])} for i in allr if not i["success"]]}
+            "failures": [
+                {"order": i["order"], "score": i["score"], "phase": i["phase"], "rule": infeasible_reason(i["order"])}
+                for i in allr
+                if not i["success"]
+            ]
+        }
     results["env_steps_per_s"] = steps / wall
     results["demos_per_minute_4_subtasks"] = (
         60.0 / (results["random_feasible_orders"]["median_length_success"] / results["env_steps_per_s"])
-        if results["random_feasible_orders"]["median_length_success"] else 0.0)
+        if results["random_feasible_orders"]["median_length_success"]
+        else 0.0
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(results, indent=1))
     args.out.with_suffix(".md").write_text(_markdown(results))
@@ -137,24 +147,44 @@ def main(argv=None):
 
 
 def _markdown(r) -> str:
-    lines = [f"# Scripted kitchen expert (action noise {r['action_noise']})", "",
-             "| subtask | success | median len | max len |", "|---|---|---|---|"]
+    lines = [
+        f"# Scripted kitchen expert (action noise {r['action_noise']})",
+        "",
+        "| subtask | success | median len | max len |",
+        "|---|---|---|---|",
+    ]
     for k, v in r["subtasks"].items():
-        lines.append(f"| {k} | {v['success_rate']:.0%} ({v['n']}) | {v['median_length_success']} | {v['max_length_success']} |")
+        lines.append(
+            f"| {k} | {v['success_rate']:.0%} ({v['n']}) | {v['median_length_success']} | {v['max_length_success']} |"
+        )
     lines += ["", "| order | feasible | success | mean score | median len |", "|---|---|---|---|---|"]
     for k, v in r["named_orders"].items():
-        lines.append(f"| {k} | {v['feasible']} | {v['success_rate']:.0%} ({v['n']}) | {v['mean_score']:.2f} | {v['median_length_success']} |")
+        lines.append(
+            f"| {k} | {v['feasible']} | {v['success_rate']:.0%} ({v['n']}) | {v['mean_score']:.2f} | {v['median_length_success']} |"
+        )
     rf = r["random_feasible_orders"]
-    lines += ["", f"Random feasible 4-subtask orders (N={rf['n']}, order seed {rf['order_seed']}): success "
-              f"{rf['success_rate']:.0%}, mean score {rf['mean_score']:.2f}, median length {rf['median_length_success']}, "
-              f"p90 {rf['p90_length_success']}.", "", "Failures:"]
+    lines += [
+        "",
+        f"Random feasible 4-subtask orders (N={rf['n']}, order seed {rf['order_seed']}): success "
+        f"{rf['success_rate']:.0%}, mean score {rf['mean_score']:.2f}, median length {rf['median_length_success']}, "
+        f"p90 {rf['p90_length_success']}.",
+        "",
+        "Failures:",
+    ]
     lines += [f"- {f['order']}: score {f['score']}, ended in {f['phase']}" for f in rf["failures"]] or ["- none"]
     if "all_orders" in r:
         lines += ["", "All 840 4-subtask orders, 1 rollout each:"]
-        lines += [f"- {k}: {v['success_rate']:.0%} of {v['n']}, median len {v['median_length_success']}"
-                  for k, v in r["all_orders"].items() if k != "failures"]
-    lines += ["", f"Env steps/s per process (expert + sim, one core each): {r['env_steps_per_s']:.0f}; "
-              f"4-subtask demos/minute: {r['demos_per_minute_4_subtasks']:.1f}", ""]
+        lines += [
+            f"- {k}: {v['success_rate']:.0%} of {v['n']}, median len {v['median_length_success']}"
+            for k, v in r["all_orders"].items()
+            if k != "failures"
+        ]
+    lines += [
+        "",
+        f"Env steps/s per process (expert + sim, one core each): {r['env_steps_per_s']:.0f}; "
+        f"4-subtask demos/minute: {r['demos_per_minute_4_subtasks']:.1f}",
+        "",
+    ]
     return "\n".join(lines)
 
 

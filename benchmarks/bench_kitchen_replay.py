@@ -69,9 +69,7 @@ def main() -> None:
     for entry in results["orders"].values():
         for setting in settings:
             entry[f"{setting}_mean"] = float(np.mean(entry[setting]))
-    results["overall"] = {
-        s: float(np.mean([x for e in results["orders"].values() for x in e[s]])) for s in settings
-    }
+    results["overall"] = {s: float(np.mean([x for e in results["orders"].values() for x in e[s]])) for s in settings}
     results["env_steps_per_s_random_actions"] = steps_per_second()
     results["env_steps_per_s_replay"] = n_steps / replay_s
     results["n_episodes"] = len(episodes)
@@ -89,7 +87,9 @@ def main() -> None:
         "|---|---|---|---|",
     ]
     for name, entry in sorted(results["orders"].items()):
-        lines.append(f"| {name} | {len(entry['v1_noise'])} | {entry['v1_noise_mean']:.2f} | {entry['no_noise_mean']:.2f} |")
+        lines.append(
+            f"| {name} | {len(entry['v1_noise'])} | {entry['v1_noise_mean']:.2f} | {entry['no_noise_mean']:.2f} |"
+        )
     lines += [
         f"| all | {len(episodes)} | {results['overall']['v1_noise']:.2f} | {results['overall']['no_noise']:.2f} |",
         "",

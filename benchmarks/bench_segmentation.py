@@ -35,13 +35,13 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import segmentation
+from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY, true_boundaries
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.dataset import KITCHEN_FEATURES, episode_frames, load_human_demos, select_orders
 from lerobot_maseil.kitchen.protocol import DEFAULT_TRAIN_CONFIG
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, estep
 from lerobot_maseil.policy.processor_maseil import make_maseil_pre_post_processors
-from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY, true_boundaries
 from lerobot_maseil.segment_dataset import segment_episodes
 
 TARGETS = ("MBLS", "MKSH", "MKTL")
@@ -62,11 +62,13 @@ def kitchen_config(**overrides) -> MaseilConfig:
     fields = {k: v for k, v in policy.items() if k not in ("type", "push_to_hub")} | overrides
     shape = {k: tuple(KITCHEN_FEATURES[k]["shape"]) for k in KEYS}
     return MaseilConfig(
-        input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, shape[OBS_STATE]),
-                        OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, shape[OBS_ENV_STATE])},
+        input_features={
+            OBS_STATE: PolicyFeature(FeatureType.STATE, shape[OBS_STATE]),
+            OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, shape[OBS_ENV_STATE]),
+        },
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, shape[ACTION])},
         **fields,
-    )  # fmt: skip
+    )
 
 
 def dataset_stats(episodes: list[dict]) -> dict:
@@ -137,8 +139,12 @@ def held_out_evidence(policy, preprocessor, episodes: list[dict], with_map: bool
         steps += n
         if with_map:
             ks = range(math.ceil(n / config.max_run_length), min(MAX_MAP_SEGMENTS, n) + 1)
-            scores = [float(segmentation.k_segment_changepoints(ll, k).log_evidence[0]) + (k - 1) * log_hazard
-                      + (n - k) * log_stay for k in ks]  # fmt: skip
+            scores = [
+                float(segmentation.k_segment_changepoints(ll, k).log_evidence[0])
+                + (k - 1) * log_hazard
+                + (n - k) * log_stay
+                for k in ks
+            ]
             counts.append(list(ks)[int(np.argmax(scores))])
     out = {"held_out_e_nll": nll / steps}
     if with_map:
@@ -159,11 +165,14 @@ def score_target(policy, preprocessor, episodes: list[dict], truths: list[list[i
                 offsets.setdefault(k, []).append(min(found, key=lambda c: abs(c - t)) - t)
     s10, s20 = total[TOLERANCE], total[2 * TOLERANCE]
     result = {
-        "f1": s10.f1, "precision": s10.precision, "recall": s10.recall, "f1_tol20": s20.f1,
+        "f1": s10.f1,
+        "precision": s10.precision,
+        "recall": s10.recall,
+        "f1_tol20": s20.f1,
         "cuts_per_demo": float(np.mean([len(c) for c in cuts])),
         "true_per_demo": float(np.mean([len(t) for t in truths])),
         "nearest_cut_offset_median": {str(k + 1): float(np.median(v)) for k, v in sorted(offsets.items())},
-    }  # fmt: skip
+    }
     return result | held_out_evidence(policy, preprocessor, episodes, with_map)
 
 
@@ -184,12 +193,14 @@ def markdown(results: dict) -> str:
     ]
     for variant, by_target in results["variants"].items():
         for target, runs in by_target.items():
+
             def mean(key):
-                return float(np.mean([r[key] for r in runs]))
+                return float(np.mean([r[key] for r in runs]))  # noqa: B023  (called in this iteration)
 
             offsets = " / ".join(
                 f"{np.mean([r['nearest_cut_offset_median'][k] for r in runs]):+.1f}"
-                for k in sorted(runs[0]["nearest_cut_offset_median"]))  # fmt: skip
+                for k in sorted(runs[0]["nearest_cut_offset_median"])
+            )
             map_cell = f"{mean('map_segments_per_demo'):.1f}" if "map_segments_per_demo" in runs[0] else "-"
             lines.append(
                 f"| {variant} | {target} | {mean('f1'):.2f} ({mean('precision'):.2f} / {mean('recall'):.2f}) | "
@@ -211,11 +222,16 @@ def main() -> None:
     variants = args.variants.split(",")
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown or args.steps < 1:
-        parser.error(f"--variants: unknown {unknown} (known: {list(VARIANTS)})" if unknown else "--steps: expected >= 1")
+        parser.error(
+            f"--variants: unknown {unknown} (known: {list(VARIANTS)})" if unknown else "--steps: expected >= 1"
+        )
     began = time.perf_counter()
     demos = load_human_demos(args.demos)
-    results = {"args": {"steps": args.steps, "seeds": seeds}, "machine": f"{platform.processor() or platform.machine()}, "
-               f"{torch.get_num_threads()} torch threads", "variants": {}}  # fmt: skip
+    results = {
+        "args": {"steps": args.steps, "seeds": seeds},
+        "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads",
+        "variants": {},
+    }
     for variant in variants:
         overrides, multiplier = VARIANTS[variant]
         for target in TARGETS:
@@ -228,7 +244,10 @@ def main() -> None:
                 run = score_target(policy, preprocessor, held_out, truths, with_map=variant in ("default", "untrained"))
                 run |= {"seed": seed, "e_nll": e_nll}
                 results["variants"].setdefault(variant, {}).setdefault(target, []).append(run)
-                print(f"{variant} {target} seed {seed}: F1 {run['f1']:.3f} cuts/demo {run['cuts_per_demo']:.1f}", flush=True)
+                print(
+                    f"{variant} {target} seed {seed}: F1 {run['f1']:.3f} cuts/demo {run['cuts_per_demo']:.1f}",
+                    flush=True,
+                )
     results["wall_s"] = time.perf_counter() - began
     args.out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(args.out / "segmentation.json", results)

@@ -28,8 +28,16 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 from tests.cli import BIN, TINY_POLICY, run_cli  # noqa: E402  (how the tests run the real tools)
-EVAL = ["--policy.device=cpu", "--env.type=franka_kitchen", "--env.episode_length=3", "--env.init_state=d4rl",
-        "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.recording=true"]  # fmt: skip
+
+EVAL = [
+    "--policy.device=cpu",
+    "--env.type=franka_kitchen",
+    "--env.episode_length=3",
+    "--env.init_state=d4rl",
+    "--eval.n_episodes=1",
+    "--eval.batch_size=1",
+    "--eval.recording=true",
+]
 
 
 @dataclass
@@ -69,18 +77,49 @@ def tree_hash(path: Path) -> str:
 
 def build_fixtures(w: Path, demos: Path) -> None:
     """A 2-episode MBLS dataset, a trained and an adapted checkpoint, and the broken variants the cases use."""
+
     def ok(args):
         result = run(args, w)
         if result.returncode != 0:
             raise RuntimeError(f"fixture {args[0]} failed:\n{result.stderr[-3000:]}")
 
-    ok([str(BIN / "lerobot-maseil-kitchen-convert"), "--out", "ds", "--demos", str(demos), "--orders", "MBLS",
-        "--max-episodes-per-order", "2"])  # fmt: skip
-    ok([str(BIN / "lerobot-train"), "--dataset.repo_id=local/ds", "--dataset.root=ds", *TINY_POLICY, "--steps=2",
-        "--batch_size=2", "--save_freq=2", "--num_workers=0", "--wandb.enable=false", "--output_dir=train"])  # fmt: skip
+    ok(
+        [
+            str(BIN / "lerobot-maseil-kitchen-convert"),
+            "--out",
+            "ds",
+            "--demos",
+            str(demos),
+            "--orders",
+            "MBLS",
+            "--max-episodes-per-order",
+            "2",
+        ]
+    )
+    ok(
+        [
+            str(BIN / "lerobot-train"),
+            "--dataset.repo_id=local/ds",
+            "--dataset.root=ds",
+            *TINY_POLICY,
+            "--steps=2",
+            "--batch_size=2",
+            "--save_freq=2",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            "--output_dir=train",
+        ]
+    )
     shutil.copytree(w / "train" / "checkpoints" / "000002" / "pretrained_model", w / "trained")
-    ok([str(BIN / "lerobot-maseil-adapt"), "--policy.path=trained", "--dataset.root=ds", "--episodes=0,1",
-        "--output_dir=adapted"])  # fmt: skip
+    ok(
+        [
+            str(BIN / "lerobot-maseil-adapt"),
+            "--policy.path=trained",
+            "--dataset.root=ds",
+            "--episodes=0,1",
+            "--output_dir=adapted",
+        ]
+    )
     for name in ("config.json", "model.safetensors"):
         broken = w / f"truncated_{name.split('.')[0]}"
         shutil.copytree(w / "adapted", broken)
@@ -106,7 +145,7 @@ def build_fixtures(w: Path, demos: Path) -> None:
 
 def write_variants(w: Path) -> None:
     """Datasets with one NaN frame, a 7-dim action, no environment state, and a 3-step episode."""
-    script = r'''
+    script = r"""
 import sys, numpy as np
 from pathlib import Path
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -126,7 +165,7 @@ for name, feats in (("ds_7dim", {"observation.state": 9, "observation.environmen
     for _ in range(40):
         ds.add_frame({k: np.zeros(d, np.float32) for k, d in feats.items()} | {"task": "microwave, kettle, light switch, slide cabinet"})
     ds.save_episode(); ds.finalize()
-'''
+"""
     result = run([sys.executable, "-c", script, str(w)], w)
     if result.returncode != 0:
         raise RuntimeError(f"variant datasets failed:\n{result.stderr[-3000:]}")
@@ -137,13 +176,25 @@ TRAIN, EVALUATE = "lerobot-train", "lerobot-eval"
 
 
 def adapt(*extra: str, policy: str = "trained", data: str = "ds", episodes: str = "0,1", out: str = "out"):
-    return lambda w: [str(BIN / ADAPT), f"--policy.path={policy}", f"--dataset.root={data}", f"--episodes={episodes}",
-                      f"--output_dir={out}", *extra]  # fmt: skip
+    return lambda w: [
+        str(BIN / ADAPT),
+        f"--policy.path={policy}",
+        f"--dataset.root={data}",
+        f"--episodes={episodes}",
+        f"--output_dir={out}",
+        *extra,
+    ]
 
 
 def segment(*extra: str, policy: str = "trained", data: str = "ds", out: str = "seg"):
-    return lambda w: [str(BIN / SEGMENT), f"--policy.path={policy}", f"--dataset.root={data}", f"--output_dir={out}",
-                      "--dataset.repo_id=local/" + Path(data).name, *extra]  # fmt: skip
+    return lambda w: [
+        str(BIN / SEGMENT),
+        f"--policy.path={policy}",
+        f"--dataset.root={data}",
+        f"--output_dir={out}",
+        "--dataset.repo_id=local/" + Path(data).name,
+        *extra,
+    ]
 
 
 def convert(*extra: str, demos: str = "demos", out: str = "conv"):
@@ -151,14 +202,29 @@ def convert(*extra: str, demos: str = "demos", out: str = "conv"):
 
 
 def train(data: str, *extra: str):
-    return lambda w: [str(BIN / TRAIN), f"--dataset.repo_id=local/{data}", f"--dataset.root={data}", *TINY_POLICY,
-                      "--steps=1", "--batch_size=2", "--num_workers=0", "--wandb.enable=false",
-                      f"--output_dir=train_{data}_{len(extra)}", *extra]  # fmt: skip
+    return lambda w: [
+        str(BIN / TRAIN),
+        f"--dataset.repo_id=local/{data}",
+        f"--dataset.root={data}",
+        *TINY_POLICY,
+        "--steps=1",
+        "--batch_size=2",
+        "--num_workers=0",
+        "--wandb.enable=false",
+        f"--output_dir=train_{data}_{len(extra)}",
+        *extra,
+    ]
 
 
 def evaluate(*extra: str, policy: str = "adapted", order: str = "MBLS"):
-    return lambda w: [str(BIN / EVALUATE), f"--policy.path={policy}", *EVAL, f"--env.task_order={order}",
-                      f"--output_dir=eval_{abs(hash((policy, order, extra))) % 10**6}", *extra]  # fmt: skip
+    return lambda w: [
+        str(BIN / EVALUATE),
+        f"--policy.path={policy}",
+        *EVAL,
+        f"--env.task_order={order}",
+        f"--output_dir=eval_{abs(hash((policy, order, extra))) % 10**6}",
+        *extra,
+    ]
 
 
 def paths(*names: str):
@@ -167,15 +233,29 @@ def paths(*names: str):
 
 CASES = [
     Case(CONVERT, "--out equal to --demos, --overwrite", convert("--overwrite", out="demos"), paths("demos")),
-    Case(CONVERT, "--out a parent of --demos, --overwrite", convert("--overwrite", demos="demos", out="."), paths("demos")),
-    Case(CONVERT, "--out an existing folder it did not write, --overwrite", convert("--overwrite", out="foreign"), paths("foreign")),
+    Case(
+        CONVERT,
+        "--out a parent of --demos, --overwrite",
+        convert("--overwrite", demos="demos", out="."),
+        paths("demos"),
+    ),
+    Case(
+        CONVERT,
+        "--out an existing folder it did not write, --overwrite",
+        convert("--overwrite", out="foreign"),
+        paths("foreign"),
+    ),
     Case(CONVERT, "--out an existing folder, no --overwrite", convert(out="ds"), paths("ds")),
     Case(CONVERT, "--demos a folder that does not exist", convert(demos="nowhere")),
     Case(CONVERT, "--demos holding a truncated .npz", convert(demos="demos_truncated")),
     Case(CONVERT, "--demos holding an .npz without episode_index / task_order", convert(demos="demos_incomplete")),
     Case(CONVERT, "--orders an unknown order name", convert("--orders", "XYZW")),
     Case(CONVERT, "--max-episodes-per-order 0", convert("--max-episodes-per-order", "0")),
-    Case(ADAPT, "--policy.path a local path that does not exist (looked up as a hub id, offline)", adapt(policy="nowhere/ckpt")),
+    Case(
+        ADAPT,
+        "--policy.path a local path that does not exist (looked up as a hub id, offline)",
+        adapt(policy="nowhere/ckpt"),
+    ),
     Case(ADAPT, "--policy.path an ACT checkpoint", adapt(policy="act")),
     Case(ADAPT, "--policy.path with a truncated config.json", adapt(policy="truncated_config")),
     Case(ADAPT, "--policy.path with a truncated model.safetensors", adapt(policy="truncated_model")),
@@ -186,9 +266,21 @@ CASES = [
     Case(ADAPT, "--episodes 11 episodes", adapt(episodes=",".join(str(i) for i in range(11)))),
     Case(ADAPT, "--episodes not integers", adapt(episodes="a,b")),
     Case(ADAPT, "--output_dir equal to --dataset.root, --overwrite", adapt("--overwrite", out="ds"), paths("ds")),
-    Case(ADAPT, "--output_dir equal to --policy.path, --overwrite", adapt("--overwrite", out="trained"), paths("trained")),
-    Case(ADAPT, "--output_dir a parent of --policy.path, --overwrite", adapt("--overwrite", out="."), paths("trained", "ds")),
-    Case(ADAPT, "--output_dir an existing folder it did not write, --overwrite", adapt("--overwrite", out="foreign"), paths("foreign")),
+    Case(
+        ADAPT, "--output_dir equal to --policy.path, --overwrite", adapt("--overwrite", out="trained"), paths("trained")
+    ),
+    Case(
+        ADAPT,
+        "--output_dir a parent of --policy.path, --overwrite",
+        adapt("--overwrite", out="."),
+        paths("trained", "ds"),
+    ),
+    Case(
+        ADAPT,
+        "--output_dir an existing folder it did not write, --overwrite",
+        adapt("--overwrite", out="foreign"),
+        paths("foreign"),
+    ),
     Case(ADAPT, "--output_dir an existing folder, no --overwrite", adapt(out="adapted"), paths("adapted")),
     Case(ADAPT, "a dataset with a NaN action frame", adapt(data="ds_nan", episodes="0,1")),
     Case(ADAPT, "a dataset with a 7-dim action (trained on 9)", adapt(data="ds_7dim", episodes="0")),
@@ -196,9 +288,19 @@ CASES = [
     Case(ADAPT, "an episode shorter than min_segment_length", adapt(data="ds_short", episodes="0,1")),
     Case(ADAPT, "--policy.switching an unknown rule", adapt("--policy.switching=sometimes")),
     Case(SEGMENT, "--output_dir equal to --dataset.root, --overwrite", segment("--overwrite", out="ds"), paths("ds")),
-    Case(SEGMENT, "--output_dir equal to --policy.path, --overwrite", segment("--overwrite", out="trained"), paths("trained")),
+    Case(
+        SEGMENT,
+        "--output_dir equal to --policy.path, --overwrite",
+        segment("--overwrite", out="trained"),
+        paths("trained"),
+    ),
     Case(SEGMENT, "--output_dir inside --dataset.root", segment(out="ds/segmented"), paths("ds")),
-    Case(SEGMENT, "--output_dir an existing folder it did not write, --overwrite", segment("--overwrite", out="foreign"), paths("foreign")),
+    Case(
+        SEGMENT,
+        "--output_dir an existing folder it did not write, --overwrite",
+        segment("--overwrite", out="foreign"),
+        paths("foreign"),
+    ),
     Case(SEGMENT, "--rule an unknown rule", segment("--rule", "magic")),
     Case(SEGMENT, "--episodes out of range", segment("--episodes", "9")),
     Case(SEGMENT, "--policy.path an ACT checkpoint", segment(policy="act")),
@@ -208,12 +310,25 @@ CASES = [
     Case(TRAIN, "a dataset without observation.environment_state", train("ds_no_env")),
     Case(EVALUATE, "a trained checkpoint that was never adapted", evaluate(policy="trained")),
     Case(EVALUATE, "a plan adapted on MBLS, --env.task_order=MKSH", evaluate(order="MKSH")),
-    Case(EVALUATE, "the same with --policy.allow_task_mismatch=true", evaluate("--policy.allow_task_mismatch=true", order="MKSH")),
+    Case(
+        EVALUATE,
+        "the same with --policy.allow_task_mismatch=true",
+        evaluate("--policy.allow_task_mismatch=true", order="MKSH"),
+    ),
     Case(EVALUATE, "--policy.path with a truncated model.safetensors", evaluate(policy="truncated_model")),
     Case(EVALUATE, "--env.task_order an unknown order", evaluate(order="XYZW")),
-    Case(EVALUATE, "none: a successful run, with videos (the default)",
-         lambda w: [str(BIN / EVALUATE), "--policy.path=adapted", *EVAL[:-1], "--env.task_order=MBLS",
-                    "--output_dir=eval_videos"], check=lambda w: describe_videos(w / "eval_videos")),  # fmt: skip
+    Case(
+        EVALUATE,
+        "none: a successful run, with videos (the default)",
+        lambda w: [
+            str(BIN / EVALUATE),
+            "--policy.path=adapted",
+            *EVAL[:-1],
+            "--env.task_order=MBLS",
+            "--output_dir=eval_videos",
+        ],
+        check=lambda w: describe_videos(w / "eval_videos"),
+    ),
 ]
 
 
@@ -246,11 +361,20 @@ def kill_nine_case(w: Path) -> Outcome:
     again = run(args, w)
     after = sorted(p.name for p in w.glob(".killed.*"))
     case = Case(ADAPT, "killed with SIGKILL while writing, then run again", lambda _: args)
-    notes = [f"after the kill: output {'present' if real else 'absent'}, scratch {left or 'none'}; "
-             f"after the second run: scratch {after or 'none'}, output {'present' if (w / 'killed').exists() else 'absent'}"]
+    notes = [
+        f"after the kill: output {'present' if real else 'absent'}, scratch {left or 'none'}; "
+        f"after the second run: scratch {after or 'none'}, output {'present' if (w / 'killed').exists() else 'absent'}"
+    ]
     last = [line for line in again.stderr.splitlines() if line.strip()]
-    return Outcome(case, again.returncode, last[-1] if last else "", "Traceback" in again.stderr, None,
-                   time.perf_counter() - began, notes)
+    return Outcome(
+        case,
+        again.returncode,
+        last[-1] if last else "",
+        "Traceback" in again.stderr,
+        None,
+        time.perf_counter() - began,
+        notes,
+    )
 
 
 EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception): ")
@@ -262,7 +386,7 @@ def what_it_says(result: subprocess.CompletedProcess) -> str:
     text = (result.stderr or "").replace("\r", "\n").replace("\x1b[A", "")
     lines = [line.strip() for line in text.splitlines() if line.strip()]
     if result.returncode == 0:
-        warned = [line[line.index("UserWarning"):] for line in lines if "UserWarning" in line]
+        warned = [line[line.index("UserWarning") :] for line in lines if "UserWarning" in line]
         out = [line for line in (result.stdout or "").splitlines() if line.strip()]
         return warned[-1] if warned else (out[-1] if out else "")
     raised = [line for line in lines if EXCEPTION_LINE.match(line)]
@@ -298,12 +422,15 @@ def write_report(outcomes: list[Outcome], out: Path, seconds: float) -> None:
     rows = []
     for o in outcomes:
         intact = "" if o.inputs_intact is None else ("yes" if o.inputs_intact else "**no**")
-        rows.append(f"| {o.case.tool} | {o.case.what} | {o.returncode} | {'yes' if o.traceback else 'no'} | {intact} | "
-                    f"{clip(o.last_line)}{' ' + ' '.join(o.notes) if o.notes else ''} |")  # fmt: skip
+        rows.append(
+            f"| {o.case.tool} | {o.case.what} | {o.returncode} | {'yes' if o.traceback else 'no'} | {intact} | "
+            f"{clip(o.last_line)}{' ' + ' '.join(o.notes) if o.notes else ''} |"
+        )
     ours = [o for o in outcomes if o.case.tool.startswith("lerobot-maseil")]
-    text = f"""# Reliability: bad inputs and what each gets
+    text = (
+        f"""# Reliability: bad inputs and what each gets
 
-Made by `{Path(sys.argv[0]).name}` (`make reliability`) on {time.strftime('%Y-%m-%d')}, {len(outcomes)} cases in {seconds / 60:.1f} min:
+Made by `{Path(sys.argv[0]).name}` (`make reliability`) on {time.strftime("%Y-%m-%d")}, {len(outcomes)} cases in {seconds / 60:.1f} min:
 every row is one real command run with the hub offline on a tiny kitchen dataset (2 human MBLS demos), a
 2-step trained and an adapted checkpoint, and broken copies of them. "exit" is the command's status,
 "traceback" whether Python printed one, "inputs intact" whether the folders the case could have hit are
@@ -317,7 +444,9 @@ their errors keep LeRobot's traceback, with our message as its last line.
 
 | tool | bad input | exit | traceback | inputs intact | what it says |
 |---|---|---|---|---|---|
-""" + "\n".join(rows) + """
+"""
+        + "\n".join(rows)
+        + """
 
 What the rules are, in one place each:
 - where an output may go: `lerobot_maseil/io_utils.py` (`claim_output_dir`: never equal to, inside or a parent
@@ -332,6 +461,7 @@ What the rules are, in one place each:
 Not covered by the plugin: a truncated `config.json` given to `lerobot-eval --policy.path` or `lerobot-train
 --config_path` fails in LeRobot's own config parser (a JSONDecodeError traceback) before any plugin code runs.
 """
+    )
     out.write_text(text)
 
 
@@ -352,7 +482,9 @@ def main(argv: list[str] | None = None) -> None:
         for case in CASES:
             outcomes.append(run_case(case, w))
             o = outcomes[-1]
-            print(f"[{o.returncode}] {case.tool}: {case.what} ({o.seconds:.1f} s) -> {clip(o.last_line, 160)}", flush=True)
+            print(
+                f"[{o.returncode}] {case.tool}: {case.what} ({o.seconds:.1f} s) -> {clip(o.last_line, 160)}", flush=True
+            )
         outcomes.append(kill_nine_case(w))
         print(f"[{outcomes[-1].returncode}] kill -9: {outcomes[-1].notes[0]}", flush=True)
     write_report(outcomes, args.out, time.perf_counter() - began)

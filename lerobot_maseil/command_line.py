@@ -29,6 +29,8 @@ def run_command(main: Callable[[list[str]], object], prog: str, argv: Sequence[s
         if debug:
             raise
         message = " ".join(str(e).split()) or type(e).__name__
-        print(f"{prog}: error: {message} ({type(e).__name__}; {DEBUG_FLAG} or {DEBUG_ENV}=1 shows the traceback)",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"{prog}: error: {message} ({type(e).__name__}; {DEBUG_FLAG} or {DEBUG_ENV}=1 shows the traceback)",
+            file=sys.stderr,
+        )
         raise SystemExit(1) from None

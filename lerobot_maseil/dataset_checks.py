@@ -24,8 +24,10 @@ def check_features(features: Mapping[str, dict], config, source: str) -> None:
     for key, attribute in POLICY_COLUMNS.items():
         trained = tuple(getattr(config, attribute).shape)
         if tuple(features[key]["shape"]) != trained:
-            raise ValueError(f"{source}: feature {key} has shape {tuple(features[key]['shape'])}, the policy was "
-                             f"trained on {trained}")  # fmt: skip
+            raise ValueError(
+                f"{source}: feature {key} has shape {tuple(features[key]['shape'])}, the policy was "
+                f"trained on {trained}"
+            )
 
 
 def check_finite(

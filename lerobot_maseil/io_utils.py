@@ -99,11 +99,15 @@ def claim_output_dir(
     if not overwrite:
         raise FileExistsError(f"{flag}={out} already exists; pass --overwrite (overwrite=True in Python) to replace it")
     if not out.is_dir() or out.is_symlink():
-        raise FileExistsError(f"{flag}={out} exists and is not a directory; --overwrite replaces only a previous "
-                              f"{kind} directory: remove it yourself or choose another path")  # fmt: skip
+        raise FileExistsError(
+            f"{flag}={out} exists and is not a directory; --overwrite replaces only a previous "
+            f"{kind} directory: remove it yourself or choose another path"
+        )
     found = output_kind(out)
     if found != kind and any(out.iterdir()):
-        what = f"a {found} written by lerobot-maseil" if found else f"not written by lerobot-maseil (no {OUTPUT_MARKER})"
+        what = (
+            f"a {found} written by lerobot-maseil" if found else f"not written by lerobot-maseil (no {OUTPUT_MARKER})"
+        )
         raise FileExistsError(
             f"{flag}={out} exists and is {what}; --overwrite replaces only a previous {kind} directory. "
             "Remove it yourself or choose another path"

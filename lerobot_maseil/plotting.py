@@ -29,10 +29,24 @@ def plot_run_length_belief(
     belief = np.exp(np.asarray(log_posterior, dtype=np.float64))  # (T, R)
     steps, runs = belief.shape
     rows = 2 if changepoint_prob is not None else 1
-    fig, axes = plt.subplots(rows, 1, figsize=(11, 4.2 if rows == 1 else 5.6), sharex=True, squeeze=False,
-                             gridspec_kw={"height_ratios": [3, 1][:rows]})
+    fig, axes = plt.subplots(
+        rows,
+        1,
+        figsize=(11, 4.2 if rows == 1 else 5.6),
+        sharex=True,
+        squeeze=False,
+        gridspec_kw={"height_ratios": [3, 1][:rows]},
+    )
     ax = axes[0, 0]
-    ax.imshow(belief.T, origin="lower", aspect="auto", cmap="Greys", vmin=0, vmax=1, extent=(-0.5, steps - 0.5, -0.5, runs - 0.5))
+    ax.imshow(
+        belief.T,
+        origin="lower",
+        aspect="auto",
+        cmap="Greys",
+        vmin=0,
+        vmax=1,
+        extent=(-0.5, steps - 0.5, -0.5, runs - 0.5),
+    )
     ax.plot(np.arange(steps), belief.argmax(1), color="tab:blue", lw=0.8, alpha=0.7, label="MAP run length")
     for i, t in enumerate(true_changepoints):
         ax.axvline(t, color="tab:green", lw=1.5, alpha=0.8, label="true boundary" if i == 0 else None)

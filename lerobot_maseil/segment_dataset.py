@@ -267,17 +267,22 @@ def segment_dataset(
         raise ValueError(f"plots: expected >= 0, got {plots}")
     if tolerance < 0:
         raise ValueError(f"tolerance: expected >= 0, got {tolerance}")
-    out = claim_output_dir(output_dir, OUTPUT_KIND, overwrite=overwrite,
-                           inputs={"--dataset.root": root, "--policy.path": policy_path})  # fmt: skip
+    out = claim_output_dir(
+        output_dir, OUTPUT_KIND, overwrite=overwrite, inputs={"--dataset.root": root, "--policy.path": policy_path}
+    )
     repo_id = repo_id or f"local/{root.name}"
     output_repo_id = output_repo_id or f"{repo_id}_segmented"
     began = time.perf_counter()
 
     policy, preprocessor, _ = load_checkpoint(policy_path, device=device)
     rule_params = configure_rule(
-        policy.config, rule, threshold=threshold, min_segment_length=min_segment_length, zeta=zeta,
+        policy.config,
+        rule,
+        threshold=threshold,
+        min_segment_length=min_segment_length,
+        zeta=zeta,
         k_segments=k_segments,
-    )  # fmt: skip
+    )
     source = _open_dataset(root, repo_id)
     _check_features(source, policy.config)
     n_total = source.meta.total_episodes
@@ -293,8 +298,12 @@ def segment_dataset(
         rows[e] = rows[e][np.argsort(frames["frame_index"].to_numpy()[rows[e]], kind="stable")]
     columns = {key: _column(frames, key) for key in REQUIRED_FEATURES}
     read = np.isin(episode_of_row, selected)  # the frames the E-step will see
-    check_finite({k: v[read] for k, v in columns.items()}, episode_of_row[read], frames["frame_index"].to_numpy()[read],
-                 f"dataset.root={root}")  # fmt: skip
+    check_finite(
+        {k: v[read] for k, v in columns.items()},
+        episode_of_row[read],
+        frames["frame_index"].to_numpy()[read],
+        f"dataset.root={root}",
+    )
     data = [{key: columns[key][rows[e]] for key in REQUIRED_FEATURES} for e in selected]
     has_truth = SUBTASK_BOUNDARY in frames.columns
 
@@ -406,8 +415,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--dataset.repo_id", dest="repo_id", default=None, help="default: local/<root name>")
     parser.add_argument("--output_dir", "--output-dir", dest="output_dir", required=True, type=Path)
     parser.add_argument("--output_repo_id", dest="output_repo_id", default=None, help="default: <repo_id>_segmented")
-    parser.add_argument("--rule", choices=SEGMENTATION_RULES, default=None,
-                        help="default: the checkpoint's segmentation_rule")  # fmt: skip
+    parser.add_argument(
+        "--rule", choices=SEGMENTATION_RULES, default=None, help="default: the checkpoint's segmentation_rule"
+    )
     parser.add_argument("--threshold", type=float, default=None, help="smoothed / filtered rule: changepoint_threshold")
     parser.add_argument("--min-segment-length", type=int, default=None)
     parser.add_argument("--zeta", type=int, default=None, help="map_drop rule: map_drop_zeta")
@@ -416,17 +426,34 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--plots", type=int, default=0, help="plot the first N episodes")
     parser.add_argument("--batch-size", type=int, default=8, help="episodes per E-step batch")
     parser.add_argument("--tolerance", type=int, default=DEFAULT_TOLERANCE, help="boundary match window, steps")
-    parser.add_argument("--end-margin", type=int, default=DEFAULT_END_MARGIN,
-                        help="drop the last true boundary when fewer frames follow it")  # fmt: skip
+    parser.add_argument(
+        "--end-margin",
+        type=int,
+        default=DEFAULT_END_MARGIN,
+        help="drop the last true boundary when fewer frames follow it",
+    )
     parser.add_argument("--device", default=None, help="default: the checkpoint's device")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     result = segment_dataset(
-        args.policy_path, args.dataset_root, args.output_dir, repo_id=args.repo_id, output_repo_id=args.output_repo_id,
-        rule=args.rule, threshold=args.threshold, min_segment_length=args.min_segment_length, zeta=args.zeta,
-        k_segments=args.k_segments, episodes=args.episodes, plots=args.plots, batch_size=args.batch_size,
-        tolerance=args.tolerance, end_margin=args.end_margin, overwrite=args.overwrite, device=args.device,
-    )  # fmt: skip
+        args.policy_path,
+        args.dataset_root,
+        args.output_dir,
+        repo_id=args.repo_id,
+        output_repo_id=args.output_repo_id,
+        rule=args.rule,
+        threshold=args.threshold,
+        min_segment_length=args.min_segment_length,
+        zeta=args.zeta,
+        k_segments=args.k_segments,
+        episodes=args.episodes,
+        plots=args.plots,
+        batch_size=args.batch_size,
+        tolerance=args.tolerance,
+        end_margin=args.end_margin,
+        overwrite=args.overwrite,
+        device=args.device,
+    )
     summary = result.summary
     line = f"wrote {result.output_dir} ({summary['n_episodes']} episodes, rule {summary['segmentation']['rule']}"
     if summary["ground_truth"]:

@@ -82,12 +82,16 @@ def switching_sinusoid_stream(
     return Stream(x.to(dtype), y.to(dtype), changepoints, segment_id)
 
 
-def changepoint_f1(model: moca.Moca, stream: Stream, tolerance: int = 3, min_segment_length: int = 5, threshold: float = 0.5) -> segmentation.BoundaryScore:
+def changepoint_f1(
+    model: moca.Moca, stream: Stream, tolerance: int = 3, min_segment_length: int = 5, threshold: float = 0.5
+) -> segmentation.BoundaryScore:
     """Boundary precision/recall/F1 of the smoothed rule on a stream, summed over its sequences."""
     _, smoothed = model.changepoint_posterior(stream.x, stream.y)
     found = segmentation.smoothed_changepoints(smoothed.changepoint_prob, threshold, min_segment_length)
     total = segmentation.BoundaryScore(0, 0, 0)
-    for predicted, true in zip(segmentation.changepoint_steps(found), segmentation.changepoint_steps(stream.changepoints)):
+    for predicted, true in zip(
+        segmentation.changepoint_steps(found), segmentation.changepoint_steps(stream.changepoints)
+    ):
         total = total + segmentation.boundary_score(predicted, true, tolerance)
     return total
 

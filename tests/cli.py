@@ -10,11 +10,19 @@ from pathlib import Path
 BIN = Path(sys.executable).parent  # the venv's console scripts (lerobot-train, lerobot-maseil-*, ...)
 # A MASEIL small enough for lerobot-train to take a few steps in seconds.
 TINY_POLICY = [
-    "--policy.type=maseil", "--policy.device=cpu", "--policy.push_to_hub=false", "--policy.chunk_size=32",
-    "--policy.max_run_length=16", "--policy.n_skills=3", "--policy.n_phi=8", "--policy.segmenter_hidden_dims=[16]",
-    "--policy.primitive_hidden_dims=[16]", "--policy.lstm_hidden_dim=16", "--policy.lstm_n_layers=1",
+    "--policy.type=maseil",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--policy.chunk_size=32",
+    "--policy.max_run_length=16",
+    "--policy.n_skills=3",
+    "--policy.n_phi=8",
+    "--policy.segmenter_hidden_dims=[16]",
+    "--policy.primitive_hidden_dims=[16]",
+    "--policy.lstm_hidden_dim=16",
+    "--policy.lstm_n_layers=1",
     "--policy.embedding_dim=4",
-]  # fmt: skip
+]
 
 
 def run_cli(args: list[str], cwd: Path, ok: bool = True, timeout: int = 300) -> subprocess.CompletedProcess:
@@ -35,6 +43,18 @@ def run_cli(args: list[str], cwd: Path, ok: bool = True, timeout: int = 300) -> 
 def convert_tiny_kitchen(tmp_path: Path, demos_path: Path) -> Path:
     """Convert 2 MBLS human episodes with the real converter CLI; returns the dataset root."""
     data = tmp_path / "kitchen_ds"
-    run_cli([str(BIN / "lerobot-maseil-kitchen-convert"), "--out", str(data), "--demos", str(demos_path),
-             "--orders", "MBLS", "--max-episodes-per-order", "2"], tmp_path)  # fmt: skip
+    run_cli(
+        [
+            str(BIN / "lerobot-maseil-kitchen-convert"),
+            "--out",
+            str(data),
+            "--demos",
+            str(demos_path),
+            "--orders",
+            "MBLS",
+            "--max-episodes-per-order",
+            "2",
+        ],
+        tmp_path,
+    )
     return data

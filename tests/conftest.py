@@ -51,4 +51,7 @@ def pytest_unconfigure(config):
     if skipped:
         config.get_terminal_writer().line(
             f"{skipped} tests skipped: {NO_DEMOS} {default_demos_path()} (set MASEIL_KITCHEN_DEMOS); they train, adapt "
-            "and evaluate on the real demos", yellow=True, bold=True)
+            "and evaluate on the real demos",
+            yellow=True,
+            bold=True,
+        )

@@ -18,8 +18,10 @@ def test_an_error_is_one_line_and_status_1_and_debug_raises(capsys, monkeypatch)
         run_command(main, "tool", ["--a=1"])
     assert exit_.value.code == 1
     err = capsys.readouterr().err
-    assert err == ("tool: error: --dataset.root=x: not a LeRobotDataset (no meta/info.json) (FileNotFoundError; "
-                   "--debug or LEROBOT_MASEIL_DEBUG=1 shows the traceback)\n")  # fmt: skip
+    assert err == (
+        "tool: error: --dataset.root=x: not a LeRobotDataset (no meta/info.json) (FileNotFoundError; "
+        "--debug or LEROBOT_MASEIL_DEBUG=1 shows the traceback)\n"
+    )
     with pytest.raises(FileNotFoundError):
         run_command(main, "tool", ["--a=1", "--debug"])
     monkeypatch.setenv("LEROBOT_MASEIL_DEBUG", "1")
@@ -33,7 +35,10 @@ def test_an_error_is_one_line_and_status_1_and_debug_raises(capsys, monkeypatch)
 @pytest.mark.parametrize(
     "script, args",
     [
-        ("lerobot-maseil-adapt", ["--policy.path={tmp}/none", "--dataset.root={tmp}", "--episodes=0", "--output_dir={tmp}/o"]),
+        (
+            "lerobot-maseil-adapt",
+            ["--policy.path={tmp}/none", "--dataset.root={tmp}", "--episodes=0", "--output_dir={tmp}/o"],
+        ),
         ("lerobot-maseil-segment", ["--policy.path={tmp}/none", "--dataset.root={tmp}", "--output_dir={tmp}/o"]),
         ("lerobot-maseil-kitchen-convert", ["--out", "{tmp}", "--demos", "{tmp}", "--overwrite"]),
     ],

@@ -18,8 +18,11 @@ def test_check_finite_names_the_first_bad_frame_and_counts_the_rest():
     values[4, 1], values[5, 0] = np.inf, np.nan
     episode, frame = np.array([0, 0, 0, 2, 2, 2]), np.array([0, 1, 2, 0, 1, 2])
     check_finite({"x": values[:4]}, episode[:4], frame[:4], "here")
-    with pytest.raises(ValueError, match=r"here: column 'x' is NaN or inf at episode 2, frame 1 \(entries \[1\]\); "
-                                         r"2 such frame\(s\) in episode\(s\) \[2\]"):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=r"here: column 'x' is NaN or inf at episode 2, frame 1 \(entries \[1\]\); "
+        r"2 such frame\(s\) in episode\(s\) \[2\]",
+    ):
         check_finite({"x": values}, episode, frame, "here")
 
 
@@ -34,17 +37,35 @@ def bad_dataset(tmp_path_factory):
     from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, make_maseil_pre_post_processors
 
     rng = np.random.default_rng(0)
-    episodes = [KitchenEpisode(rng.normal(0, 0.1, (40, 30)).astype(np.float32), rng.uniform(-1, 1, (40, 9)).astype(np.float32),
-                               ("microwave", "kettle"), "scripted") for _ in range(3)]  # fmt: skip
+    episodes = [
+        KitchenEpisode(
+            rng.normal(0, 0.1, (40, 30)).astype(np.float32),
+            rng.uniform(-1, 1, (40, 9)).astype(np.float32),
+            ("microwave", "kettle"),
+            "scripted",
+        )
+        for _ in range(3)
+    ]
     episodes[1].actions[7, 2] = np.nan
     base = tmp_path_factory.mktemp("nan")
     root = write_kitchen_dataset(episodes, base / "ds", "local/ds", progress=False)
     meta = LeRobotDatasetMetadata("local/ds", root=root)
     features = dataset_to_policy_features(meta.features)
-    config = MaseilConfig(input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE)},
-                          output_features={ACTION: features[ACTION]}, device="cpu", chunk_size=16, max_run_length=8,
-                          n_skills=2, n_phi=4, segmenter_hidden_dims=[8], primitive_hidden_dims=[8], lstm_hidden_dim=8,
-                          lstm_n_layers=1, embedding_dim=4, min_segment_length=4)  # fmt: skip
+    config = MaseilConfig(
+        input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE)},
+        output_features={ACTION: features[ACTION]},
+        device="cpu",
+        chunk_size=16,
+        max_run_length=8,
+        n_skills=2,
+        n_phi=4,
+        segmenter_hidden_dims=[8],
+        primitive_hidden_dims=[8],
+        lstm_hidden_dim=8,
+        lstm_n_layers=1,
+        embedding_dim=4,
+        min_segment_length=4,
+    )
     torch.manual_seed(0)
     checkpoint = base / "trained"
     MaseilPolicy(config).save_pretrained(checkpoint)
@@ -59,8 +80,13 @@ def test_adapt_and_segment_name_the_bad_frame_before_any_work(bad_dataset, tmp_p
     from lerobot_maseil.segment_dataset import segment_dataset
 
     root, checkpoint = bad_dataset
-    with pytest.raises(ValueError, match=f"--dataset.root={root}: {BAD}".replace("(", r"\(").replace(")", r"\)")
-                       .replace("[", r"\[").replace("]", r"\]")):  # fmt: skip
+    with pytest.raises(
+        ValueError,
+        match=f"--dataset.root={root}: {BAD}".replace("(", r"\(")
+        .replace(")", r"\)")
+        .replace("[", r"\[")
+        .replace("]", r"\]"),
+    ):
         adapt_checkpoint(checkpoint, root, [0, 1], tmp_path / "a")
     adapt_checkpoint(checkpoint, root, [0, 2], tmp_path / "a")  # the clean episodes adapt
     with pytest.raises(ValueError, match=r"column 'action' is NaN or inf at episode 1, frame 7"):
@@ -73,9 +99,21 @@ def test_adapt_and_segment_name_the_bad_frame_before_any_work(bad_dataset, tmp_p
 @pytest.mark.slow
 def test_lerobot_train_stops_before_the_first_step_naming_the_bad_frame(bad_dataset, tmp_path):
     root, _ = bad_dataset
-    result = run_cli([str(BIN / "lerobot-train"), "--dataset.repo_id=local/ds", f"--dataset.root={root}", *TINY_POLICY,
-                      "--steps=1", "--batch_size=2", "--num_workers=0", "--wandb.enable=false",
-                      f"--output_dir={tmp_path / 'train'}"], tmp_path, ok=False)  # fmt: skip
+    result = run_cli(
+        [
+            str(BIN / "lerobot-train"),
+            "--dataset.repo_id=local/ds",
+            f"--dataset.root={root}",
+            *TINY_POLICY,
+            "--steps=1",
+            "--batch_size=2",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            f"--output_dir={tmp_path / 'train'}",
+        ],
+        tmp_path,
+        ok=False,
+    )
     assert result.returncode != 0
     assert f"training dataset {root}: {BAD}" in result.stderr
     assert "step:1 " not in result.stdout + result.stderr

@@ -59,14 +59,18 @@ def test_an_output_may_not_be_an_input_contain_one_or_lie_inside_one(tmp_path):
     source = tmp_path / "data" / "ds"
     source.mkdir(parents=True)
     (source / "episode.npz").write_text("x")
-    for out, word in ((source, "is the input"), (tmp_path / "data", "contains the input"),
-                      (source / "sub", "lies inside the input")):  # fmt: skip
+    for out, word in (
+        (source, "is the input"),
+        (tmp_path / "data", "contains the input"),
+        (source / "sub", "lies inside the input"),
+    ):
         with pytest.raises(ValueError, match=f"--out={out} {word} --demos={source}"):
             claim_output_dir(out, "kitchen dataset", overwrite=True, inputs={"--demos": source}, flag="--out")
     # a path that does not exist (a hub id, say) cannot be hit
-    assert claim_output_dir(tmp_path / "new", "k", overwrite=False, inputs={"--policy.path": "user/repo"}) == (
-        tmp_path / "new"
-    ).resolve()
+    assert (
+        claim_output_dir(tmp_path / "new", "k", overwrite=False, inputs={"--policy.path": "user/repo"})
+        == (tmp_path / "new").resolve()
+    )
     assert (source / "episode.npz").read_text() == "x"
 
 
@@ -102,8 +106,12 @@ def test_scratch_left_by_a_killed_run_is_removed_by_the_next_run_on_the_same_tar
     gone = subprocess.Popen(["true"])
     gone.wait()  # a process id that no longer runs
     target = tmp_path / "out"
-    stale = [tmp_path / f".out.tmp-{gone.pid}-0123abcd", tmp_path / ".out.tmp-deadbeef",  # today's and older names
-             tmp_path / f".out.old-{gone.pid}-89abcdef", tmp_path / f".out.subset-{gone.pid}-00000000"]  # fmt: skip
+    stale = [
+        tmp_path / f".out.tmp-{gone.pid}-0123abcd",
+        tmp_path / ".out.tmp-deadbeef",  # today's and older names
+        tmp_path / f".out.old-{gone.pid}-89abcdef",
+        tmp_path / f".out.subset-{gone.pid}-00000000",
+    ]
     live = tmp_path / f".out.tmp-{os.getppid()}-fedcba98"  # a run still going (our parent is alive)
     other = tmp_path / f".other.tmp-{gone.pid}-0123abcd"  # another target's
     for path in (*stale, live, other):

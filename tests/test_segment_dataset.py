@@ -27,8 +27,18 @@ from tests.conftest import require_demos
 pytestmark = pytest.mark.slow
 BIN = Path(sys.executable).parent
 REPO_ID = "local/kitchen3"
-ORIGINAL_COLUMNS = [OBS_STATE, OBS_ENV_STATE, ACTION, "subtask_index", "subtask_boundary", "timestamp",
-                    "frame_index", "episode_index", "index", "task_index"]  # fmt: skip
+ORIGINAL_COLUMNS = [
+    OBS_STATE,
+    OBS_ENV_STATE,
+    ACTION,
+    "subtask_index",
+    "subtask_boundary",
+    "timestamp",
+    "frame_index",
+    "episode_index",
+    "index",
+    "task_index",
+]
 NEW_COLUMNS = ["segment_index", "segment_boundary", "skill_index", "changepoint_prob"]
 
 
@@ -55,13 +65,24 @@ def checkpoint(dataset, tmp_path_factory):
 
     meta = LeRobotDatasetMetadata(REPO_ID, root=dataset)
     config = MaseilConfig(
-        input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (9,)),
-                        OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (51,))},
+        input_features={
+            OBS_STATE: PolicyFeature(FeatureType.STATE, (9,)),
+            OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (51,)),
+        },
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, (9,))},
-        device="cpu", chunk_size=32, max_run_length=80, n_skills=3, n_phi=8, segmenter_hidden_dims=[16],
-        primitive_hidden_dims=[16], lstm_hidden_dim=16, lstm_n_layers=1, embedding_dim=4, k_segments=4,
+        device="cpu",
+        chunk_size=32,
+        max_run_length=80,
+        n_skills=3,
+        n_phi=8,
+        segmenter_hidden_dims=[16],
+        primitive_hidden_dims=[16],
+        lstm_hidden_dim=16,
+        lstm_n_layers=1,
+        embedding_dim=4,
+        k_segments=4,
         changepoint_threshold=0.3,
-    )  # fmt: skip
+    )
     torch.manual_seed(0)
     policy = MaseilPolicy(config)
     out = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
@@ -163,13 +184,13 @@ def test_segment_dataset_writes_a_consistent_new_dataset(dataset, checkpoint, tm
 
 
 def test_batched_padded_episodes_match_one_at_a_time(dataset, checkpoint):
+    from lerobot_maseil.policy.checkpoint import load_checkpoint
     from lerobot_maseil.segment_dataset import (
         _column,
         _read_frames,
         configure_rule,
         segment_episodes,
     )
-    from lerobot_maseil.policy.checkpoint import load_checkpoint
 
     policy, pre, _ = load_checkpoint(checkpoint)
     configure_rule(policy.config, "smoothed")
@@ -195,11 +216,27 @@ def test_console_script_k_segments_on_chosen_episodes(dataset, checkpoint, tmp_p
     out = tmp_path / "seg_k"
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_LEROBOT_HOME": str(tmp_path / "hf"), "OMP_NUM_THREADS": "1"}
     result = subprocess.run(
-        [str(BIN / "lerobot-maseil-segment"), f"--policy.path={checkpoint}", f"--dataset.root={dataset}",
-         f"--dataset.repo_id={REPO_ID}", f"--output_dir={out}", "--rule", "k_segments", "--k", "4",
-         "--episodes", "0", "2", "--plots", "1"],
-        env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        [
+            str(BIN / "lerobot-maseil-segment"),
+            f"--policy.path={checkpoint}",
+            f"--dataset.root={dataset}",
+            f"--dataset.repo_id={REPO_ID}",
+            f"--output_dir={out}",
+            "--rule",
+            "k_segments",
+            "--k",
+            "4",
+            "--episodes",
+            "0",
+            "2",
+            "--plots",
+            "1",
+        ],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr[-4000:]
     assert "boundary P/R/F1 (+-10)" in result.stdout and "segmenting episodes" in result.stderr  # tqdm bar
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -217,7 +254,11 @@ def test_console_script_k_segments_on_chosen_episodes(dataset, checkpoint, tmp_p
         np.testing.assert_array_equal(np.stack(x[ACTION].to_numpy()), np.stack(y[ACTION].to_numpy()))
     summary = json.loads((out / "segmentation" / "summary.json").read_text())
     assert [e["source_episode_index"] for e in summary["episodes"]] == [0, 2]
-    assert summary["segmentation"] == {"rule": "k_segments", "k_segments": 4, "min_segment_length": 15}  # config default
+    assert summary["segmentation"] == {
+        "rule": "k_segments",
+        "k_segments": 4,
+        "min_segment_length": 15,
+    }  # config default
     assert len(list((out / "segmentation" / "plots").glob("*.png"))) == 1
 
 
@@ -242,8 +283,10 @@ def test_clear_errors(dataset, checkpoint, tmp_path):
 
     # A dataset without observation.environment_state.
     lacking = tmp_path / "lacking"
-    features = {OBS_STATE: {"dtype": "float32", "shape": (9,), "names": None},
-                ACTION: {"dtype": "float32", "shape": (9,), "names": None}}  # fmt: skip
+    features = {
+        OBS_STATE: {"dtype": "float32", "shape": (9,), "names": None},
+        ACTION: {"dtype": "float32", "shape": (9,), "names": None},
+    }
     ds = LeRobotDataset.create(repo_id="local/lacking", fps=10, features=features, root=lacking, use_videos=False)
     for _ in range(3):
         ds.add_frame({OBS_STATE: np.zeros(9, np.float32), ACTION: np.zeros(9, np.float32), "task": "t"})

@@ -58,7 +58,9 @@ class GoalBCConfig(PreTrainedConfig):
         if self.loss not in BC_LOSSES:
             raise ValueError(f"loss: expected one of {BC_LOSSES}, got {self.loss!r}")
         if not self.min_log_std < self.max_log_std:
-            raise ValueError(f"min_log_std, max_log_std: expected min < max, got {self.min_log_std}, {self.max_log_std}")
+            raise ValueError(
+                f"min_log_std, max_log_std: expected min < max, got {self.min_log_std}, {self.max_log_std}"
+            )
         if not self.normalization_eps > 0:
             raise ValueError(f"normalization_eps: expected > 0, got {self.normalization_eps}")
         if not self.optimizer_lr > 0:

@@ -5,10 +5,9 @@ from __future__ import annotations
 import math
 
 import torch
-from torch import Tensor
-
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from torch import Tensor
 
 from lerobot_maseil.baselines.configuration_goal_bc import GoalBCConfig
 from lerobot_maseil.networks import mlp

@@ -72,7 +72,10 @@ def _build(compiler: str) -> Path:
     os.close(fd)
     obj = partial[: -len(".tmp")] + ".o"
     try:
-        for command in ([compiler, *_COMPILE_FLAGS, str(_SOURCE), "-o", obj], [compiler, obj, *_LINK_FLAGS, "-o", partial]):
+        for command in (
+            [compiler, *_COMPILE_FLAGS, str(_SOURCE), "-o", obj],
+            [compiler, obj, *_LINK_FLAGS, "-o", partial],
+        ):
             proc = subprocess.run(command, capture_output=True, text=True)
             if proc.returncode != 0:
                 raise RuntimeError(f"{' '.join(command)} failed:\n{proc.stderr[-2000:]}")
@@ -215,9 +218,18 @@ def lattice_log_predictive(psi: Tensor, residual: Tensor, levels: int, runs: int
     def run(lo: int, hi: int) -> float:
         min_var = ctypes.c_double()
         status = lib.maseil_lattice_log_predictive(
-            _address(psi, lo * steps * n_phi), _address(residual, lo * steps * n_y), _address(ll, lo * steps * runs),
-            hi - lo, steps, n_phi, n_y, levels, runs, log_norm, ctypes.byref(min_var),
-        )  # fmt: skip
+            _address(psi, lo * steps * n_phi),
+            _address(residual, lo * steps * n_y),
+            _address(ll, lo * steps * runs),
+            hi - lo,
+            steps,
+            n_phi,
+            n_y,
+            levels,
+            runs,
+            log_norm,
+            ctypes.byref(min_var),
+        )
         if status != 0:
             raise MemoryError("compiled lattice: no memory for one sequence's (T, n_phi + n_y) state")
         return min_var.value
@@ -249,10 +261,19 @@ class _Filter(torch.autograd.Function):
         def run(lo: int, hi: int) -> None:
             row, cell = lo * steps * runs, lo * steps
             lib.maseil_run_length_filter(
-                _address(ll, row), _address(log_hazard64, lo), _address(log_stay64, lo), _address(mask_bytes, cell),
-                _address(nll, cell), _address(log_belief, row), _address(log_posterior, row),
-                hi - lo, steps, runs, log_zero, exp_floor,
-            )  # fmt: skip
+                _address(ll, row),
+                _address(log_hazard64, lo),
+                _address(log_stay64, lo),
+                _address(mask_bytes, cell),
+                _address(nll, cell),
+                _address(log_belief, row),
+                _address(log_posterior, row),
+                hi - lo,
+                steps,
+                runs,
+                log_zero,
+                exp_floor,
+            )
 
         _over_batch(batch, run)
         ctx.save_for_backward(log_posterior)
@@ -274,11 +295,19 @@ class _Filter(torch.autograd.Function):
         def run(lo: int, hi: int) -> None:
             row, cell = lo * steps * runs, lo * steps
             lib.maseil_run_length_filter_backward(
-                _address(log_posterior, row), _address(ctx.mask_bytes, cell), _address(grads[0], cell),
-                _address(grads[1], row), _address(grads[2], row), _address(grad_ll, row),
-                _address(grad_hazard, lo), _address(grad_stay, lo), _address(scratch, lo * 2 * runs),
-                hi - lo, steps, runs,
-            )  # fmt: skip
+                _address(log_posterior, row),
+                _address(ctx.mask_bytes, cell),
+                _address(grads[0], cell),
+                _address(grads[1], row),
+                _address(grads[2], row),
+                _address(grad_ll, row),
+                _address(grad_hazard, lo),
+                _address(grad_stay, lo),
+                _address(scratch, lo * 2 * runs),
+                hi - lo,
+                steps,
+                runs,
+            )
 
         _over_batch(batch, run)
         grad_hazard, grad_stay = (g.reshape(ctx.hazard_shape).to(ctx.dtype) for g in (grad_hazard, grad_stay))
@@ -286,7 +315,12 @@ class _Filter(torch.autograd.Function):
 
 
 def run_length_smoother(
-    log_predictive: Tensor, log_posterior: Tensor, log_hazard: Tensor, log_stay: Tensor, mask: Tensor | None, exp_floor: float
+    log_predictive: Tensor,
+    log_posterior: Tensor,
+    log_hazard: Tensor,
+    log_stay: Tensor,
+    mask: Tensor | None,
+    exp_floor: float,
 ) -> tuple[Tensor, Tensor]:
     """(log_marginal (B, T, R), changepoint_prob (B, T)) in float64, as moca.run_length_smoother (no autograd)."""
     lib = _loaded()
@@ -294,15 +328,28 @@ def run_length_smoother(
     batch, steps, runs = ll.shape
     log_hazard, log_stay = _float64(log_hazard.reshape(batch)), _float64(log_stay.reshape(batch))
     mask_bytes = _mask_bytes(mask)
-    log_marginal, changepoint_prob, beta = torch.empty_like(ll), ll.new_empty(batch, steps), ll.new_empty(batch, 2 * runs)
+    log_marginal, changepoint_prob, beta = (
+        torch.empty_like(ll),
+        ll.new_empty(batch, steps),
+        ll.new_empty(batch, 2 * runs),
+    )
 
     def run(lo: int, hi: int) -> None:
         row, cell = lo * steps * runs, lo * steps
         lib.maseil_run_length_smoother(
-            _address(ll, row), _address(log_posterior, row), _address(log_hazard, lo), _address(log_stay, lo),
-            _address(mask_bytes, cell), _address(log_marginal, row), _address(changepoint_prob, cell),
-            _address(beta, lo * 2 * runs), hi - lo, steps, runs, exp_floor,
-        )  # fmt: skip
+            _address(ll, row),
+            _address(log_posterior, row),
+            _address(log_hazard, lo),
+            _address(log_stay, lo),
+            _address(mask_bytes, cell),
+            _address(log_marginal, row),
+            _address(changepoint_prob, cell),
+            _address(beta, lo * 2 * runs),
+            hi - lo,
+            steps,
+            runs,
+            exp_floor,
+        )
 
     _over_batch(batch, run)
     return log_marginal, changepoint_prob

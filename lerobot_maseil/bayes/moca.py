@@ -138,7 +138,9 @@ def _recursive_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_r
     return torch.where(reachable, ll, torch.zeros((), dtype=ll.dtype))
 
 
-def _blocked_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, block: int) -> Tensor | None:
+def _blocked_log_predictive(
+    prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, block: int
+) -> Tensor | None:
     """Blocked form, time index: out[b, t, r] = log p(y_t | x_t, the r points before t), (B, T, R)."""
     batch, steps, n_phi = phi.shape
     n_y = y.shape[-1]
@@ -196,7 +198,9 @@ def _blocked_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run
         ll_blk = log_norm - 0.5 * (innovation_t.square() / prior.noise_var[:, None]).sum(-2) - n_y * diag.log()
         out.append(ll_blk[:, gather_hyp, gather_step])  # (B, C, R)
         # Rank-C update of the hypotheses that live on into the next block (the last R-1 of H).
-        gain_t = (cov_phi @ chol_inv.transpose(-1, -2))[:, n_hyp - carried :]  # V^T = P Phi^T L^{-T}, (B, R-1, n_phi, C)
+        gain_t = (cov_phi @ chol_inv.transpose(-1, -2))[
+            :, n_hyp - carried :
+        ]  # V^T = P Phi^T L^{-T}, (B, R-1, n_phi, C)
         kept_old = max(carried - block, 0)
         start_cov = torch.cat([cov[:, carried - kept_old :], prior.cov.expand(batch, carried - kept_old, -1, -1)], 1)
         start_mean_t = torch.cat(
@@ -215,7 +219,9 @@ def _blocked_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run
 _LATTICE_FLOAT32_MAX_PRIOR_VAR = 1e3
 
 
-def _lattice_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, _block: int) -> Tensor | None:
+def _lattice_log_predictive(
+    prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, _block: int
+) -> Tensor | None:
     """Lattice form, time index: out[b, t, r] = log p(y_t | x_t, the r points before t), (B, T, R)."""
     steps, n_y = phi.shape[1], y.shape[-1]
     psi = phi @ prior.cov_cholesky  # whitened features, (B, T, n_phi)
@@ -321,7 +327,12 @@ def _lattice_levels(
     for r in range(1, levels):
         f_inner, g_inner, var_f_inner, var_g_inner, delta, gain_f, gain_g = _lattice_inner(below, psi, r, scratch)
         if keep_states or spare is None:
-            out = (torch.empty_like(f_inner), torch.empty_like(g_inner), torch.empty_like(delta), torch.empty_like(delta))
+            out = (
+                torch.empty_like(f_inner),
+                torch.empty_like(g_inner),
+                torch.empty_like(delta),
+                torch.empty_like(delta),
+            )
         else:
             out = tuple(x[:, : steps - r] for x in spare)  # level r - 2's buffers, no longer read
         fwd, bwd, var_fwd, var_bwd = out
@@ -349,11 +360,15 @@ def _lattice_inner(
     steps, n_phi = psi.shape[1], psi.shape[-1]
     f_inner, g_inner = fwd[:, 1 : steps - r + 1], bwd[:, : steps - r]  # (B, T - r, D)
     var_f_inner, var_g_inner = var_fwd[:, 1 : steps - r + 1], var_bwd[:, : steps - r]  # (B, T - r)
-    delta = torch.mul(f_inner[..., :n_phi], psi[:, : steps - r], out=scratch[:, : steps - r]).sum(-1)  # <f(a+1, b), y_a>
+    delta = torch.mul(f_inner[..., :n_phi], psi[:, : steps - r], out=scratch[:, : steps - r]).sum(
+        -1
+    )  # <f(a+1, b), y_a>
     return f_inner, g_inner, var_f_inner, var_g_inner, delta, delta / var_g_inner, delta / var_f_inner
 
 
-def _banded_log_predictive(prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, _block: int) -> Tensor | None:
+def _banded_log_predictive(
+    prior: alpaca.Prior, phi: Tensor, y: Tensor, max_run_length: int, _block: int
+) -> Tensor | None:
     window = _segment_chain_rule(prior, phi, y, max_run_length)
     return None if window is None else window_to_time(window)
 
@@ -445,7 +460,6 @@ def _finite_logsumexp(x: Tensor) -> Tensor:
     return shift + (x - shift).clamp(min=-_EXP_FLOOR).exp().sum(-1, keepdim=True).log()
 
 
-
 def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask: Tensor | None = None) -> FilterOutput:
     """Filter the run-length belief through a sequence, from b_1 = delta(r = 0).
 
@@ -460,7 +474,9 @@ def run_length_filter(log_predictive: Tensor, hazard_logit: Tensor | float, mask
     mask = check_prefix_mask("mask", mask, (batch, steps))
     log_hazard, log_stay = _hazard_logs(hazard_logit, batch, log_predictive)
     if _native.serves(log_predictive, log_hazard, differentiable=True):
-        return FilterOutput(*_native.run_length_filter(log_predictive, log_hazard, log_stay, mask, LOG_ZERO, _EXP_FLOOR))
+        return FilterOutput(
+            *_native.run_length_filter(log_predictive, log_hazard, log_stay, mask, LOG_ZERO, _EXP_FLOOR)
+        )
     log_belief = torch.full((batch, runs), LOG_ZERO, dtype=log_predictive.dtype, device=log_predictive.device)
     log_belief[:, 0] = 0.0
     log_evidences, beliefs, posteriors = [], [], []
@@ -505,7 +521,9 @@ def run_length_smoother(
     mask = check_prefix_mask("mask", mask, (batch, steps))
     log_hazard, log_stay = _hazard_logs(hazard_logit, batch, log_predictive)
     if _native.serves(log_predictive, filtered.log_posterior, log_hazard):
-        outputs = _native.run_length_smoother(log_predictive, filtered.log_posterior, log_hazard, log_stay, mask, _EXP_FLOOR)
+        outputs = _native.run_length_smoother(
+            log_predictive, filtered.log_posterior, log_hazard, log_stay, mask, _EXP_FLOOR
+        )
         return SmootherOutput(*(x.to(log_predictive.dtype) for x in outputs))
     log_beta = torch.zeros(batch, runs, dtype=log_predictive.dtype, device=log_predictive.device)
     betas = [log_beta]
@@ -566,7 +584,9 @@ class Moca(nn.Module):
         return run_length_filter(self.log_predictive(x, y, mask), self.hazard_logit, mask)
 
     @torch.no_grad()
-    def changepoint_posterior(self, x: Tensor, y: Tensor, mask: Tensor | None = None) -> tuple[FilterOutput, SmootherOutput]:
+    def changepoint_posterior(
+        self, x: Tensor, y: Tensor, mask: Tensor | None = None
+    ) -> tuple[FilterOutput, SmootherOutput]:
         """Filter and smooth without gradients (segmentation is offline)."""
         ll = self.log_predictive(x, y, mask)
         filtered = run_length_filter(ll, self.hazard_logit, mask)

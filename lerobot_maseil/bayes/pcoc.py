@@ -114,11 +114,19 @@ def update(stats: PcocStats, noise_var: Tensor, phi: Tensor, labels: Tensor) -> 
     n_classes, dim = _check(stats, noise_var, phi)
     if phi.ndim != 2:
         raise ValueError(f"phi: expected (N, {dim}), got {tuple(phi.shape)}")
-    if not isinstance(labels, Tensor) or labels.dtype not in (torch.int32, torch.int64) or labels.shape != phi.shape[:1]:
+    if (
+        not isinstance(labels, Tensor)
+        or labels.dtype not in (torch.int32, torch.int64)
+        or labels.shape != phi.shape[:1]
+    ):
         raise ValueError(f"labels: expected an int tensor of shape ({phi.shape[0]},), got {labels!r:.80}")
     if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) >= n_classes):
-        raise ValueError(f"labels: expected class ids in [0, {n_classes}), got range [{int(labels.min())}, {int(labels.max())}]")
-    counts = torch.zeros(n_classes, dtype=phi.dtype, device=phi.device).index_add_(0, labels, torch.ones_like(phi[:, 0]))
+        raise ValueError(
+            f"labels: expected class ids in [0, {n_classes}), got range [{int(labels.min())}, {int(labels.max())}]"
+        )
+    counts = torch.zeros(n_classes, dtype=phi.dtype, device=phi.device).index_add_(
+        0, labels, torch.ones_like(phi[:, 0])
+    )
     sums = torch.zeros(n_classes, dim, dtype=phi.dtype, device=phi.device).index_add_(0, labels, phi)
     return PcocStats(
         stats.precision + counts[:, None] / noise_var,

@@ -201,7 +201,9 @@ def split_long_segments(changepoints: Tensor, max_length: int, mask: Tensor | No
     n = ceil(L / max_length) pieces, one at each offset p where floor(p n / L) steps up.
     """
     if changepoints.dtype != torch.bool or changepoints.ndim != 2:
-        raise ValueError(f"changepoints: expected a bool (B, T) tensor, got {changepoints.dtype} {tuple(changepoints.shape)}")
+        raise ValueError(
+            f"changepoints: expected a bool (B, T) tensor, got {changepoints.dtype} {tuple(changepoints.shape)}"
+        )
     if not isinstance(max_length, int) or max_length < 1:
         raise ValueError(f"max_length: expected an integer >= 1, got {max_length!r}")
     mask = check_prefix_mask("mask", mask, changepoints.shape)
@@ -245,8 +247,10 @@ def align_to_reference(reference: Tensor, sequences: Tensor, lengths: Tensor) ->
     check_tensor("reference", reference, shape=(None, None))
     check_tensor("sequences", sequences, shape=(None, None, reference.shape[-1]))
     if reference.ndim != 2 or sequences.ndim != 3:
-        raise ValueError(f"reference, sequences: expected (T0, D) and (B, T, D), got {tuple(reference.shape)}, "
-                         f"{tuple(sequences.shape)}")  # fmt: skip
+        raise ValueError(
+            f"reference, sequences: expected (T0, D) and (B, T, D), got {tuple(reference.shape)}, "
+            f"{tuple(sequences.shape)}"
+        )
     batch, steps, _ = sequences.shape
     lengths = torch.as_tensor(lengths, device=sequences.device).long()
     if lengths.shape != (batch,) or bool((lengths < 1).any()) or bool((lengths > steps).any()):

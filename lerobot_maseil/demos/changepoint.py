@@ -76,7 +76,9 @@ def run(out: Path, iterations: int = 300, seed: int = 0) -> dict:
         nll_first_10=round(sum(trained.losses[:10]) / 10, 3),
         nll_last_10=round(sum(trained.losses[-10:]) / 10, 3),
     )
-    print(f"sinusoids, meta-trained ({iterations} iterations, {seconds:.0f} s): F1 {report['sinusoids_meta_trained']['f1']:.3f}")
+    print(
+        f"sinusoids, meta-trained ({iterations} iterations, {seconds:.0f} s): F1 {report['sinusoids_meta_trained']['f1']:.3f}"
+    )
     write_json_atomic(out / "report.json", report)
     print(f"wrote {out / 'report.json'} and plots in {out}")
     return report

@@ -80,19 +80,30 @@ def relative_paths(value, root: Path):
     if isinstance(value, str):
         for base in {str(Path(root)) + os.sep, str(Path(root).resolve()) + os.sep}:  # as given, and resolved
             if value.startswith(base):
-                return value[len(base):]
+                return value[len(base) :]
     return value
 
 
-def run_adapt(stage: Path, checkpoint: str, dataset: str, n_demos: int, threads: int,
-              extra_args: Sequence[str] = ()) -> dict:  # fmt: skip
+def run_adapt(
+    stage: Path, checkpoint: str, dataset: str, n_demos: int, threads: int, extra_args: Sequence[str] = ()
+) -> dict:
     """`lerobot-maseil-adapt` on the first `n_demos` episodes of `dataset` into `stage/checkpoint`: its
     adaptation.json, the checkpoint and the command's wall time."""
     out = stage / "checkpoint"
     episodes = ",".join(str(i) for i in range(n_demos))
-    wall = run_cli([str(BIN / "lerobot-maseil-adapt"), f"--policy.path={checkpoint}", f"--dataset.root={dataset}",
-                    f"--episodes={episodes}", f"--output_dir={out}", "--overwrite", *extra_args], stage / "adapt.log",
-                   threads)  # fmt: skip
+    wall = run_cli(
+        [
+            str(BIN / "lerobot-maseil-adapt"),
+            f"--policy.path={checkpoint}",
+            f"--dataset.root={dataset}",
+            f"--episodes={episodes}",
+            f"--output_dir={out}",
+            "--overwrite",
+            *extra_args,
+        ],
+        stage / "adapt.log",
+        threads,
+    )
     return {"checkpoint": str(out), "cli_wall_s": wall, **json.loads((out / "adaptation.json").read_text())}
 
 
@@ -100,8 +111,18 @@ def run_segment(stage: Path, checkpoint: str, dataset: str, threads: int, extra_
     """`lerobot-maseil-segment` of every episode of `dataset` into `stage/dataset`: its summary, the plots and
     the command's wall time."""
     out = stage / "dataset"
-    wall = run_cli([str(BIN / "lerobot-maseil-segment"), f"--policy.path={checkpoint}", f"--dataset.root={dataset}",
-                    f"--output_dir={out}", "--overwrite", *extra_args], stage / "segment.log", threads)  # fmt: skip
+    wall = run_cli(
+        [
+            str(BIN / "lerobot-maseil-segment"),
+            f"--policy.path={checkpoint}",
+            f"--dataset.root={dataset}",
+            f"--output_dir={out}",
+            "--overwrite",
+            *extra_args,
+        ],
+        stage / "segment.log",
+        threads,
+    )
     summary = json.loads((out / "segmentation" / "summary.json").read_text())
     plots = sorted(str(p) for p in (out / "segmentation" / "plots").glob("*.png"))
     return {"summary": summary, "plots": plots, "wall_s": wall}

@@ -47,8 +47,6 @@ import numpy as np
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.command_line import run_command
-from lerobot_maseil.io_utils import replaced_file, write_json_atomic, write_text_atomic
-from lerobot_maseil.plotting import save_figure
 from lerobot_maseil.experiments.stages import (
     RESULT,
     finish_stage,
@@ -57,6 +55,7 @@ from lerobot_maseil.experiments.stages import (
     run_segment,
     stage_result,
 )
+from lerobot_maseil.io_utils import replaced_file, write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.protocol import (
     DEFAULT_TRAIN_CONFIG,
     SOURCES,
@@ -69,6 +68,7 @@ from lerobot_maseil.kitchen.protocol import (
     write_training_data,
 )
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
+from lerobot_maseil.plotting import save_figure
 
 PAPER_TARGETS = ("MBLS", "MKSH", "MKTL")
 SEGMENTATION_RULES = {  # rule -> lerobot-maseil-segment arguments (the checkpoint's threshold / minimum length)
@@ -115,26 +115,61 @@ SYSTEMS: dict[str, System] = {
         System("bc", ("--policy.type=goal_bc",), pretrain_steps=1000, batch_size=64, finetune_steps=200),
         System(
             "act",
-            ("--policy.type=act", "--policy.dim_model=256", "--policy.dim_feedforward=1024",
-             "--policy.n_encoder_layers=2", "--policy.n_vae_encoder_layers=2", "--policy.chunk_size=50",
-             "--policy.n_action_steps=50", "--policy.optimizer_lr=1e-4"),
-            pretrain_steps=400, batch_size=8, finetune_steps=100,
-        ),  # fmt: skip
+            (
+                "--policy.type=act",
+                "--policy.dim_model=256",
+                "--policy.dim_feedforward=1024",
+                "--policy.n_encoder_layers=2",
+                "--policy.n_vae_encoder_layers=2",
+                "--policy.chunk_size=50",
+                "--policy.n_action_steps=50",
+                "--policy.optimizer_lr=1e-4",
+            ),
+            pretrain_steps=400,
+            batch_size=8,
+            finetune_steps=100,
+        ),
         System(
             "diffusion",
-            ("--policy.type=diffusion", "--policy.down_dims=[64,128,256]", "--policy.num_inference_steps=10",
-             "--policy.horizon=16", "--policy.n_action_steps=8", "--policy.scheduler_warmup_steps=50"),
-            pretrain_steps=500, batch_size=8, finetune_steps=150,
-        ),  # fmt: skip
-        System("maseil", (f"--config_path={DEFAULT_TRAIN_CONFIG}",), pretrain_steps=250, batch_size=8,
-               switching=("fixed", "closed_loop"), bayesian=True,
-               adapt_variants=(("fixed, pieces 10", ("--policy.max_plan_step_length=10",)),)),  # fmt: skip
-        System("maseil_n1", (f"--config_path={DEFAULT_TRAIN_CONFIG}", "--policy.n_skills=1"), pretrain_steps=200,
-               batch_size=8, switching=("fixed",), bayesian=True),  # fmt: skip
+            (
+                "--policy.type=diffusion",
+                "--policy.down_dims=[64,128,256]",
+                "--policy.num_inference_steps=10",
+                "--policy.horizon=16",
+                "--policy.n_action_steps=8",
+                "--policy.scheduler_warmup_steps=50",
+            ),
+            pretrain_steps=500,
+            batch_size=8,
+            finetune_steps=150,
+        ),
+        System(
+            "maseil",
+            (f"--config_path={DEFAULT_TRAIN_CONFIG}",),
+            pretrain_steps=250,
+            batch_size=8,
+            switching=("fixed", "closed_loop"),
+            bayesian=True,
+            adapt_variants=(("fixed, pieces 10", ("--policy.max_plan_step_length=10",)),),
+        ),
+        System(
+            "maseil_n1",
+            (f"--config_path={DEFAULT_TRAIN_CONFIG}", "--policy.n_skills=1"),
+            pretrain_steps=200,
+            batch_size=8,
+            switching=("fixed",),
+            bayesian=True,
+        ),
     )
 }
-QUICK_SETTINGS = {"sources": ("human",), "targets": ("MBLS",), "seeds": (0,), "n_eval_episodes": 3,
-                  "out": Path("outputs/bench_kitchen_quick"), "results_dir": Path("outputs/bench_kitchen_quick/results")}
+QUICK_SETTINGS = {
+    "sources": ("human",),
+    "targets": ("MBLS",),
+    "seeds": (0,),
+    "n_eval_episodes": 3,
+    "out": Path("outputs/bench_kitchen_quick"),
+    "results_dir": Path("outputs/bench_kitchen_quick/results"),
+}
 QUICK_STEPS = {"bc": (200, 50), "act": (40, 20), "diffusion": (60, 20), "maseil": (60, 0), "maseil_n1": (60, 0)}
 
 
@@ -174,12 +209,16 @@ class BenchmarkSettings:
         if not 1 <= self.adapt_demos <= 10:
             raise ValueError(f"adapt_demos: expected 1..10 (few-shot), got {self.adapt_demos}")
         if self.target_episodes <= self.adapt_demos:
-            raise ValueError(f"target_episodes ({self.target_episodes}) must exceed adapt_demos ({self.adapt_demos}): "
-                             "the rest are the held-out demos")  # fmt: skip
+            raise ValueError(
+                f"target_episodes ({self.target_episodes}) must exceed adapt_demos ({self.adapt_demos}): "
+                "the rest are the held-out demos"
+            )
         for name, (pretrain, finetune) in self.step_overrides.items():
             if name not in SYSTEMS or pretrain < 1 or (finetune < 1 and not SYSTEMS[name].is_maseil):
-                raise ValueError(f"step_overrides: {name}={pretrain},{finetune}: expected a system of {tuple(SYSTEMS)}, "
-                                 ">= 1 pre-training steps and, for a baseline, >= 1 fine-tuning steps")  # fmt: skip
+                raise ValueError(
+                    f"step_overrides: {name}={pretrain},{finetune}: expected a system of {tuple(SYSTEMS)}, "
+                    ">= 1 pre-training steps and, for a baseline, >= 1 fine-tuning steps"
+                )
         self.out = Path(self.out).resolve()
         self.results_dir = Path(self.results_dir).resolve()
 
@@ -192,8 +231,13 @@ class BenchmarkSettings:
 
     def data_settings(self) -> ProtocolSettings:
         """What the protocol's data writers read (one source at a time)."""
-        return ProtocolSettings(demos_path=self.demos_path, play_orders=self.play_orders, seed=0,
-                                action_noise=self.action_noise, action_label=self.action_label)  # fmt: skip
+        return ProtocolSettings(
+            demos_path=self.demos_path,
+            play_orders=self.play_orders,
+            seed=0,
+            action_noise=self.action_noise,
+            action_label=self.action_label,
+        )
 
     @staticmethod
     def init_state(source: str) -> str:
@@ -217,8 +261,9 @@ def stage_data(b: BenchmarkSettings, source: str, name: str, make: Callable[[Pat
 def prepare_target(b: BenchmarkSettings, source: str, target: str) -> dict:
     """The target's demos, then the adaptation / held-out split (LeRobot's split_dataset, own stats each)."""
     s = b.data_settings()
-    demos = stage_data(b, source, f"target_{target}",
-                       lambda out: write_target_demos(out, source, target, s, b.target_episodes))  # fmt: skip
+    demos = stage_data(
+        b, source, f"target_{target}", lambda out: write_target_demos(out, source, target, s, b.target_episodes)
+    )
     stage = b.out / source / "data" / f"split_{target}"
     if (result := stage_result(stage)) is not None:
         return {**demos, **result}
@@ -243,9 +288,17 @@ def stage_pretrain(b: BenchmarkSettings, source: str, trainset: str, data: str, 
     stage = b.out / source / "pretrain" / trainset / system.name / f"seed{seed}"
     if (result := stage_result(stage)) is not None:
         return result
-    args = [*system.train_args, "--policy.device=cpu", "--policy.push_to_hub=false",
-            f"--dataset.repo_id=local/{source}_{trainset}", f"--dataset.root={data}", "--wandb.enable=false"]  # fmt: skip
-    return finish_stage(stage, run_lerobot_train(stage, args, system.pretrain_steps, system.batch_size, seed, threads=1))
+    args = [
+        *system.train_args,
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--dataset.repo_id=local/{source}_{trainset}",
+        f"--dataset.root={data}",
+        "--wandb.enable=false",
+    ]
+    return finish_stage(
+        stage, run_lerobot_train(stage, args, system.pretrain_steps, system.batch_size, seed, threads=1)
+    )
 
 
 def cell_dir(b: BenchmarkSettings, source: str, target: str, system: System, seed: int) -> Path:
@@ -259,33 +312,79 @@ def stage_adapt(b: BenchmarkSettings, root: Path, target: dict, system: System, 
         return result
     if system.is_maseil:
         return maseil_adapt(b, stage, target, pretrained)
-    args = [f"--policy.path={pretrained['checkpoint']}", "--policy.device=cpu", "--policy.push_to_hub=false",
-            f"--dataset.repo_id=local/{Path(target['adapt']).name}", f"--dataset.root={target['adapt']}",
-            "--wandb.enable=false"]  # fmt: skip
-    run = run_lerobot_train(stage, args, system.finetune_steps, system.batch_size, seed, threads=1, log_name="finetune.log")
-    return finish_stage(stage, {"checkpoint": run["checkpoint"], "kind": "finetune", "steps": run["steps"],
-                                "adapt_s": run["wall_s"], "last_log": run["last_log"]})  # fmt: skip
+    args = [
+        f"--policy.path={pretrained['checkpoint']}",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        f"--dataset.repo_id=local/{Path(target['adapt']).name}",
+        f"--dataset.root={target['adapt']}",
+        "--wandb.enable=false",
+    ]
+    run = run_lerobot_train(
+        stage, args, system.finetune_steps, system.batch_size, seed, threads=1, log_name="finetune.log"
+    )
+    return finish_stage(
+        stage,
+        {
+            "checkpoint": run["checkpoint"],
+            "kind": "finetune",
+            "steps": run["steps"],
+            "adapt_s": run["wall_s"],
+            "last_log": run["last_log"],
+        },
+    )
 
 
-def maseil_adapt(b: BenchmarkSettings, stage: Path, target: dict, pretrained: dict, extra_args: Sequence[str] = ()) -> dict:
+def maseil_adapt(
+    b: BenchmarkSettings, stage: Path, target: dict, pretrained: dict, extra_args: Sequence[str] = ()
+) -> dict:
     """`lerobot-maseil-adapt` on the adaptation demos into `stage/checkpoint`."""
     record = run_adapt(stage, pretrained["checkpoint"], target["adapt"], b.adapt_demos, 1, extra_args)
-    return finish_stage(stage, {"checkpoint": record["checkpoint"], "kind": "conjugate", "cli_wall_s": record["cli_wall_s"],
-                                "adapt_s": record["adaptation_wall_time_s"], "plan_skills": record["plan_skills"],
-                                "plan_r_max": record["plan_r_max"]})  # fmt: skip
+    return finish_stage(
+        stage,
+        {
+            "checkpoint": record["checkpoint"],
+            "kind": "conjugate",
+            "cli_wall_s": record["cli_wall_s"],
+            "adapt_s": record["adaptation_wall_time_s"],
+            "plan_skills": record["plan_skills"],
+            "plan_r_max": record["plan_r_max"],
+        },
+    )
 
 
-def stage_oracle(b: BenchmarkSettings, root: Path, source: str, target: str, demos: dict, pretrained: dict,
-                 seed: int) -> dict:  # fmt: skip
+def stage_oracle(
+    b: BenchmarkSettings, root: Path, source: str, target: str, demos: dict, pretrained: dict, seed: int
+) -> dict:
     """Diagnosis of what segmentation costs: the same MASEIL checkpoint adapted to the same demos cut at their
     ground-truth subtask boundaries (`--changepoints_column=subtask_boundary`) instead of by the E-step, then
     evaluated with fixed switching. Not a system of the table: it reads labels at test time."""
-    return stage_readapt(b, root, source, target, demos, pretrained, seed, ["--changepoints_column=subtask_boundary"],
-                         "adapt_oracle", "eval_oracle_fixed")  # fmt: skip
+    return stage_readapt(
+        b,
+        root,
+        source,
+        target,
+        demos,
+        pretrained,
+        seed,
+        ["--changepoints_column=subtask_boundary"],
+        "adapt_oracle",
+        "eval_oracle_fixed",
+    )
 
 
-def stage_readapt(b: BenchmarkSettings, root: Path, source: str, target: str, demos: dict, pretrained: dict, seed: int,
-                  extra_args: Sequence[str], adapt_stage: str, eval_stage: str) -> dict:  # fmt: skip
+def stage_readapt(
+    b: BenchmarkSettings,
+    root: Path,
+    source: str,
+    target: str,
+    demos: dict,
+    pretrained: dict,
+    seed: int,
+    extra_args: Sequence[str],
+    adapt_stage: str,
+    eval_stage: str,
+) -> dict:
     """A MASEIL cell's checkpoint adapted again with extra `lerobot-maseil-adapt` arguments into
     `root/adapt_stage`, then evaluated with fixed switching into `root/eval_stage`: {"adapt", "eval"}."""
     stage = root / adapt_stage
@@ -294,14 +393,32 @@ def stage_readapt(b: BenchmarkSettings, root: Path, source: str, target: str, de
     return {"adapt": adapted, "eval": stage_evaluate(b, root, source, target, adapted, seed, "fixed", eval_stage)}
 
 
-def stage_evaluate(b: BenchmarkSettings, root: Path, source: str, target: str, adapted: dict, seed: int,
-                   switching: str | None, name: str | None = None) -> dict:  # fmt: skip
+def stage_evaluate(
+    b: BenchmarkSettings,
+    root: Path,
+    source: str,
+    target: str,
+    adapted: dict,
+    seed: int,
+    switching: str | None,
+    name: str | None = None,
+) -> dict:
     stage = root / (name or f"eval_{switching or 'policy'}")
     if (result := stage_result(stage)) is not None:
         return result
     policy_args = switching_args(switching, ProtocolSettings().closed_loop_args) if switching else []
-    result = run_kitchen_eval(stage, adapted["checkpoint"], policy_args, target, b.init_state(source), b.episode_length,
-                              b.n_eval_episodes, 10, seed, threads=1)  # fmt: skip
+    result = run_kitchen_eval(
+        stage,
+        adapted["checkpoint"],
+        policy_args,
+        target,
+        b.init_state(source),
+        b.episode_length,
+        b.n_eval_episodes,
+        10,
+        seed,
+        threads=1,
+    )
     return finish_stage(stage, {"switching": switching, **result})
 
 
@@ -311,8 +428,16 @@ def stage_segment(b: BenchmarkSettings, target: str, demos: dict, checkpoint: st
         return result
     run = run_segment(stage, checkpoint, demos["target"], 1, [*SEGMENTATION_RULES[rule], "--plots=1"])
     summary = run["summary"]
-    return finish_stage(stage, {**summary["boundary_score"], "rule": summary["segmentation"],
-                                "episodes": summary["n_episodes"], "plots": run["plots"], "wall_s": run["wall_s"]})  # fmt: skip
+    return finish_stage(
+        stage,
+        {
+            **summary["boundary_score"],
+            "rule": summary["segmentation"],
+            "episodes": summary["n_episodes"],
+            "plots": run["plots"],
+            "wall_s": run["wall_s"],
+        },
+    )
 
 
 # --- measurements (in process, one at a time) ------------------------------------------------------------
@@ -358,11 +483,17 @@ def calibration_metrics(y, mean, var) -> dict:
         raise ValueError("var: expected > 0 everywhere")
     z = ((y - mean) / var.sqrt()).abs()
     normal = torch.distributions.Normal(torch.tensor(0.0, dtype=torch.float64), torch.tensor(1.0, dtype=torch.float64))
-    coverage = {p: float((z <= normal.icdf(torch.tensor((1 + p) / 2, dtype=torch.float64))).double().mean())
-                for p in CALIBRATION_LEVELS}  # fmt: skip
-    return {"nll_per_step": float(-alpaca.gaussian_log_prob(y, mean, var).mean()),
-            "coverage": {str(p): c for p, c in coverage.items()}, "coverage_90": coverage[0.9],
-            "ece": float(np.mean([abs(c - p) for p, c in coverage.items()])), "steps": int(y.shape[0])}  # fmt: skip
+    coverage = {
+        p: float((z <= normal.icdf(torch.tensor((1 + p) / 2, dtype=torch.float64))).double().mean())
+        for p in CALIBRATION_LEVELS
+    }
+    return {
+        "nll_per_step": float(-alpaca.gaussian_log_prob(y, mean, var).mean()),
+        "coverage": {str(p): c for p, c in coverage.items()},
+        "coverage_90": coverage[0.9],
+        "ece": float(np.mean([abs(c - p) for p, c in coverage.items()])),
+        "steps": int(y.shape[0]),
+    }
 
 
 def action_calibration(policy, demos: Sequence[dict]) -> dict:
@@ -400,15 +531,19 @@ def adaptation_time_long_demo(checkpoint: str, demos: Sequence[dict], steps: int
     return {"steps": steps, "adapt_s": time.perf_counter() - start, "plan_steps": int(plan.skills.shape[0])}
 
 
-def stage_measure(b: BenchmarkSettings, root: Path, target: dict, system: System, pretrained: dict, adapted: dict) -> dict:
+def stage_measure(
+    b: BenchmarkSettings, root: Path, target: dict, system: System, pretrained: dict, adapted: dict
+) -> dict:
     stage = root / "measure"
     if (result := stage_result(stage)) is not None:
         return result
     start = time.perf_counter()
     policy, preprocessor = load_policy(adapted["checkpoint"])
     heldout = normalised_demos(preprocessor, target["heldout"])
-    result = {"latency": select_action_latency(policy, heldout[0]),
-              "parameters": int(sum(p.numel() for p in policy.parameters()))}  # fmt: skip
+    result = {
+        "latency": select_action_latency(policy, heldout[0]),
+        "parameters": int(sum(p.numel() for p in policy.parameters())),
+    }
     if system.bayesian:
         result["calibration"] = action_calibration(policy, heldout)
         result["long_demo_adaptation"] = adaptation_time_long_demo(pretrained["checkpoint"], heldout)
@@ -437,8 +572,11 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
         sets = sorted({pretrain_set(source, t) for t in b.targets})
         for trainset in sets:
             excluded = list(b.targets) if trainset == "play" else [trainset.removeprefix("without_")]
-            data_tasks.append(lambda source=source, trainset=trainset, excluded=excluded: stage_data(
-                b, source, f"train_{trainset}", lambda out: write_training_data(out, source, excluded, s)))  # fmt: skip
+            data_tasks.append(
+                lambda source=source, trainset=trainset, excluded=excluded: stage_data(
+                    b, source, f"train_{trainset}", lambda out: write_training_data(out, source, excluded, s)
+                )
+            )
             keys.append(("train", source, trainset))
         for target in b.targets:
             data_tasks.append(lambda source=source, target=target: prepare_target(b, source, target))
@@ -450,38 +588,80 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
     systems = [b.system(name) for name in b.systems]
     # Longest first, so that the pool's last minutes are not one long job alone.
     pre_keys = sorted(
-        {(source, pretrain_set(source, t), system.name, seed) for source in b.sources for t in b.targets
-         for system in systems for seed in b.seeds},
+        {
+            (source, pretrain_set(source, t), system.name, seed)
+            for source in b.sources
+            for t in b.targets
+            for system in systems
+            for seed in b.seeds
+        },
         key=lambda k: -b.system(k[2]).pretrain_steps * (8 if b.system(k[2]).is_maseil else 1),
-    )  # fmt: skip
+    )
     print(f"[bench] pretrain: {len(pre_keys)} runs", flush=True)
-    pre = dict(zip(pre_keys, run_parallel(b, [
-        lambda k=k: stage_pretrain(b, k[0], k[1], data[("train", k[0], k[1])]["train"], b.system(k[2]), k[3])
-        for k in pre_keys])))  # fmt: skip
+    pre = dict(
+        zip(
+            pre_keys,
+            run_parallel(
+                b,
+                [
+                    lambda k=k: stage_pretrain(
+                        b, k[0], k[1], data[("train", k[0], k[1])]["train"], b.system(k[2]), k[3]
+                    )
+                    for k in pre_keys
+                ],
+            ),
+        )
+    )
 
-    cells = [(source, target, system, seed) for source in b.sources for target in b.targets for system in systems
-             for seed in b.seeds]  # fmt: skip
+    cells = [
+        (source, target, system, seed)
+        for source in b.sources
+        for target in b.targets
+        for system in systems
+        for seed in b.seeds
+    ]
 
     def adapt_and_evaluate(source: str, target: str, system: System, seed: int) -> dict:
         root = cell_dir(b, source, target, system, seed)
         pretrained = pre[(source, pretrain_set(source, target), system.name, seed)]
         adapted = stage_adapt(b, root, data[("target", source, target)], system, pretrained, seed)
-        evals = {rule or "policy": stage_evaluate(b, root, source, target, adapted, seed, rule)
-                 for rule in (system.switching or (None,))}  # fmt: skip
+        evals = {
+            rule or "policy": stage_evaluate(b, root, source, target, adapted, seed, rule)
+            for rule in (system.switching or (None,))
+        }
         for variant, args in system.adapt_variants:
             slug = re.sub(r"\W+", "_", variant)
-            evals[variant] = stage_readapt(b, root, source, target, data[("target", source, target)], pretrained, seed,
-                                           args, f"adapt_{slug}", f"eval_{slug}")["eval"]  # fmt: skip
+            evals[variant] = stage_readapt(
+                b,
+                root,
+                source,
+                target,
+                data[("target", source, target)],
+                pretrained,
+                seed,
+                args,
+                f"adapt_{slug}",
+                f"eval_{slug}",
+            )["eval"]
         return {"pretrain": pretrained, "adapt": adapted, "eval": evals}
 
     print(f"[bench] adapt + lerobot-eval: {len(cells)} cells", flush=True)
     results = dict(zip(cells, run_parallel(b, [lambda c=c: adapt_and_evaluate(*c) for c in cells])))
 
     oracle_cells = [c for c in cells if c[2].name == "maseil"]
-    print(f"[bench] diagnosis, MASEIL adapted at the ground-truth subtask boundaries: {len(oracle_cells)} cells", flush=True)
-    oracle = run_parallel(b, [lambda c=c: stage_oracle(b, cell_dir(b, *c), c[0], c[1], data[("target", c[0], c[1])],
-                                                       results[c]["pretrain"], c[3])
-                              for c in oracle_cells])  # fmt: skip
+    print(
+        f"[bench] diagnosis, MASEIL adapted at the ground-truth subtask boundaries: {len(oracle_cells)} cells",
+        flush=True,
+    )
+    oracle = run_parallel(
+        b,
+        [
+            lambda c=c: stage_oracle(
+                b, cell_dir(b, *c), c[0], c[1], data[("target", c[0], c[1])], results[c]["pretrain"], c[3]
+            )
+            for c in oracle_cells
+        ],
+    )
     for cell, r in zip(oracle_cells, oracle):
         results[cell]["oracle"] = r
 
@@ -489,17 +669,28 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
     if "human" in b.sources and "maseil" in b.systems:
         seg_keys = [(t, rule) for t in b.targets for rule in SEGMENTATION_RULES]
         print(f"[bench] segmentation rules: {len(seg_keys)} runs", flush=True)
-        seg = run_parallel(b, [lambda t=t, rule=rule: stage_segment(
-            b, t, data[("target", "human", t)], pre[("human", pretrain_set("human", t), "maseil", b.seeds[0])]["checkpoint"],
-            rule) for t, rule in seg_keys])  # fmt: skip
+        seg = run_parallel(
+            b,
+            [
+                lambda t=t, rule=rule: stage_segment(
+                    b,
+                    t,
+                    data[("target", "human", t)],
+                    pre[("human", pretrain_set("human", t), "maseil", b.seeds[0])]["checkpoint"],
+                    rule,
+                )
+                for t, rule in seg_keys
+            ],
+        )
         segmentation = {f"{t}/{rule}": r for (t, rule), r in zip(seg_keys, seg)}
 
     print("[bench] measurements (latency, calibration, 5,000-step adaptation), one at a time", flush=True)
     for cell, r in results.items():
         source, target, system, seed = cell
         if seed == b.seeds[0]:
-            r["measure"] = stage_measure(b, cell_dir(b, *cell), data[("target", source, target)], system,
-                                         r["pretrain"], r["adapt"])  # fmt: skip
+            r["measure"] = stage_measure(
+                b, cell_dir(b, *cell), data[("target", source, target)], system, r["pretrain"], r["adapt"]
+            )
     report = write_report(b, data, results, segmentation, time.perf_counter() - began)
     print(f"[bench] done in {(time.perf_counter() - began) / 60:.1f} min: {b.results_dir / report_name(b)}.md")
     return report
@@ -517,10 +708,13 @@ def row_name(system: System, switching: str) -> str:
 def aggregate(results: dict, b: BenchmarkSettings) -> dict:
     """Per (source, system row, target): scores over seeds x episodes, seed means, prefix rates, timings."""
     table: dict = {}
-    for (source, target, system, seed), r in results.items():
+    for (source, target, system, _seed), r in results.items():
         for switching, e in r["eval"].items():
-            entry = table.setdefault(source, {}).setdefault(row_name(system, switching), {}).setdefault(
-                target, {"scores": [], "seed_means": [], "prefix": [], "pretrain_s": [], "adapt_s": []})  # fmt: skip
+            entry = (
+                table.setdefault(source, {})
+                .setdefault(row_name(system, switching), {})
+                .setdefault(target, {"scores": [], "seed_means": [], "prefix": [], "pretrain_s": [], "adapt_s": []})
+            )
             entry["scores"] += e["scores"]
             entry["seed_means"].append(e["mean"])
             entry["prefix"].append(e["prefix_rates"])
@@ -530,8 +724,13 @@ def aggregate(results: dict, b: BenchmarkSettings) -> dict:
         for targets in rows.values():
             for entry in targets.values():
                 x = np.asarray(entry["scores"])
-                entry.update(mean=float(x.mean()), std=float(x.std()), seed_std=float(np.std(entry["seed_means"])),
-                             prefix_rates=np.mean(entry["prefix"], 0).tolist(), n=len(x))  # fmt: skip
+                entry.update(
+                    mean=float(x.mean()),
+                    std=float(x.std()),
+                    seed_std=float(np.std(entry["seed_means"])),
+                    prefix_rates=np.mean(entry["prefix"], 0).tolist(),
+                    n=len(x),
+                )
     return table
 
 
@@ -540,8 +739,15 @@ def write_report(b: BenchmarkSettings, data: dict, results: dict, segmentation: 
     cells = {f"{source}/{target}/{system.name}/seed{seed}": r for (source, target, system, seed), r in results.items()}
     settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(b).items()}
     systems = {name: asdict(b.system(name)) for name in b.systems}
-    report = {"settings": settings, "systems": systems, "scores": table, "segmentation": segmentation,
-              "cells": cells, "data": {"/".join(k): v for k, v in data.items()}, "wall_s": wall_s}  # fmt: skip
+    report = {
+        "settings": settings,
+        "systems": systems,
+        "scores": table,
+        "segmentation": segmentation,
+        "cells": cells,
+        "data": {"/".join(k): v for k, v in data.items()},
+        "wall_s": wall_s,
+    }
     report |= stage_times(b.out)
     report = relative_paths(report, b.out)
     b.results_dir.mkdir(parents=True, exist_ok=True)
@@ -631,19 +837,28 @@ def diagnosis_lines(b: BenchmarkSettings, cells: dict) -> list[str]:
         if "oracle" not in r:
             continue
         source, target = key.split("/")[:2]
-        entry = rows.setdefault((source, target), {"moca": [], "truth": [], "moca_k": [], "truth_k": [],
-                                                   "moca_prefix": [], "truth_prefix": []})  # fmt: skip
-        for name, adapted, evaluated in (("moca", r["adapt"], r["eval"]["fixed"]), ("truth", r["oracle"]["adapt"], r["oracle"]["eval"])):
+        entry = rows.setdefault(
+            (source, target),
+            {"moca": [], "truth": [], "moca_k": [], "truth_k": [], "moca_prefix": [], "truth_prefix": []},
+        )
+        for name, adapted, evaluated in (
+            ("moca", r["adapt"], r["eval"]["fixed"]),
+            ("truth", r["oracle"]["adapt"], r["oracle"]["eval"]),
+        ):
             entry[name] += evaluated["scores"]
             entry[f"{name}_k"].append(len(adapted["plan_skills"]))
             entry[f"{name}_prefix"].append(evaluated["prefix_rates"])
     if not rows:
         return []
-    lines = ["", "Diagnosis: MASEIL (fixed switching) adapted to the same demos with the same checkpoints, cut by "
-             "its E-step (the method) or at the ground-truth subtask boundaries (reads labels: a diagnostic, not a "
-             "system). Score mean +- std over episodes and seeds; plan steps: mean over seeds; prefix rates as above:",
-             "", "| source | target | E-step cuts | plan steps | prefix | true cuts | plan steps | prefix |",
-             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "",
+        "Diagnosis: MASEIL (fixed switching) adapted to the same demos with the same checkpoints, cut by "
+        "its E-step (the method) or at the ground-truth subtask boundaries (reads labels: a diagnostic, not a "
+        "system). Score mean +- std over episodes and seeds; plan steps: mean over seeds; prefix rates as above:",
+        "",
+        "| source | target | E-step cuts | plan steps | prefix | true cuts | plan steps | prefix |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for (source, target), e in rows.items():
         cols = []
         for name in ("moca", "truth"):
@@ -676,24 +891,39 @@ def markdown(b: BenchmarkSettings, report: dict, plots: list[str]) -> str:
     ]
     for source, rows in table.items():
         for row, targets in rows.items():
-            vals = [f"{targets[t]['mean']:.2f} +- {targets[t]['std']:.2f} ({targets[t]['seed_std']:.2f})"
-                    if t in targets else "-" for t in b.targets]  # fmt: skip
+            vals = [
+                f"{targets[t]['mean']:.2f} +- {targets[t]['std']:.2f} ({targets[t]['seed_std']:.2f})"
+                if t in targets
+                else "-"
+                for t in b.targets
+            ]
             lines.append(f"| {source} | {row} | " + " | ".join(vals) + " |")
-    lines += ["", "Subtasks done in order (share of episodes with the first 1 / 2 / 3 / 4 subtasks done):", "",
-              "| source | system | " + " | ".join(b.targets) + " |", "|---|---|" + "---|" * len(b.targets)]  # fmt: skip
+    lines += [
+        "",
+        "Subtasks done in order (share of episodes with the first 1 / 2 / 3 / 4 subtasks done):",
+        "",
+        "| source | system | " + " | ".join(b.targets) + " |",
+        "|---|---|" + "---|" * len(b.targets),
+    ]
     for source, rows in table.items():
         for row, targets in rows.items():
-            vals = [" / ".join(f"{x:.0%}" for x in targets[t]["prefix_rates"]) if t in targets else "-" for t in b.targets]
+            vals = [
+                " / ".join(f"{x:.0%}" for x in targets[t]["prefix_rates"]) if t in targets else "-" for t in b.targets
+            ]
             lines.append(f"| {source} | {row} | " + " | ".join(vals) + " |")
     lines += diagnosis_lines(b, cells)
-    lines += ["", "Cost per system (pre-training wall time: mean over runs of each seed, seeds in order; adaptation "
-              "wall time: mean over runs; 1 thread each, "
-              f"{b.jobs} runs sharing the CPU; adaptation: MASEIL's segmentation + classification + conditioning as "
-              "timed inside lerobot-maseil-adapt, the baselines' whole lerobot-train fine-tuning run, start-up "
-              f"included; latency (one environment, CPU) and parameters: seed {b.seeds[0]}, mean over targets):", "",
-              "| system | pre-train steps x batch | pre-train wall per seed | adaptation | adaptation wall (5 demos) | "
-              f"adaptation of a {ADAPT_STREAM_STEPS}-step demo | select_action median / p99 / mean | parameters |",
-              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines += [
+        "",
+        "Cost per system (pre-training wall time: mean over runs of each seed, seeds in order; adaptation "
+        "wall time: mean over runs; 1 thread each, "
+        f"{b.jobs} runs sharing the CPU; adaptation: MASEIL's segmentation + classification + conditioning as "
+        "timed inside lerobot-maseil-adapt, the baselines' whole lerobot-train fine-tuning run, start-up "
+        f"included; latency (one environment, CPU) and parameters: seed {b.seeds[0]}, mean over targets):",
+        "",
+        "| system | pre-train steps x batch | pre-train wall per seed | adaptation | adaptation wall (5 demos) | "
+        f"adaptation of a {ADAPT_STREAM_STEPS}-step demo | select_action median / p99 / mean | parameters |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for name in b.systems:
         system = b.system(name)
         mine = [r for k, r in cells.items() if k.split("/")[2] == name]
@@ -710,34 +940,57 @@ def markdown(b: BenchmarkSettings, report: dict, plots: list[str]) -> str:
         how = "conjugate (no gradient)" if system.is_maseil else f"{'/'.join(map(str, finetune))} fine-tuning steps"
         long = [m["long_demo_adaptation"]["adapt_s"] for m in measured if "long_demo_adaptation" in m]
         long_text = f"{np.mean(long):.2f} s" if long else "n/a (gradient fine-tuning)"
-        lat = " / ".join(f"{np.mean([m['latency'][k] for m in measured]):.2f}" for k in ("median_ms", "p99_ms", "mean_ms"))
+        lat = " / ".join(
+            f"{np.mean([m['latency'][k] for m in measured]):.2f}" for k in ("median_ms", "p99_ms", "mean_ms")
+        )
         lat = f"{lat} ms" if measured else "-"
         params = f"{np.mean([m['parameters'] for m in measured]) / 1e6:.2f}M" if measured else "-"
-        lines.append(f"| {name} | {', '.join(f'{n} x {bs}' for n, bs in steps)} | {pre} min | {how} | "
-                     f"{adapt_s:.2f} s | {long_text} | {lat} | {params} |")  # fmt: skip
+        lines.append(
+            f"| {name} | {', '.join(f'{n} x {bs}' for n, bs in steps)} | {pre} min | {how} | "
+            f"{adapt_s:.2f} s | {long_text} | {lat} | {params} |"
+        )
     calib = [(k, r["measure"]["calibration"]) for k, r in cells.items() if "calibration" in r.get("measure", {})]
     if calib:
-        lines += ["", "Calibration of the action predictive on the held-out target demos (normalised actions, "
-                  "teacher-forced; ECE over central intervals 10-90%):", "",
-                  "| cell | NLL / step | 90% interval coverage | ECE | steps |", "|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            "",
+            "Calibration of the action predictive on the held-out target demos (normalised actions, "
+            "teacher-forced; ECE over central intervals 10-90%):",
+            "",
+            "| cell | NLL / step | 90% interval coverage | ECE | steps |",
+            "|---|---|---|---|---|",
+        ]
         for k, c in calib:
             lines.append(f"| {k} | {c['nll_per_step']:.2f} | {c['coverage_90']:.2f} | {c['ece']:.3f} | {c['steps']} |")
     seg = report["segmentation"]
     if seg:
-        lines += ["", f"Segmentation of the human target demos (none trained on) by the MASEIL seed-{b.seeds[0]} "
-                  "checkpoint: boundary F1 within +-10 steps (precision / recall):", "",
-                  "| rule | " + " | ".join(b.targets) + " |", "|---|" + "---|" * len(b.targets)]  # fmt: skip
+        lines += [
+            "",
+            f"Segmentation of the human target demos (none trained on) by the MASEIL seed-{b.seeds[0]} "
+            "checkpoint: boundary F1 within +-10 steps (precision / recall):",
+            "",
+            "| rule | " + " | ".join(b.targets) + " |",
+            "|---|" + "---|" * len(b.targets),
+        ]
         for rule in SEGMENTATION_RULES:
-            vals = [f"{seg[f'{t}/{rule}']['f1']:.2f} ({seg[f'{t}/{rule}']['precision']:.2f} / "
-                    f"{seg[f'{t}/{rule}']['recall']:.2f})" for t in b.targets]  # fmt: skip
+            vals = [
+                f"{seg[f'{t}/{rule}']['f1']:.2f} ({seg[f'{t}/{rule}']['precision']:.2f} / "
+                f"{seg[f'{t}/{rule}']['recall']:.2f})"
+                for t in b.targets
+            ]
             lines.append(f"| {' '.join([rule, *SEGMENTATION_RULES[rule][2:]])} | " + " | ".join(vals) + " |")
     lines += ["", "Systems (lerobot-train arguments):", ""]
     for name in b.systems:
         system = b.system(name)
-        lines.append(f"- {name}: `{' '.join(a.split('/')[-1] if a.startswith('--config_path') else a for a in system.train_args)}`"
-                     + ("" if system.is_maseil else ", then fine-tuned (steps above)"))  # fmt: skip
-    lines += ["", f"Scores: `{report_name(b)}_scores.png`." + (
-        " Run-length beliefs: " + ", ".join(f"`{p}`" for p in plots) + "." if plots else ""), ""]  # fmt: skip
+        lines.append(
+            f"- {name}: `{' '.join(a.split('/')[-1] if a.startswith('--config_path') else a for a in system.train_args)}`"
+            + ("" if system.is_maseil else ", then fine-tuned (steps above)")
+        )
+    lines += [
+        "",
+        f"Scores: `{report_name(b)}_scores.png`."
+        + (" Run-length beliefs: " + ", ".join(f"`{p}`" for p in plots) + "." if plots else ""),
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -748,7 +1001,9 @@ def plot_scores(path: Path, b: BenchmarkSettings, table: dict) -> None:
     import matplotlib.pyplot as plt
 
     sources = list(table)
-    fig, axes = plt.subplots(1, len(sources), figsize=(1.5 + 3.2 * len(b.targets) * len(sources) / 2, 3.4), squeeze=False)
+    fig, axes = plt.subplots(
+        1, len(sources), figsize=(1.5 + 3.2 * len(b.targets) * len(sources) / 2, 3.4), squeeze=False
+    )
     for ax, source in zip(axes[0], sources):
         rows = list(table[source])
         width = 0.8 / len(rows)
@@ -783,8 +1038,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--demos", type=Path, default=None, help="human demos directory")
     for name in ("adapt_demos", "n_eval_episodes", "episode_length", "play_orders", "target_episodes", "jobs"):
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=None)
-    p.add_argument("--steps", action="append", default=[], metavar="SYSTEM=PRETRAIN,FINETUNE",
-                   help="step counts of one system (repeatable), e.g. act=400,100")  # fmt: skip
+    p.add_argument(
+        "--steps",
+        action="append",
+        default=[],
+        metavar="SYSTEM=PRETRAIN,FINETUNE",
+        help="step counts of one system (repeatable), e.g. act=400,100",
+    )
     a = p.parse_args(argv)
     quick = QUICK_SETTINGS if a.quick else {}
     kwargs = {**quick, "quick": a.quick, "demos_path": a.demos}
@@ -793,8 +1053,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
             kwargs[name] = _csv(getattr(a, name))
     if a.seeds is not None:
         kwargs["seeds"] = tuple(int(x) for x in _csv(a.seeds))
-    for name in ("out", "results_dir", "adapt_demos", "n_eval_episodes", "episode_length", "play_orders",
-                 "target_episodes", "jobs"):  # fmt: skip
+    for name in (
+        "out",
+        "results_dir",
+        "adapt_demos",
+        "n_eval_episodes",
+        "episode_length",
+        "play_orders",
+        "target_episodes",
+        "jobs",
+    ):
         if getattr(a, name) is not None:
             kwargs[name] = getattr(a, name)
     overrides = {}
@@ -802,7 +1070,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
         name, _, counts = text.partition("=")
         parts = counts.split(",")
         if name not in SYSTEMS or len(parts) != 2 or not all(x.strip().isdigit() for x in parts):
-            raise SystemExit(f"--steps: expected SYSTEM=PRETRAIN,FINETUNE with SYSTEM in {tuple(SYSTEMS)}, got {text!r}")
+            raise SystemExit(
+                f"--steps: expected SYSTEM=PRETRAIN,FINETUNE with SYSTEM in {tuple(SYSTEMS)}, got {text!r}"
+            )
         overrides[name] = tuple(int(x) for x in parts)
     kwargs["step_overrides"] = overrides
     return run_benchmark(BenchmarkSettings(**{k: v for k, v in kwargs.items() if k in d}))

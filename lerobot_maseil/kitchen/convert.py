@@ -1,6 +1,6 @@
 """Convert the shared human kitchen demos to a local LeRobotDataset v3.
 
-    python -m lerobot_maseil.kitchen.convert --out DIR [--demos PATH] [--orders MBLS,MKSH] [--overwrite]
+python -m lerobot_maseil.kitchen.convert --out DIR [--demos PATH] [--orders MBLS,MKSH] [--overwrite]
 """
 
 from __future__ import annotations
@@ -53,9 +53,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     orders = None if args.orders is None else [o.strip() for o in args.orders.split(",") if o.strip()]
-    root = convert_human_demos(
-        args.out, args.demos, orders, args.repo_id, args.max_episodes_per_order, args.overwrite
-    )
+    root = convert_human_demos(args.out, args.demos, orders, args.repo_id, args.max_episodes_per_order, args.overwrite)
     print(f"wrote {root}")
 
 

@@ -23,9 +23,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from tqdm import tqdm
 
 from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
@@ -46,11 +46,28 @@ OUTPUT_KIND = "kitchen dataset"  # the marker write_kitchen_dataset leaves in (a
 
 ROBOT_JOINT_NAMES = [f"panda0_joint{i}" for i in range(1, 8)] + ["r_gripper_finger_joint", "l_gripper_finger_joint"]
 OBJECT_JOINT_NAMES = [
-    "knob_Joint_1", "bottom_right_burner", "knob_Joint_2", "bottom_left_burner", "knob_Joint_3",
-    "top_right_burner", "knob_Joint_4", "top_left_burner", "light_switch", "light_joint", "slide_cabinet",
-    "left_hinge_cabinet", "right_hinge_cabinet", "microwave",
-    "kettle_x", "kettle_y", "kettle_z", "kettle_qw", "kettle_qx", "kettle_qy", "kettle_qz",
-]  # fmt: skip
+    "knob_Joint_1",
+    "bottom_right_burner",
+    "knob_Joint_2",
+    "bottom_left_burner",
+    "knob_Joint_3",
+    "top_right_burner",
+    "knob_Joint_4",
+    "top_left_burner",
+    "light_switch",
+    "light_joint",
+    "slide_cabinet",
+    "left_hinge_cabinet",
+    "right_hinge_cabinet",
+    "microwave",
+    "kettle_x",
+    "kettle_y",
+    "kettle_z",
+    "kettle_qw",
+    "kettle_qx",
+    "kettle_qy",
+    "kettle_qz",
+]
 assert len(OBJECT_JOINT_NAMES) == OBJECT_QPOS_DIM
 
 KITCHEN_FEATURES: dict[str, dict] = {
@@ -122,7 +139,9 @@ def _read_demo_file(file: Path) -> tuple[tuple[str, ...], list[np.ndarray], list
         try:
             arrays = {k: data[k] for k in DEMO_ARRAYS}
         except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-            raise ValueError(f"cannot read its arrays, the file is truncated or corrupt ({type(e).__name__}: {e})") from e
+            raise ValueError(
+                f"cannot read its arrays, the file is truncated or corrupt ({type(e).__name__}: {e})"
+            ) from e
     order = resolve_task_order([str(name) for name in arrays["task_order"]])
     observations, actions, episode_index = arrays["observations"], arrays["actions"], arrays["episode_index"]
     if observations.ndim != 2 or observations.shape[1] < STATE_DIM:
@@ -130,16 +149,19 @@ def _read_demo_file(file: Path) -> tuple[tuple[str, ...], list[np.ndarray], list
     if actions.ndim != 2 or actions.shape[1] != ROBOT_QPOS_DIM:
         raise ValueError(f"actions: expected (N, {ROBOT_QPOS_DIM}), got {actions.shape}")
     if not len(observations) == len(actions) == len(episode_index):
-        raise ValueError(f"observations, actions and episode_index have {len(observations)}, {len(actions)} and "
-                         f"{len(episode_index)} rows; they must have one per frame")  # fmt: skip
+        raise ValueError(
+            f"observations, actions and episode_index have {len(observations)}, {len(actions)} and "
+            f"{len(episode_index)} rows; they must have one per frame"
+        )
     cuts = np.flatnonzero(episode_index[1:] != episode_index[:-1]) + 1
     states = np.split(observations[:, :STATE_DIM].astype(np.float32), cuts)
     actions = np.split(actions.astype(np.float32), cuts)
     for k, (first, s, a) in enumerate(zip(np.r_[0, cuts], states, actions, strict=True)):
         bad = ~(np.isfinite(s).all(1) & np.isfinite(a).all(1))
         if bad.any():
-            raise ValueError(f"episode {k} (episode_index {episode_index[first]}): NaN or inf at frame "
-                             f"{int(np.flatnonzero(bad)[0])}")  # fmt: skip
+            raise ValueError(
+                f"episode {k} (episode_index {episode_index[first]}): NaN or inf at frame {int(np.flatnonzero(bad)[0])}"
+            )
     return order, states, actions
 
 
@@ -185,10 +207,16 @@ def write_kitchen_dataset(
     claim_output_dir(root, OUTPUT_KIND, overwrite=overwrite, inputs=inputs, flag=flag)
     with replaced_directory(root, OUTPUT_KIND) as tmp:
         dataset = LeRobotDataset.create(
-            repo_id=repo_id, fps=fps, features=KITCHEN_FEATURES, root=tmp, robot_type="franka_kitchen",
+            repo_id=repo_id,
+            fps=fps,
+            features=KITCHEN_FEATURES,
+            root=tmp,
+            robot_type="franka_kitchen",
             use_videos=False,
-        )  # fmt: skip
-        for index, episode in enumerate(tqdm(episodes, desc=f"writing {root.name}", unit="episode", disable=not progress)):
+        )
+        for index, episode in enumerate(
+            tqdm(episodes, desc=f"writing {root.name}", unit="episode", disable=not progress)
+        ):
             frames = episode_frames(episode)
             T = len(episode.actions)
             dataset.save_episode(

@@ -59,11 +59,36 @@ _V1_OBJECT_QPOS = slice(18, 39)
 # on them start where they did without needing the data files at eval time.
 D4RL_INIT_STATE = np.array(
     [
-        1.372190e-01, -1.763928e00, 1.854847e00, -2.484829e00, 2.894551e-01, 7.873650e-01, 1.604289e00,
-        4.035086e-02, 3.934734e-02, -1.995981e-05, -6.412908e-05, 1.982953e-05, -1.570212e-07, 2.563069e-05,
-        -7.495607e-06, 2.633060e-05, 1.136194e-05, 3.923612e-05, 2.096049e-06, -5.229450e-05, -1.940287e-03,
-        -1.894294e-03, 2.623567e-03, -2.691101e-01, 3.499698e-01, 1.619200e00, 1.000974e00, -7.766434e-04,
-        1.185984e-03, -1.138202e-04,
+        1.372190e-01,
+        -1.763928e00,
+        1.854847e00,
+        -2.484829e00,
+        2.894551e-01,
+        7.873650e-01,
+        1.604289e00,
+        4.035086e-02,
+        3.934734e-02,
+        -1.995981e-05,
+        -6.412908e-05,
+        1.982953e-05,
+        -1.570212e-07,
+        2.563069e-05,
+        -7.495607e-06,
+        2.633060e-05,
+        1.136194e-05,
+        3.923612e-05,
+        2.096049e-06,
+        -5.229450e-05,
+        -1.940287e-03,
+        -1.894294e-03,
+        2.623567e-03,
+        -2.691101e-01,
+        3.499698e-01,
+        1.619200e00,
+        1.000974e00,
+        -7.766434e-04,
+        1.185984e-03,
+        -1.138202e-04,
     ],
     dtype=np.float64,
 )  # (30,)
@@ -312,9 +337,13 @@ class FrankaKitchenEnvConfig(EnvConfig):
         if self.episode_length < 1:
             raise ValueError(f"FrankaKitchenEnvConfig.episode_length: must be >= 1, got {self.episode_length}")
         if self.render_mode not in (None, "rgb_array"):
-            raise ValueError(f"FrankaKitchenEnvConfig.render_mode: expected None or 'rgb_array', got {self.render_mode!r}")
+            raise ValueError(
+                f"FrankaKitchenEnvConfig.render_mode: expected None or 'rgb_array', got {self.render_mode!r}"
+            )
         if self.init_state not in INIT_STATES:
-            raise ValueError(f"FrankaKitchenEnvConfig.init_state: expected one of {INIT_STATES}, got {self.init_state!r}")
+            raise ValueError(
+                f"FrankaKitchenEnvConfig.init_state: expected one of {INIT_STATES}, got {self.init_state!r}"
+            )
         if (self.init_state == "dataset") != (self.init_state_path is not None):
             raise ValueError(
                 "FrankaKitchenEnvConfig.init_state_path: give it exactly when init_state='dataset' "
@@ -360,4 +389,6 @@ class FrankaKitchenEnvConfig(EnvConfig):
 
 def make_kitchen_env(task_order, **kwargs) -> FrankaKitchenOrderedEnv:
     """A single env for scripts and tests: `make_kitchen_env("MBLS", init_state="d4rl")`."""
-    return FrankaKitchenEnvConfig(task_order=[task_order] if isinstance(task_order, str) else list(task_order), **kwargs).make_env()
+    return FrankaKitchenEnvConfig(
+        task_order=[task_order] if isinstance(task_order, str) else list(task_order), **kwargs
+    ).make_env()

@@ -30,10 +30,10 @@ import mujoco
 import numpy as np
 
 from lerobot_maseil.kitchen.tasks import (
+    STATE_DIM,
     SUBTASK_GOALS,
     SUBTASK_STATE_INDICES,
     SUBTASKS,
-    STATE_DIM,
     KitchenEpisode,
     OrderedProgress,
     subtask_completed,
@@ -121,10 +121,10 @@ class Phase:
     """
 
     name: str
-    target: Callable[["ScriptedExpert"], tuple[np.ndarray, np.ndarray]]
+    target: Callable[[ScriptedExpert], tuple[np.ndarray, np.ndarray]]
     gripper: float = GRIP_HOLD
     tol: float = VIA_TOL
-    done: Callable[["ScriptedExpert"], bool] | None = None
+    done: Callable[[ScriptedExpert], bool] | None = None
     max_steps: int = MAX_PHASE_STEPS
     min_steps: int = 0
     speed: float = MAX_LIN_SPEED
@@ -132,7 +132,7 @@ class Phase:
     joint_target: np.ndarray | None = None  # (7,) joint-space move instead of Cartesian (transits)
     _cached: tuple | None = None
 
-    def goal(self, expert: "ScriptedExpert", first: bool) -> tuple[np.ndarray, np.ndarray]:
+    def goal(self, expert: ScriptedExpert, first: bool) -> tuple[np.ndarray, np.ndarray]:
         if not self.latch:
             return self.target(expert)
         if first or self._cached is None:
@@ -259,8 +259,9 @@ class ScriptedExpert:
             self._phase_steps = 0
             self._err_int[:] = 0.0
 
-    def joint_velocity(self, pos_des: np.ndarray, rot_des: np.ndarray, speed: float,
-                       integrate: bool = True) -> np.ndarray:
+    def joint_velocity(
+        self, pos_des: np.ndarray, rot_des: np.ndarray, speed: float, integrate: bool = True
+    ) -> np.ndarray:
         """Arm joint velocity (7,) that moves the tool point toward `pos_des` and the hand toward `rot_des`."""
         tool, rot = self.tool()
         err = pos_des - tool  # (3,)
@@ -284,8 +285,9 @@ class ScriptedExpert:
         q = self.data.qpos[:ARM_DOF]
         posture = NULLSPACE_GAIN * (self._q_nominal - q)  # (7,)
         # Repel from joint limits inside LIMIT_ZONE (the wrist otherwise drifts onto them between subtasks).
-        posture += LIMIT_GAIN * (np.maximum(0.0, self._q_lo + LIMIT_ZONE - q)
-                                 - np.maximum(0.0, q - self._q_hi + LIMIT_ZONE))
+        posture += LIMIT_GAIN * (
+            np.maximum(0.0, self._q_lo + LIMIT_ZONE - q) - np.maximum(0.0, q - self._q_hi + LIMIT_ZONE)
+        )
         # Joints at a limit and driven into it are frozen and the task is re-solved with the others (the
         # initial posture has joint 2 at its lower limit, so without this the hand stalls reaching low/far).
         free = np.ones(ARM_DOF, bool)
@@ -329,8 +331,9 @@ class ScriptedExpert:
         else:
             _, phase = self._phases[self._phase_idx]
             if phase.joint_target is not None:
-                qdot = np.clip(TRANSIT_GAIN * (phase.joint_target - self.data.qpos[:ARM_DOF]), -TRANSIT_SPEED,
-                               TRANSIT_SPEED)
+                qdot = np.clip(
+                    TRANSIT_GAIN * (phase.joint_target - self.data.qpos[:ARM_DOF]), -TRANSIT_SPEED, TRANSIT_SPEED
+                )
             else:
                 pos, rot = phase.goal(self, False)
                 qdot = self.joint_velocity(pos, rot, phase.speed)
@@ -428,8 +431,14 @@ def _knob_phases(e: ScriptedExpert, knob: str, site: str, qidx: int) -> list[Pha
         Phase("grasp", _fixed(contact), GRIP_CLOSE, done=lambda e: e.finger_gap() < 0.035, max_steps=6, min_steps=2),
         # Up to 60 steps: ~15 suffice, but an arm pressed by the open hinge door twists slower.
         Phase("twist", twist, GRIP_CLOSE, done=_joint_reached(qidx, goal + 0.03, -1), max_steps=60),
-        Phase("release", lambda e: (contact, e.tool()[1]), GRIP_OPEN, done=lambda e: e.finger_gap() > 0.06,
-              max_steps=5, latch=True),
+        Phase(
+            "release",
+            lambda e: (contact, e.tool()[1]),
+            GRIP_OPEN,
+            done=lambda e: e.finger_gap() > 0.06,
+            max_steps=5,
+            latch=True,
+        ),
         Phase("retreat", untwisted, GRIP_OPEN, VIA_TOL, max_steps=15),
     ]
 
@@ -455,10 +464,22 @@ def _light_switch(e: ScriptedExpert) -> list[Phase]:
     return [
         Phase("pre", _fixed(contact + np.array([0, -0.08, 0])), GRIP_CLOSE, VIA_TOL),
         Phase("contact", _fixed(contact), GRIP_CLOSE, CONTACT_TOL, speed=0.3),
-        Phase("push", _joint_lead("light_switch", "lightswitchroot", local, -0.5), GRIP_CLOSE,
-              done=_joint_reached(17, goal + 0.04, -1), max_steps=40, speed=0.4),
-        Phase("retreat", lambda e: (e.tool()[0] + np.array([0, -0.1, 0]), HAND_FORWARD), GRIP_CLOSE, VIA_TOL,
-              max_steps=15, latch=True),
+        Phase(
+            "push",
+            _joint_lead("light_switch", "lightswitchroot", local, -0.5),
+            GRIP_CLOSE,
+            done=_joint_reached(17, goal + 0.04, -1),
+            max_steps=40,
+            speed=0.4,
+        ),
+        Phase(
+            "retreat",
+            lambda e: (e.tool()[0] + np.array([0, -0.1, 0]), HAND_FORWARD),
+            GRIP_CLOSE,
+            VIA_TOL,
+            max_steps=15,
+            latch=True,
+        ),
     ]
 
 
@@ -470,15 +491,27 @@ def _slide_cabinet(e: ScriptedExpert) -> list[Phase]:
     return [
         Phase("pre", _fixed(contact + np.array([0, -0.08, 0])), GRIP_CLOSE, VIA_TOL),
         Phase("contact", _fixed(contact), GRIP_CLOSE, CONTACT_TOL, speed=0.3),
-        Phase("push", _joint_lead("slide_cabinet", "slidelink", local, 0.08), GRIP_CLOSE,
-              done=_joint_reached(19, SLIDE_TARGET, 1), max_steps=40),
-        Phase("retreat", lambda e: (e.tool()[0] + np.array([0, -0.1, 0]), HAND_FORWARD), GRIP_CLOSE, VIA_TOL,
-              max_steps=15, latch=True),
+        Phase(
+            "push",
+            _joint_lead("slide_cabinet", "slidelink", local, 0.08),
+            GRIP_CLOSE,
+            done=_joint_reached(19, SLIDE_TARGET, 1),
+            max_steps=40,
+        ),
+        Phase(
+            "retreat",
+            lambda e: (e.tool()[0] + np.array([0, -0.1, 0]), HAND_FORWARD),
+            GRIP_CLOSE,
+            VIA_TOL,
+            max_steps=15,
+            latch=True,
+        ),
     ]
 
 
-def _door_phases(e: ScriptedExpert, joint: str, body: str, site: str, qidx: int, goal: float,
-                 lead: float) -> list[Phase]:
+def _door_phases(
+    e: ScriptedExpert, joint: str, body: str, site: str, qidx: int, goal: float, lead: float
+) -> list[Phase]:
     """Hinge door with a vertical bar handle: grasp the bar and pull it round the hinge.
 
     The target rides on the handle `lead` rad ahead about the hinge. The hand keeps its yaw
@@ -498,12 +531,30 @@ def _door_phases(e: ScriptedExpert, joint: str, body: str, site: str, qidx: int,
         Phase("pre", _fixed(grasp + np.array([0, -0.09, 0])), GRIP_OPEN, VIA_TOL),
         Phase("reach", _fixed(grasp), GRIP_OPEN, CONTACT_TOL, speed=0.35),
         Phase("grasp", _fixed(grasp), GRIP_CLOSE, done=lambda e: e.finger_gap() < 0.045, max_steps=6, min_steps=2),
-        Phase("pull", _joint_lead(joint, body, local, lead * sign, rot_fn), GRIP_CLOSE,
-              done=_joint_reached(qidx, goal, sign), max_steps=60, speed=0.5),
-        Phase("release", lambda e: (e.tool()[0], e.tool()[1]), GRIP_OPEN, done=lambda e: e.finger_gap() > 0.06,
-              max_steps=5, latch=True),
-        Phase("retreat", lambda e: (e.tool()[0] - 0.08 * e.tool()[1][:, 2], e.tool()[1]), GRIP_OPEN, VIA_TOL,
-              max_steps=15, latch=True),
+        Phase(
+            "pull",
+            _joint_lead(joint, body, local, lead * sign, rot_fn),
+            GRIP_CLOSE,
+            done=_joint_reached(qidx, goal, sign),
+            max_steps=60,
+            speed=0.5,
+        ),
+        Phase(
+            "release",
+            lambda e: (e.tool()[0], e.tool()[1]),
+            GRIP_OPEN,
+            done=lambda e: e.finger_gap() > 0.06,
+            max_steps=5,
+            latch=True,
+        ),
+        Phase(
+            "retreat",
+            lambda e: (e.tool()[0] - 0.08 * e.tool()[1][:, 2], e.tool()[1]),
+            GRIP_OPEN,
+            VIA_TOL,
+            max_steps=15,
+            latch=True,
+        ),
     ]
 
 
@@ -532,13 +583,24 @@ def _kettle(e: ScriptedExpert) -> list[Phase]:
     return [
         Phase("pre", _rel_site("kettle_site", grasp_off + np.array([0, -0.1, 0.0]), rot), GRIP_OPEN, VIA_TOL),
         Phase("reach", _rel_site("kettle_site", grasp_off, rot), GRIP_OPEN, CONTACT_TOL, speed=0.35),
-        Phase("grasp", _rel_site("kettle_site", grasp_off, rot), GRIP_CLOSE, done=_fingers_settled, max_steps=8,
-              min_steps=3),
+        Phase(
+            "grasp",
+            _rel_site("kettle_site", grasp_off, rot),
+            GRIP_CLOSE,
+            done=_fingers_settled,
+            max_steps=8,
+            min_steps=3,
+        ),
         Phase("lift", _fixed(handle0 + grasp_off + lift, rot), GRIP_CLOSE, VIA_TOL),
         Phase("carry", _fixed(place + lift, rot), GRIP_CLOSE, VIA_TOL, speed=KETTLE_CARRY_SPEED),
         Phase("lower", _fixed(place + np.array([0, 0, 0.01]), rot), GRIP_CLOSE, 0.02, speed=0.3),
-        Phase("release", _fixed(place + np.array([0, 0, 0.01]), rot), GRIP_OPEN,
-              done=lambda e: e.finger_gap() > 0.075, max_steps=5),
+        Phase(
+            "release",
+            _fixed(place + np.array([0, 0, 0.01]), rot),
+            GRIP_OPEN,
+            done=lambda e: e.finger_gap() > 0.075,
+            max_steps=5,
+        ),
         # Back out well in front of the stove: a transit from the back burner sideways hits the microwave.
         Phase("retreat", _fixed(place + np.array([0, -KETTLE_RETREAT, 0.03]), rot), GRIP_OPEN, VIA_TOL),
     ]
@@ -597,15 +659,23 @@ def make_env(task_order: Sequence[str], max_steps: int):
     import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
-    return gym.make(ENV_ID, tasks_to_complete=list(task_order), terminate_on_tasks_completed=False,
-                    max_episode_steps=max_steps)
+    return gym.make(
+        ENV_ID, tasks_to_complete=list(task_order), terminate_on_tasks_completed=False, max_episode_steps=max_steps
+    )
 
 
 ACTION_LABELS = ("applied", "clean")
 
 
-def rollout_expert(task_order: Sequence[str], seed: int = 0, action_noise: float = 0.0, max_steps: int = 500,
-                   env=None, stop_when_done: bool = True, action_label: str = "applied"):
+def rollout_expert(
+    task_order: Sequence[str],
+    seed: int = 0,
+    action_noise: float = 0.0,
+    max_steps: int = 500,
+    env=None,
+    stop_when_done: bool = True,
+    action_label: str = "applied",
+):
     """Roll the expert out once; returns (KitchenEpisode(source="scripted"), info).
 
     states[t] = model qpos[0:30] before actions[t]; actions[t] is what was applied (noise included, clipped)
@@ -641,8 +711,9 @@ def rollout_expert(task_order: Sequence[str], seed: int = 0, action_noise: float
                 finished = True
             elif expert.done and not progress.is_success:
                 break
-        episode = KitchenEpisode(states=np.stack(states), actions=np.stack(actions), task_order=order,
-                                 source="scripted")
+        episode = KitchenEpisode(
+            states=np.stack(states), actions=np.stack(actions), task_order=order, source="scripted"
+        )
         info = {
             "success": progress.is_success,
             "score": progress.score,

@@ -37,8 +37,8 @@ import numpy as np
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.experiments.stages import BIN, relative_paths, run_adapt, run_cli, run_segment, run_stage
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
-from lerobot_maseil.plotting import save_figure
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, resolve_task_order
+from lerobot_maseil.plotting import save_figure
 
 SOURCES = ("human", "scripted")
 SWITCHING = ("fixed", "closed_loop")
@@ -93,9 +93,20 @@ class ProtocolSettings:
         self.policy_overrides = tuple(self.policy_overrides)
         for override in self.policy_overrides:
             if (flag := override.split("=", 1)[0]) in PROTOCOL_TRAIN_FLAGS:
-                raise ValueError(f"policy_overrides: {flag} is set by the protocol (see its options), not by an override")
-        positive = ("play_orders", "target_episodes", "train_steps", "batch_size", "adapt_demos",
-                    "n_eval_episodes", "eval_batch_size", "episode_length", "threads")  # fmt: skip
+                raise ValueError(
+                    f"policy_overrides: {flag} is set by the protocol (see its options), not by an override"
+                )
+        positive = (
+            "play_orders",
+            "target_episodes",
+            "train_steps",
+            "batch_size",
+            "adapt_demos",
+            "n_eval_episodes",
+            "eval_batch_size",
+            "episode_length",
+            "threads",
+        )
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
@@ -114,7 +125,7 @@ class ProtocolSettings:
 
 
 # --- stages -------------------------------------------------------------------------------------------------
-def write_training_data(out: Path, source: str, excluded: Sequence[str], s: "ProtocolSettings") -> dict:
+def write_training_data(out: Path, source: str, excluded: Sequence[str], s: ProtocolSettings) -> dict:
     """Training demos without the `excluded` named orders, as one LeRobotDataset at `out`.
 
     human: every other named order's demos; scripted: the expert on `s.play_orders` random feasible orders,
@@ -135,11 +146,14 @@ def write_training_data(out: Path, source: str, excluded: Sequence[str], s: "Pro
     summary = record(play, out, seed=s.seed, action_noise=s.action_noise, action_label=s.action_label, overwrite=True)
     if not summary["written"]:
         raise RuntimeError(f"scripted expert wrote no training episodes: {summary}")
-    return {"train": str(out), "train_orders": [list(o) for o in play],
-            "train_expert_success": f"{summary['successful']}/{summary['rollouts']}"}  # fmt: skip
+    return {
+        "train": str(out),
+        "train_orders": [list(o) for o in play],
+        "train_expert_success": f"{summary['successful']}/{summary['rollouts']}",
+    }
 
 
-def write_target_demos(out: Path, source: str, target: str, s: "ProtocolSettings", episodes: int) -> dict:
+def write_target_demos(out: Path, source: str, target: str, s: ProtocolSettings, episodes: int) -> dict:
     """The target order's demos at `out`: all human demos of it, or `episodes` scripted rollouts."""
     if source == "human":
         from lerobot_maseil.kitchen.convert import convert_human_demos
@@ -148,8 +162,15 @@ def write_target_demos(out: Path, source: str, target: str, s: "ProtocolSettings
         return {"target": str(out)}
     from lerobot_maseil.kitchen.record_expert import record
 
-    summary = record([resolve_task_order(target)], out, episodes_per_order=episodes, seed=s.seed + 500_000,
-                     action_noise=s.action_noise, action_label=s.action_label, overwrite=True)  # fmt: skip
+    summary = record(
+        [resolve_task_order(target)],
+        out,
+        episodes_per_order=episodes,
+        seed=s.seed + 500_000,
+        action_noise=s.action_noise,
+        action_label=s.action_label,
+        overwrite=True,
+    )
     if not summary["written"]:
         raise RuntimeError(f"scripted expert wrote no {target} episodes: {summary}")
     return {"target": str(out), "target_expert_success": f"{summary['successful']}/{summary['rollouts']}"}
@@ -157,15 +178,29 @@ def write_target_demos(out: Path, source: str, target: str, s: "ProtocolSettings
 
 def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
     """Training data without the target order, and the target's demos, as two LeRobotDatasets."""
+
     def compute(stage: Path) -> dict:
         start = time.perf_counter()
         train = write_training_data(stage / "train", s.source, [target], s)
         demos = write_target_demos(stage / "target", s.source, target, s, s.target_episodes)
         return {**train, **demos, "wall_s": time.perf_counter() - start}
 
-    inputs = {"source": s.source, "target": target, "seed": s.seed, "demos_path": s.demos_path,
-              **({} if s.source == "human" else {"play_orders": s.play_orders, "target_episodes": s.target_episodes,
-                                                 "action_noise": s.action_noise, "action_label": s.action_label})}  # fmt: skip
+    inputs = {
+        "source": s.source,
+        "target": target,
+        "seed": s.seed,
+        "demos_path": s.demos_path,
+        **(
+            {}
+            if s.source == "human"
+            else {
+                "play_orders": s.play_orders,
+                "target_episodes": s.target_episodes,
+                "action_noise": s.action_noise,
+                "action_label": s.action_label,
+            }
+        ),
+    }
     return run_stage(root / "data", compute, inputs)
 
 
@@ -182,23 +217,31 @@ def lerobot_train_command(args: Sequence[str], run_dir: Path, steps: int, batch_
     return [str(BIN / "lerobot-train"), *defaults, *args, *owned]
 
 
-def run_lerobot_train(stage: Path, args: Sequence[str], steps: int, batch_size: int, seed: int, threads: int,
-                      log_name: str = "train.log") -> dict:  # fmt: skip
+def run_lerobot_train(
+    stage: Path, args: Sequence[str], steps: int, batch_size: int, seed: int, threads: int, log_name: str = "train.log"
+) -> dict:
     """`lerobot-train <args>` into `stage/run` for `steps` steps, saving once at the end: its checkpoint, wall
     time and last logged loss parts. An interrupted earlier run of the stage is removed and started again."""
     run_dir = stage / "run"
     if run_dir.exists():
         shutil.rmtree(run_dir)
     wall = run_cli(lerobot_train_command(args, run_dir, steps, batch_size, seed), stage / log_name, threads)
-    return {"checkpoint": str(run_dir / "checkpoints" / "last" / "pretrained_model"), "steps": steps,
-            "batch_size": batch_size, "wall_s": wall, "last_log": last_train_log(stage / log_name)}  # fmt: skip
+    return {
+        "checkpoint": str(run_dir / "checkpoints" / "last" / "pretrained_model"),
+        "steps": steps,
+        "batch_size": batch_size,
+        "wall_s": wall,
+        "last_log": last_train_log(stage / log_name),
+    }
 
 
 def stage_train(s: ProtocolSettings, root: Path, data: dict) -> dict:
     args = [f"--config_path={s.train_config}", f"--dataset.root={data['train']}", *s.policy_overrides]
-    return run_stage(root / "train", lambda stage: run_lerobot_train(stage, args, s.train_steps, s.batch_size, s.seed,
-                                                                     s.threads),
-                     {"args": args, "steps": s.train_steps, "batch_size": s.batch_size, "seed": s.seed})  # fmt: skip
+    return run_stage(
+        root / "train",
+        lambda stage: run_lerobot_train(stage, args, s.train_steps, s.batch_size, s.seed, s.threads),
+        {"args": args, "steps": s.train_steps, "batch_size": s.batch_size, "seed": s.seed},
+    )
 
 
 def last_train_log(log: Path) -> dict[str, float]:
@@ -211,27 +254,49 @@ def last_train_log(log: Path) -> dict[str, float]:
 
 
 def stage_adapt(s: ProtocolSettings, root: Path, data: dict, train: dict) -> dict:
-    return run_stage(root / "adapt", lambda stage: run_adapt(stage, train["checkpoint"], data["target"], s.adapt_demos,
-                                                             s.threads),
-                     {"checkpoint": train["checkpoint"], "demos": data["target"], "n_demos": s.adapt_demos})  # fmt: skip
+    return run_stage(
+        root / "adapt",
+        lambda stage: run_adapt(stage, train["checkpoint"], data["target"], s.adapt_demos, s.threads),
+        {"checkpoint": train["checkpoint"], "demos": data["target"], "n_demos": s.adapt_demos},
+    )
 
 
-def run_kitchen_eval(stage: Path, checkpoint: str, policy_args: Sequence[str], target: str, init_state: str,
-                     episode_length: int, n_episodes: int, batch_size: int, seed: int, threads: int) -> dict:  # fmt: skip
+def run_kitchen_eval(
+    stage: Path,
+    checkpoint: str,
+    policy_args: Sequence[str],
+    target: str,
+    init_state: str,
+    episode_length: int,
+    n_episodes: int,
+    batch_size: int,
+    seed: int,
+    threads: int,
+) -> dict:
     """`lerobot-eval --env.type=franka_kitchen` of a checkpoint in `stage/run`: its scores and wall time."""
     run_dir = stage / "run"
     if run_dir.exists():  # an interrupted earlier run of this stage: start it again
         shutil.rmtree(run_dir)
-    args = [str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", *policy_args,
-            "--env.type=franka_kitchen", f"--env.task_order={target}", f"--env.init_state={init_state}",
-            f"--env.episode_length={episode_length}", f"--eval.n_episodes={n_episodes}",
-            f"--eval.batch_size={min(batch_size, n_episodes)}", f"--seed={seed}", f"--output_dir={run_dir}",
-            # One process: LeRobot's default async vector env starts a worker per episode, which on 2 cores took
-            # 75 s for 10 x 280 steps of BC against 22 s in process (same scores: each env keeps its seed).
-            "--eval.use_async_envs=false",
-            # No videos: rendering (~0.05 s a frame on CPU) would take 7x the rollouts; recording the rollouts as a
-            # dataset is LeRobot 0.6's only switch that turns lerobot-eval's 10 videos off.
-            "--eval.recording=true"]  # fmt: skip
+    args = [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        *policy_args,
+        "--env.type=franka_kitchen",
+        f"--env.task_order={target}",
+        f"--env.init_state={init_state}",
+        f"--env.episode_length={episode_length}",
+        f"--eval.n_episodes={n_episodes}",
+        f"--eval.batch_size={min(batch_size, n_episodes)}",
+        f"--seed={seed}",
+        f"--output_dir={run_dir}",
+        # One process: LeRobot's default async vector env starts a worker per episode, which on 2 cores took
+        # 75 s for 10 x 280 steps of BC against 22 s in process (same scores: each env keeps its seed).
+        "--eval.use_async_envs=false",
+        # No videos: rendering (~0.05 s a frame on CPU) would take 7x the rollouts; recording the rollouts as a
+        # dataset is LeRobot 0.6's only switch that turns lerobot-eval's 10 videos off.
+        "--eval.recording=true",
+    ]
     wall = run_cli(args, stage / "eval.log", threads)
     info = json.loads((run_dir / "eval_info.json").read_text())
     scores = [float(x) for x in info["per_task"][0]["metrics"]["sum_rewards"]]
@@ -247,11 +312,29 @@ def stage_evaluate(s: ProtocolSettings, target: str, root: Path, adapted: dict, 
     policy_args = switching_args(switching, s.closed_loop_args)
 
     def compute(stage: Path) -> dict:
-        return {"switching": switching, **run_kitchen_eval(stage, adapted["checkpoint"], policy_args, target,
-                s.eval_init_state(), s.episode_length, s.n_eval_episodes, s.eval_batch_size, s.seed, s.threads)}  # fmt: skip
+        return {
+            "switching": switching,
+            **run_kitchen_eval(
+                stage,
+                adapted["checkpoint"],
+                policy_args,
+                target,
+                s.eval_init_state(),
+                s.episode_length,
+                s.n_eval_episodes,
+                s.eval_batch_size,
+                s.seed,
+                s.threads,
+            ),
+        }
 
-    inputs = {"checkpoint": adapted["checkpoint"], "policy_args": policy_args, "episode_length": s.episode_length,
-              "n_episodes": s.n_eval_episodes, "seed": s.seed}  # fmt: skip
+    inputs = {
+        "checkpoint": adapted["checkpoint"],
+        "policy_args": policy_args,
+        "episode_length": s.episode_length,
+        "n_episodes": s.n_eval_episodes,
+        "seed": s.seed,
+    }
     return run_stage(root / f"eval_{switching}", compute, inputs)
 
 
@@ -274,15 +357,21 @@ def stage_segment(s: ProtocolSettings, root: Path, data: dict, train: dict) -> d
         summary = run["summary"]
         if not summary["ground_truth"]:
             raise RuntimeError(f"{data['target']}: no subtask_boundary column, so no segmentation F1")
-        return {**summary["boundary_score"], "rule": summary["segmentation"], "tolerance": summary["tolerance"],
-                "episodes": summary["n_episodes"], "seconds_per_episode": summary["seconds_per_episode"],
-                "plots": run["plots"]}  # fmt: skip
+        return {
+            **summary["boundary_score"],
+            "rule": summary["segmentation"],
+            "tolerance": summary["tolerance"],
+            "episodes": summary["n_episodes"],
+            "seconds_per_episode": summary["seconds_per_episode"],
+            "plots": run["plots"],
+        }
 
     return run_stage(root / "segment", compute, {"checkpoint": train["checkpoint"], "demos": data["target"]})
 
 
 def stage_latency(s: ProtocolSettings, root: Path, data: dict, adapted: dict, n_calls: int = 300) -> dict:
     """select_action of the adapted policy, one environment, CPU, `threads` threads; first 20 calls are warm-up."""
+
     def compute(stage: Path) -> dict:
         import torch
 
@@ -313,8 +402,12 @@ def select_action_latency(policy, demo: dict, n_calls: int = 300, warmup: int = 
             policy.select_action(batch)
             times.append(time.perf_counter() - start)
     ms = np.asarray(times[warmup:]) * 1e3
-    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "mean_ms": float(ms.mean()),
-            "calls": len(ms)}  # fmt: skip
+    return {
+        "median_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "mean_ms": float(ms.mean()),
+        "calls": len(ms),
+    }
 
 
 def run_target(s: ProtocolSettings, target: str) -> dict:
@@ -349,8 +442,20 @@ def command_line(s: ProtocolSettings) -> str:
     """The command that reproduces this run (every setting that differs from the defaults)."""
     defaults = ProtocolSettings()
     args = [f"--source {s.source}", f"--targets {','.join(s.targets)}"]
-    for name in ("play_orders", "target_episodes", "action_noise", "action_label", "train_steps", "batch_size",
-                 "adapt_demos", "n_eval_episodes", "eval_batch_size", "episode_length", "seed", "threads"):  # fmt: skip
+    for name in (
+        "play_orders",
+        "target_episodes",
+        "action_noise",
+        "action_label",
+        "train_steps",
+        "batch_size",
+        "adapt_demos",
+        "n_eval_episodes",
+        "eval_batch_size",
+        "episode_length",
+        "seed",
+        "threads",
+    ):
         if getattr(s, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(s, name)}")
     if s.switching != defaults.switching:
@@ -375,9 +480,15 @@ def markdown_report(s: ProtocolSettings, results: dict[str, dict]) -> str:
     for target, r in results.items():
         for switching, e in r["eval"].items():
             rates = " / ".join(f"{x:.0%}" for x in e["prefix_rates"])
-            lines.append(f"| {target} | {switching} | {e['mean']:.2f} +- {e['std']:.2f} | {e['success_rate']:.0%} | {rates} |")
-    lines += ["", "| target | segmentation F1 (+-10) | precision | recall | train wall | adaptation | "
-              "select_action median / p99 |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+            lines.append(
+                f"| {target} | {switching} | {e['mean']:.2f} +- {e['std']:.2f} | {e['success_rate']:.0%} | {rates} |"
+            )
+    lines += [
+        "",
+        "| target | segmentation F1 (+-10) | precision | recall | train wall | adaptation | "
+        "select_action median / p99 |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for target, r in results.items():
         g, lat = r["segment"], r["latency"]
         lines.append(
@@ -388,8 +499,12 @@ def markdown_report(s: ProtocolSettings, results: dict[str, dict]) -> str:
     lines += ["", "Plans (skill ids, r_max per skill):", ""]
     for target, r in results.items():
         lines.append(f"- {target}: skills {r['adapt']['plan_skills']}, r_max {r['adapt']['plan_r_max']}")
-    lines += ["", "Run-length plots of the target demos: " + ", ".join(
-        f"`{p}`" for r in results.values() for p in r["segment"]["plots"][:1]), ""]  # fmt: skip
+    lines += [
+        "",
+        "Run-length plots of the target demos: "
+        + ", ".join(f"`{p}`" for r in results.values() for p in r["segment"]["plots"][:1]),
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -430,8 +545,18 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--targets", default="MBLS", help="comma-separated named orders, e.g. MBLS,MKSH,MKTL")
     p.add_argument("--out", type=Path, default=d["out"].default)
     p.add_argument("--demos", type=Path, default=None, help="human demos directory")
-    ints = ("play_orders", "target_episodes", "train_steps", "batch_size", "adapt_demos", "n_eval_episodes",
-            "eval_batch_size", "episode_length", "seed", "threads")  # fmt: skip
+    ints = (
+        "play_orders",
+        "target_episodes",
+        "train_steps",
+        "batch_size",
+        "adapt_demos",
+        "n_eval_episodes",
+        "eval_batch_size",
+        "episode_length",
+        "seed",
+        "threads",
+    )
     for name in ints:
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--action-noise", type=float, default=d["action_noise"].default)
@@ -441,11 +566,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--policy-override", action="append", default=[], help="extra lerobot-train argument (repeatable)")
     a = p.parse_args(argv)
     settings = ProtocolSettings(
-        source=a.source, targets=tuple(t.strip() for t in a.targets.split(",") if t.strip()), out=a.out,
-        demos_path=a.demos, action_noise=a.action_noise, action_label=a.action_label, train_config=a.train_config,
+        source=a.source,
+        targets=tuple(t.strip() for t in a.targets.split(",") if t.strip()),
+        out=a.out,
+        demos_path=a.demos,
+        action_noise=a.action_noise,
+        action_label=a.action_label,
+        train_config=a.train_config,
         switching=tuple(x.strip() for x in a.switching.split(",") if x.strip()),
-        policy_overrides=tuple(a.policy_override), **{k: getattr(a, k) for k in ints},
-    )  # fmt: skip
+        policy_overrides=tuple(a.policy_override),
+        **{k: getattr(a, k) for k in ints},
+    )
     return run_protocol(settings)
 
 

@@ -21,7 +21,13 @@ from tqdm import tqdm
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.io_utils import claim_output_dir
 from lerobot_maseil.kitchen.dataset import OUTPUT_KIND, write_kitchen_dataset
-from lerobot_maseil.kitchen.expert import ACTION_LABELS, infeasible_reason, make_env, rollout_expert, sample_feasible_orders
+from lerobot_maseil.kitchen.expert import (
+    ACTION_LABELS,
+    infeasible_reason,
+    make_env,
+    rollout_expert,
+    sample_feasible_orders,
+)
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, KitchenEpisode, resolve_task_order
 
 DEFAULT_MAX_STEPS = 600  # 4-subtask episodes take ~250-400 steps
@@ -78,8 +84,14 @@ def record(
             envs[key] = make_env(order, max_steps + 1)
         for k in range(episodes_per_order):
             ep_seed = seed + 1000 * i + k
-            episode, info = rollout_expert(order, seed=ep_seed, action_noise=action_noise, action_label=action_label,
-                                           max_steps=max_steps, env=envs[key])
+            episode, info = rollout_expert(
+                order,
+                seed=ep_seed,
+                action_noise=action_noise,
+                action_label=action_label,
+                max_steps=max_steps,
+                env=envs[key],
+            )
             rollouts.append({"order": list(order), "seed": ep_seed, **info})
             if info["success"]:
                 kept.append(episode)
@@ -113,8 +125,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0, help="order sampling and rollout seed")
     parser.add_argument("--episodes-per-order", type=int, default=1)
     parser.add_argument("--action-noise", type=float, default=0.05)
-    parser.add_argument("--action-label", choices=ACTION_LABELS, default="applied",
-                        help="record the applied (noisy) action or the expert's clean one (DART)")
+    parser.add_argument(
+        "--action-label",
+        choices=ACTION_LABELS,
+        default="applied",
+        help="record the applied (noisy) action or the expert's clean one (DART)",
+    )
     parser.add_argument("--max-steps", type=int, default=DEFAULT_MAX_STEPS)
     parser.add_argument("--repo-id", type=str, default="local/kitchen_scripted")
     parser.add_argument("--overwrite", action="store_true")
@@ -123,10 +139,21 @@ def main(argv=None) -> dict:
         orders = parse_task_orders(args.task_orders)
     else:
         orders = sample_feasible_orders(args.random_orders, args.seed)
-    summary = record(orders, args.out, episodes_per_order=args.episodes_per_order, action_noise=args.action_noise,
-                     action_label=args.action_label, seed=args.seed, max_steps=args.max_steps, repo_id=args.repo_id, overwrite=args.overwrite)
-    print(f"{summary['successful']}/{summary['rollouts']} successful episodes"
-          + (f" written to {args.out}" if summary["written"] else " (nothing written)"))
+    summary = record(
+        orders,
+        args.out,
+        episodes_per_order=args.episodes_per_order,
+        action_noise=args.action_noise,
+        action_label=args.action_label,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        repo_id=args.repo_id,
+        overwrite=args.overwrite,
+    )
+    print(
+        f"{summary['successful']}/{summary['rollouts']} successful episodes"
+        + (f" written to {args.out}" if summary["written"] else " (nothing written)")
+    )
     for f in summary["failed"]:
         print(f"  failed: {f['order']} seed {f['seed']} score {f['score']} ({f['phase']})")
     return summary

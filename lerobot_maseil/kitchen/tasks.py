@@ -175,7 +175,9 @@ class KitchenEpisode:
         if self.states.ndim != 2 or self.states.shape[1] != STATE_DIM:
             raise ValueError(f"states: expected shape (T, {STATE_DIM}), got {self.states.shape}")
         if self.actions.shape != (self.states.shape[0], ROBOT_QPOS_DIM):
-            raise ValueError(f"actions: expected shape ({self.states.shape[0]}, {ROBOT_QPOS_DIM}), got {self.actions.shape}")
+            raise ValueError(
+                f"actions: expected shape ({self.states.shape[0]}, {ROBOT_QPOS_DIM}), got {self.actions.shape}"
+            )
         if self.states.shape[0] < 2:
             raise ValueError(f"episode too short: {self.states.shape[0]} steps, need at least 2")
         if not (np.isfinite(self.states).all() and np.isfinite(self.actions).all()):

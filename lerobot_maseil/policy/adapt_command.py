@@ -29,9 +29,9 @@ from lerobot_maseil.command_line import run_command
 from lerobot_maseil.dataset_checks import check_features, check_finite
 from lerobot_maseil.ground_truth import true_boundaries
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
+from lerobot_maseil.policy.adaptation import adapt
 from lerobot_maseil.policy.checkpoint import load_checkpoint, read_config
 from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS
-from lerobot_maseil.policy.adaptation import adapt
 from lerobot_maseil.policy.plan import SkillPlan
 
 ADAPTATION_FILE = "adaptation.json"
@@ -43,10 +43,24 @@ OUT_OF_RANGE_STD = 10.0
 # What may change between training and test time: how the demos are cut (the number of subtasks of a new
 # task is often known, so `--policy.segmentation_rule=k_segments --policy.k_segments=4`), how the heads are
 # conditioned, how skills switch, and the device.
-SEGMENTATION_OVERRIDES = ("segmentation_rule", "k_segments", "changepoint_threshold", "min_segment_length", "map_drop_zeta")
-CONFIG_OVERRIDES = ("switching", "switch_threshold", "switch_timeout", "switch_min_fraction", "switch_features",
-                    "head_conditioning", "max_plan_step_length", "device",
-                    *SEGMENTATION_OVERRIDES)  # fmt: skip
+SEGMENTATION_OVERRIDES = (
+    "segmentation_rule",
+    "k_segments",
+    "changepoint_threshold",
+    "min_segment_length",
+    "map_drop_zeta",
+)
+CONFIG_OVERRIDES = (
+    "switching",
+    "switch_threshold",
+    "switch_timeout",
+    "switch_min_fraction",
+    "switch_features",
+    "head_conditioning",
+    "max_plan_step_length",
+    "device",
+    *SEGMENTATION_OVERRIDES,
+)
 
 
 @dataclass(frozen=True)
@@ -85,7 +99,9 @@ def read_episodes(
     data = LeRobotDataset(repo_id, root=root, episodes=sorted(episodes)).hf_dataset
     for key in (OBS_STATE, OBS_ENV_STATE, ACTION):
         if key not in data.column_names:
-            raise ValueError(f"--dataset.root={root}: no {key!r} column (MASEIL needs state, environment state, action)")
+            raise ValueError(
+                f"--dataset.root={root}: no {key!r} column (MASEIL needs state, environment state, action)"
+            )
     for key in extra_columns:
         if key not in data.column_names:
             raise ValueError(f"--dataset.root={root}: no {key!r} column")
@@ -124,7 +140,9 @@ def feature_names(dataset_root: str | Path, repo_id: str | None = None) -> dict[
     return names
 
 
-def inputs_out_of_range(demos: Sequence[dict[str, torch.Tensor]], names: dict[str, list[str]]) -> dict[str, dict[str, float]]:
+def inputs_out_of_range(
+    demos: Sequence[dict[str, torch.Tensor]], names: dict[str, list[str]]
+) -> dict[str, dict[str, float]]:
     """Entries of the normalised observations whose largest |value| over the demos exceeds OUT_OF_RANGE_STD."""
     found = {}
     for key, entry_names in names.items():
@@ -153,8 +171,12 @@ def adapt_checkpoint(
     the kitchen's ground-truth `subtask_boundary`; the few-shot method itself never reads labels."""
     read_config(policy_path)  # what the inputs are, before where the output goes
     require_dataset(dataset_root)
-    out = claim_output_dir(output_dir, OUTPUT_KIND, overwrite=overwrite,
-                           inputs={"--policy.path": policy_path, "--dataset.root": dataset_root})  # fmt: skip
+    out = claim_output_dir(
+        output_dir,
+        OUTPUT_KIND,
+        overwrite=overwrite,
+        inputs={"--policy.path": policy_path, "--dataset.root": dataset_root},
+    )
     unknown = set(overrides) - set(CONFIG_OVERRIDES)
     if unknown:
         raise ValueError(f"overrides: only {CONFIG_OVERRIDES} can be changed at adaptation, got {sorted(unknown)}")
@@ -249,17 +271,29 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--policy.changepoint_threshold", dest="changepoint_threshold", type=float, default=None)
     parser.add_argument("--policy.min_segment_length", dest="min_segment_length", type=int, default=None)
     parser.add_argument("--policy.map_drop_zeta", dest="map_drop_zeta", type=int, default=None)
-    parser.add_argument("--changepoints_column", default=None,
-                        help="diagnostic: cut the demos at this boolean column (e.g. subtask_boundary) instead of "
-                             "the segmenter, to measure what segmentation costs")  # fmt: skip
+    parser.add_argument(
+        "--changepoints_column",
+        default=None,
+        help="diagnostic: cut the demos at this boolean column (e.g. subtask_boundary) instead of "
+        "the segmenter, to measure what segmentation costs",
+    )
     args = parser.parse_args(argv)
     overrides = {k: getattr(args, k) for k in CONFIG_OVERRIDES}
-    result = adapt_checkpoint(args.policy_path, args.dataset_root, args.episodes, args.output_dir,
-                              overwrite=args.overwrite, repo_id=args.repo_id,
-                              changepoints_column=args.changepoints_column, **overrides)  # fmt: skip
+    result = adapt_checkpoint(
+        args.policy_path,
+        args.dataset_root,
+        args.episodes,
+        args.output_dir,
+        overwrite=args.overwrite,
+        repo_id=args.repo_id,
+        changepoints_column=args.changepoints_column,
+        **overrides,
+    )
     print(f"plan: skills {result.plan.skills.tolist()}, r_max {result.plan.r_max.tolist()}")
-    print(f"adaptation wall time: {result.wall_time_s:.3f} s on {sum(result.episode_lengths)} steps "
-          f"({len(result.episode_lengths)} demos)")  # fmt: skip
+    print(
+        f"adaptation wall time: {result.wall_time_s:.3f} s on {sum(result.episode_lengths)} steps "
+        f"({len(result.episode_lengths)} demos)"
+    )
     print(f"wrote {result.output_dir}")
 
 

@@ -5,9 +5,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import torch
-from torch import Tensor, nn
-
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+from torch import Tensor, nn
 
 from lerobot_maseil.bayes import alpaca, segmentation
 from lerobot_maseil.policy import estep
@@ -20,7 +19,9 @@ if TYPE_CHECKING:  # for annotations only: modeling_maseil does not import this 
 Demo = dict[str, Tensor]
 
 
-def _demo_batch(observations: Demo | list[Demo], actions: Tensor | list[Tensor]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _demo_batch(
+    observations: Demo | list[Demo], actions: Tensor | list[Tensor]
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Pad 1-10 demos into (state (B, T, ds), env_state (B, T, de), action (B, T, da), mask (B, T))."""
     if isinstance(actions, Tensor):
         observations, actions = [observations], [actions]
@@ -32,7 +33,9 @@ def _demo_batch(observations: Demo | list[Demo], actions: Tensor | list[Tensor])
     lengths = [len(a) for a in actions]
     for i, (obs, a) in enumerate(zip(observations, actions)):
         if a.ndim != 2 or len(a) < 1 or any(obs[k].shape[0] != len(a) for k in (OBS_STATE, OBS_ENV_STATE)):
-            raise ValueError(f"demo {i}: expected (T, d) tensors of one length T >= 1 for state, environment state and action")
+            raise ValueError(
+                f"demo {i}: expected (T, d) tensors of one length T >= 1 for state, environment state and action"
+            )
     longest = max(lengths)
 
     def pad(x: Tensor) -> Tensor:
@@ -64,8 +67,9 @@ def _given_changepoints(changepoints: Tensor | list[Tensor], mask: Tensor) -> Te
     out = torch.zeros_like(mask)
     for i, (f, n) in enumerate(zip(flags, lengths, strict=True)):
         if f.dtype != torch.bool or f.shape != (n,):
-            raise ValueError(f"changepoints[{i}]: expected a ({n},) bool tensor (demo {i}'s length), got "
-                             f"{tuple(f.shape)} {f.dtype}")  # fmt: skip
+            raise ValueError(
+                f"changepoints[{i}]: expected a ({n},) bool tensor (demo {i}'s length), got {tuple(f.shape)} {f.dtype}"
+            )
         out[i, :n] = f.to(mask.device)
     return out
 
@@ -145,8 +149,9 @@ def adapt(
         point_time = segments.start[point_segment] + point_offset
         point_step = _aligned_plan_step(model, state, env_state, mask, segments.start[:n_steps])[point_demo, point_time]
         point_mask = point_step[None, :] == steps_k[:, None]
-        aligned = torch.zeros(n_demos, n_steps, device=skills.device).index_put_((point_demo, point_step),
-                                                                                 torch.ones(()), accumulate=True)  # fmt: skip
+        aligned = torch.zeros(n_demos, n_steps, device=skills.device).index_put_(
+            (point_demo, point_step), torch.ones(()), accumulate=True
+        )
         r_max = aligned.mean(0).round().long().clamp(min=1)
     else:
         if cfg.head_conditioning == "skill":
@@ -155,9 +160,7 @@ def adapt(
             uses = step_of_segment[None, :] == steps_k[:, None]
         point_mask = uses[:, point_segment]
     heads = model.primitive_prior().head(plan_skills)  # the prior of each step's skill, (K, ...)
-    stats = alpaca.batch_posterior(
-        heads, phi.expand(n_steps, *phi.shape), y.expand(n_steps, *y.shape), point_mask
-    )
+    stats = alpaca.batch_posterior(heads, phi.expand(n_steps, *phi.shape), y.expand(n_steps, *y.shape), point_mask)
     fields = (plan_skills, stats.cov, stats.natural_mean, heads.noise_var, r_max, plan_end)
     plan = SkillPlan(*(x.detach().clone().contiguous() for x in fields))  # own storage each: safetensors-safe
     policy.set_plan(plan)

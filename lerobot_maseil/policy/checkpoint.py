@@ -25,14 +25,20 @@ def read_config(policy_path: str | Path, policy_type: str | None = "maseil") -> 
     try:
         config = PreTrainedConfig.from_pretrained(path)
     except (FileNotFoundError, HFValidationError) as e:
-        raise FileNotFoundError(f"--policy.path={path}: no config.json (not a local checkpoint directory, not in the "
-                                f"Hugging Face cache or on the hub): {str(e).strip().splitlines()[0]}") from e  # fmt: skip
+        raise FileNotFoundError(
+            f"--policy.path={path}: no config.json (not a local checkpoint directory, not in the "
+            f"Hugging Face cache or on the hub): {str(e).strip().splitlines()[0]}"
+        ) from e
     except json.JSONDecodeError as e:
-        raise ValueError(f"--policy.path={path}: config.json is not valid JSON ({e}); the file is truncated or "
-                         "corrupt: copy or download the checkpoint again") from e  # fmt: skip
+        raise ValueError(
+            f"--policy.path={path}: config.json is not valid JSON ({e}); the file is truncated or "
+            "corrupt: copy or download the checkpoint again"
+        ) from e
     if policy_type is not None and config.type != policy_type:
-        raise ValueError(f"--policy.path={path} holds the {config.type!r} checkpoint of another policy "
-                         f"(policy type {config.type!r}, not {policy_type!r})")  # fmt: skip
+        raise ValueError(
+            f"--policy.path={path} holds the {config.type!r} checkpoint of another policy "
+            f"(policy type {config.type!r}, not {policy_type!r})"
+        )
     return config
 
 
@@ -51,10 +57,14 @@ def load_checkpoint(policy_path: str | Path, policy_type: str | None = "maseil",
             config, pretrained_path=path, preprocessor_overrides={"device_processor": {"device": str(config.device)}}
         )
     except (FileNotFoundError, ProcessorMigrationError) as e:  # LeRobot calls a checkpoint without them "old"
-        raise FileNotFoundError(f"--policy.path={path}: no processors (policy_preprocessor.json / "
-                                "policy_postprocessor.json, which lerobot-train and lerobot-maseil-adapt write beside "
-                                "the weights): copy the whole checkpoint directory") from e  # fmt: skip
+        raise FileNotFoundError(
+            f"--policy.path={path}: no processors (policy_preprocessor.json / "
+            "policy_postprocessor.json, which lerobot-train and lerobot-maseil-adapt write beside "
+            "the weights): copy the whole checkpoint directory"
+        ) from e
     except (json.JSONDecodeError, OSError) as e:
-        raise ValueError(f"--policy.path={path}: its processor files (policy_*processor*.json / .safetensors) "
-                         f"cannot be read ({type(e).__name__}: {e}); copy or download the checkpoint again") from e  # fmt: skip
+        raise ValueError(
+            f"--policy.path={path}: its processor files (policy_*processor*.json / .safetensors) "
+            f"cannot be read ({type(e).__name__}: {e}); copy or download the checkpoint again"
+        ) from e
     return policy, preprocessor, postprocessor

@@ -207,7 +207,9 @@ class MaseilConfig(PreTrainedConfig):
         if not self.normalization_eps > 0:
             raise ValueError(f"normalization_eps: expected > 0, got {self.normalization_eps}")
         if self.n_obs_steps != 1:
-            raise ValueError(f"n_obs_steps: MASEIL reads windows of chunk_size steps, expected 1, got {self.n_obs_steps}")
+            raise ValueError(
+                f"n_obs_steps: MASEIL reads windows of chunk_size steps, expected 1, got {self.n_obs_steps}"
+            )
         for name in ("segmenter_features", "primitive_features"):
             if getattr(self, name) not in SEGMENTER_FEATURES:
                 raise ValueError(f"{name}: expected one of {SEGMENTER_FEATURES}, got {getattr(self, name)!r}")
@@ -224,7 +226,9 @@ class MaseilConfig(PreTrainedConfig):
         if self.max_run_length < 2:
             raise ValueError(f"max_run_length: expected >= 2, got {self.max_run_length}")
         if not 0.0 <= self.changepoint_threshold < 1.0:
-            raise ValueError(f"changepoint_threshold: expected a probability in [0, 1), got {self.changepoint_threshold}")
+            raise ValueError(
+                f"changepoint_threshold: expected a probability in [0, 1), got {self.changepoint_threshold}"
+            )
         if not 1 <= self.map_drop_zeta < self.max_run_length:
             raise ValueError(
                 f"map_drop_zeta: expected 1 <= map_drop_zeta < max_run_length = {self.max_run_length}, got {self.map_drop_zeta}"
@@ -241,7 +245,9 @@ class MaseilConfig(PreTrainedConfig):
                     f"steps cannot cover chunk_size = {self.chunk_size}"
                 )
         if not isinstance(self.max_plan_step_length, int) or self.max_plan_step_length < 0:
-            raise ValueError(f"max_plan_step_length: expected an integer >= 0 (0: no split), got {self.max_plan_step_length!r}")
+            raise ValueError(
+                f"max_plan_step_length: expected an integer >= 0 (0: no split), got {self.max_plan_step_length!r}"
+            )
         if self.head_conditioning not in HEAD_CONDITIONING_RULES:
             raise ValueError(
                 f"head_conditioning: expected one of {HEAD_CONDITIONING_RULES}, got {self.head_conditioning!r}"
@@ -265,7 +271,9 @@ class MaseilConfig(PreTrainedConfig):
             raise ValueError(f"alpaca_noise_var: expected > 1e-4 (the noise floor), got {self.alpaca_noise_var}")
         for name in ("head_init_std", "pcoc_init_std"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"{name}: expected > 0 (it breaks the symmetry between skills), got {getattr(self, name)}")
+                raise ValueError(
+                    f"{name}: expected > 0 (it breaks the symmetry between skills), got {getattr(self, name)}"
+                )
         if not self.skill_information_weight >= 0:
             raise ValueError(f"skill_information_weight: expected >= 0, got {self.skill_information_weight}")
         if self.optimizer_weight_decay < 0 or self.optimizer_grad_clip_norm < 0:
@@ -339,4 +347,12 @@ class MaseilConfig(PreTrainedConfig):
         return None
 
 
-__all__ = ["HEAD_CONDITIONING_RULES", "SWITCH_FEATURES", "MAX_ADAPT_DEMOS", "MaseilConfig", "SEGMENTATION_RULES", "SEGMENTER_FEATURES", "SWITCHING_RULES"]
+__all__ = [
+    "HEAD_CONDITIONING_RULES",
+    "SWITCH_FEATURES",
+    "MAX_ADAPT_DEMOS",
+    "MaseilConfig",
+    "SEGMENTATION_RULES",
+    "SEGMENTER_FEATURES",
+    "SWITCHING_RULES",
+]

@@ -47,8 +47,14 @@ def e_step(model, state: Tensor, env_state: Tensor, action: Tensor, mask: Tensor
 
 
 @torch.no_grad()
-def cut(config, ll: Tensor, filtered: moca.FilterOutput, mask: Tensor, smoothed: moca.SmootherOutput | None = None,
-        hazard_logit: Tensor | None = None) -> Tensor:  # fmt: skip
+def cut(
+    config,
+    ll: Tensor,
+    filtered: moca.FilterOutput,
+    mask: Tensor,
+    smoothed: moca.SmootherOutput | None = None,
+    hazard_logit: Tensor | None = None,
+) -> Tensor:
     """Changepoints (B, T) bool by `config.segmentation_rule` from the run-length predictive ll (B, T, R) and
     its filter; the smoothed rule takes `smoothed`, or computes it from `hazard_logit`."""
     rule = config.segmentation_rule

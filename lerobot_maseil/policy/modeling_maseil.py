@@ -25,10 +25,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from torch import Tensor, nn
-
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from torch import Tensor, nn
 
 from lerobot_maseil.bayes import alpaca, moca, pcoc, segmentation
 from lerobot_maseil.dataset_checks import check_dataset_finite
@@ -127,7 +126,9 @@ class Maseil(nn.Module):
         if self.config.primitive_phase:
             if phase is None or phase.shape != x.shape[:-1]:
                 got = None if phase is None else tuple(phase.shape)
-                raise ValueError(f"phase: primitive_phase needs one phase per step, shape {tuple(x.shape[:-1])}, got {got}")
+                raise ValueError(
+                    f"phase: primitive_phase needs one phase per step, shape {tuple(x.shape[:-1])}, got {got}"
+                )
             x = torch.cat([x, phase[..., None].to(x.dtype)], -1)
         return self.primitive_backbone(x)
 
@@ -157,7 +158,9 @@ class Maseil(nn.Module):
         segments = gather_segments(torch.cat([phi, action, hier_in], -1), changepoints, mask)
         seg_phi = segments.values[..., :n_phi]
         seg_action = segments.values[..., n_phi : n_phi + n_y]
-        hier = Segments(segments.values[..., n_phi + n_y :], segments.mask, segments.lengths, segments.window, segments.start)
+        hier = Segments(
+            segments.values[..., n_phi + n_y :], segments.mask, segments.lengths, segments.window, segments.start
+        )
         return segments, seg_phi, seg_action, hier
 
     def embed(self, segments: Segments) -> Tensor:
@@ -267,11 +270,15 @@ class MaseilPolicy(PreTrainedPolicy):
         try:
             return super().from_pretrained(pretrained_name_or_path, config=config, **kwargs)
         except SafetensorError as e:
-            raise ValueError(f"cannot load a MASEIL checkpoint from {str(pretrained_name_or_path)!r}: model.safetensors is "
-                             f"truncated or corrupt ({e}); copy or download the checkpoint again") from e  # fmt: skip
+            raise ValueError(
+                f"cannot load a MASEIL checkpoint from {str(pretrained_name_or_path)!r}: model.safetensors is "
+                f"truncated or corrupt ({e}); copy or download the checkpoint again"
+            ) from e
         except json.JSONDecodeError as e:
-            raise ValueError(f"cannot load a MASEIL checkpoint from {str(pretrained_name_or_path)!r}: config.json is not "
-                             f"valid JSON ({e}); copy or download the checkpoint again") from e  # fmt: skip
+            raise ValueError(
+                f"cannot load a MASEIL checkpoint from {str(pretrained_name_or_path)!r}: config.json is not "
+                f"valid JSON ({e}); copy or download the checkpoint again"
+            ) from e
         except (FileNotFoundError, EntryNotFoundError, HfHubHTTPError, HFValidationError, OfflineModeIsEnabled) as e:
             where = str(pretrained_name_or_path)
             files = ("config.json", "model.safetensors")
@@ -359,7 +366,9 @@ class MaseilPolicy(PreTrainedPolicy):
         done = done & (skill < len(plan.skills) - 1)
         return skill + done.long(), torch.where(done, torch.zeros_like(steps), steps)
 
-    def _predictive(self, plan: SkillPlan, batch: dict[str, Tensor], skill: Tensor, steps: Tensor) -> tuple[Tensor, Tensor]:
+    def _predictive(
+        self, plan: SkillPlan, batch: dict[str, Tensor], skill: Tensor, steps: Tensor
+    ) -> tuple[Tensor, Tensor]:
         """Predictive mean and variance of each environment's active conditioned head, each (B, da), `steps`
         (B,) into it: its phase is steps / r_max as in training (position / segment length), held at 1 past
         r_max (the last skill runs on, closed loop may time out later)."""

@@ -16,7 +16,10 @@ import lerobot_maseil.plugin  # noqa: F401
 from lerobot_maseil.baselines import GoalBCConfig, GoalBCPolicy
 
 FEATURES = dict(
-    input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (9,)), OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (51,))},
+    input_features={
+        OBS_STATE: PolicyFeature(FeatureType.STATE, (9,)),
+        OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (51,)),
+    },
     output_features={ACTION: PolicyFeature(FeatureType.ACTION, (9,))},
 )
 
@@ -28,15 +31,25 @@ def make_policy(**overrides) -> GoalBCPolicy:
 
 def batch(n: int = 5) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(1)
-    return {OBS_STATE: torch.randn(n, 9, generator=g), OBS_ENV_STATE: torch.randn(n, 51, generator=g),
-            ACTION: torch.randn(n, 9, generator=g)}  # fmt: skip
+    return {
+        OBS_STATE: torch.randn(n, 9, generator=g),
+        OBS_ENV_STATE: torch.randn(n, 51, generator=g),
+        ACTION: torch.randn(n, 9, generator=g),
+    }
 
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("loss", "l1"), ("hidden_dims", []), ("hidden_dims", [0]), ("normalization_eps", 0.0), ("optimizer_lr", 0.0),
-     ("n_obs_steps", 2), ("min_log_std", 2.0)],
-)  # fmt: skip
+    [
+        ("loss", "l1"),
+        ("hidden_dims", []),
+        ("hidden_dims", [0]),
+        ("normalization_eps", 0.0),
+        ("optimizer_lr", 0.0),
+        ("n_obs_steps", 2),
+        ("min_log_std", 2.0),
+    ],
+)
 def test_invalid_values_raise_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         GoalBCConfig(**FEATURES, **{field: value})

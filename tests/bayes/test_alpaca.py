@@ -22,7 +22,11 @@ def _evidence_as_written_in_maths_md(prior, phi, y):
     q0 = precision0 @ prior.mean
     precision_n = precision0 + phi.T @ phi
     q_n = q0 + phi.T @ y
-    quad = (y.T @ y).diagonal() + (q0.T @ prior.cov @ q0).diagonal() - (q_n.T @ torch.linalg.inv(precision_n) @ q_n).diagonal()
+    quad = (
+        (y.T @ y).diagonal()
+        + (q0.T @ prior.cov @ q0).diagonal()
+        - (q_n.T @ torch.linalg.inv(precision_n) @ q_n).diagonal()
+    )
     return (
         -n * n_y / 2 * math.log(2 * math.pi)
         - n / 2 * prior.noise_var.log().sum()
@@ -63,15 +67,18 @@ def test_batch_posterior_stays_positive_definite_in_float32_on_long_collinear_de
     prior64 = random_prior(32, 9, seed=3)
     g = torch.Generator().manual_seed(0)
     base = torch.randn(200, 1, generator=g, dtype=torch.float64) * 300.0
-    phi64 = base * torch.ones(1, 32, dtype=torch.float64) + 1e-3 * torch.randn(200, 32, generator=g, dtype=torch.float64)
+    phi64 = base * torch.ones(1, 32, dtype=torch.float64) + 1e-3 * torch.randn(
+        200, 32, generator=g, dtype=torch.float64
+    )
     y64 = torch.randn(200, 9, generator=g, dtype=torch.float64)
     prior32 = alpaca.Prior(prior64.mean.float(), prior64.cov.float(), prior64.noise_var.float())
     stats32 = alpaca.batch_posterior(prior32, phi64.float(), y64.float())
     # The reference sees the same float32-rounded inputs, so only the computation's precision differs.
     stats64 = alpaca.batch_posterior(
         alpaca.Prior(*(t.double() for t in (prior32.mean, prior32.cov, prior32.noise_var))),
-        phi64.float().double(), y64.float().double(),
-    )  # fmt: skip
+        phi64.float().double(),
+        y64.float().double(),
+    )
     assert bool(torch.isfinite(stats32.cov).all())
     assert bool((torch.linalg.eigvalsh(stats32.cov.double()) > -1e-6).all())
     torch.testing.assert_close(stats32.cov.double(), stats64.cov, rtol=0, atol=1e-6)
@@ -163,13 +170,17 @@ def test_segment_evidence_of_float32_segments_too_ill_conditioned_for_float32_is
     prior64 = random_prior(32, 9, seed=3)
     g = torch.Generator().manual_seed(0)
     base = torch.randn(200, 1, generator=g, dtype=torch.float64) * 300.0
-    phi = (base * torch.ones(1, 32, dtype=torch.float64) + 1e-3 * torch.randn(200, 32, generator=g, dtype=torch.float64)).float()
+    phi = (
+        base * torch.ones(1, 32, dtype=torch.float64) + 1e-3 * torch.randn(200, 32, generator=g, dtype=torch.float64)
+    ).float()
     y = torch.randn(200, 9, generator=g, dtype=torch.float64).float()
     prior32 = alpaca.Prior(prior64.mean.float().requires_grad_(), prior64.cov.float(), prior64.noise_var.float())
     value = alpaca.segment_log_evidence(prior32, phi, y)
     assert value.dtype == torch.float32 and bool(torch.isfinite(value))
     reference = alpaca.segment_log_evidence(
-        alpaca.Prior(prior32.mean.detach().double(), prior32.cov.double(), prior32.noise_var.double()), phi.double(), y.double()
+        alpaca.Prior(prior32.mean.detach().double(), prior32.cov.double(), prior32.noise_var.double()),
+        phi.double(),
+        y.double(),
     )
     assert torch.allclose(value.double(), reference, rtol=1e-5)
     value.backward()

@@ -105,7 +105,7 @@ def test_gradcheck_through_predictive_and_filter(kernels):
     for method in METHODS:
 
         def total_nll(phi_in, hazard_logit, *_params):
-            ll = moca.run_length_log_predictive(module(), phi_in, y, 3, method=method, block_size=2)
+            ll = moca.run_length_log_predictive(module(), phi_in, y, 3, method=method, block_size=2)  # noqa: B023
             return moca.run_length_filter(ll, hazard_logit).nll.sum()
 
         assert torch.autograd.gradcheck(total_nll, (phi, logit, *params)), method
@@ -153,10 +153,24 @@ def test_learnable_hazard_gets_a_gradient_and_fixed_one_does_not():
 )
 # Found by CI: huge features under a broad prior make float32 covariance downdates indefinite.
 @example(
-    steps=4, runs=2, log10_scale=2.5, hazard_logit=0.0, log10_prior_var=2.0, method="blocked", dtype=torch.float32, kernels="torch"
+    steps=4,
+    runs=2,
+    log10_scale=2.5,
+    hazard_logit=0.0,
+    log10_prior_var=2.0,
+    method="blocked",
+    dtype=torch.float32,
+    kernels="torch",
 )
 @example(
-    steps=12, runs=8, log10_scale=2.5, hazard_logit=0.0, log10_prior_var=2.0, method="recursive", dtype=torch.float32, kernels="torch"
+    steps=12,
+    runs=8,
+    log10_scale=2.5,
+    hazard_logit=0.0,
+    log10_prior_var=2.0,
+    method="recursive",
+    dtype=torch.float32,
+    kernels="torch",
 )
 def test_beliefs_are_normalised_and_finite_for_extreme_but_valid_inputs(
     steps, runs, log10_scale, hazard_logit, log10_prior_var, method, dtype, kernels
@@ -171,7 +185,12 @@ def test_beliefs_are_normalised_and_finite_for_extreme_but_valid_inputs(
         out = moca.run_length_filter(ll, hazard_logit)
         smoothed = moca.run_length_smoother(ll, out, hazard_logit)
     tol = 1e-4 if dtype == torch.float32 else 1e-10
-    for name, tensor in (("nll", out.nll), ("belief", out.log_belief), ("posterior", out.log_posterior), ("smoothed", smoothed.log_marginal)):
+    for name, tensor in (
+        ("nll", out.nll),
+        ("belief", out.log_belief),
+        ("posterior", out.log_posterior),
+        ("smoothed", smoothed.log_marginal),
+    ):
         assert bool(torch.isfinite(tensor).all()), name
     for log_p in (out.log_belief, out.log_posterior, smoothed.log_marginal):
         assert torch.allclose(torch.logsumexp(log_p, -1), torch.zeros((), dtype=dtype), atol=tol)
@@ -228,7 +247,12 @@ def test_float32_lattice_error_stays_within_its_stated_precision(scale):
     ],
 )
 def test_bad_inputs_raise_value_errors(kwargs, message):
-    args = dict(prior=random_prior(3, 2, dtype=torch.float32), phi=torch.zeros(2, 5, 3), y=torch.zeros(2, 5, 2), max_run_length=4)
+    args = dict(
+        prior=random_prior(3, 2, dtype=torch.float32),
+        phi=torch.zeros(2, 5, 3),
+        y=torch.zeros(2, 5, 2),
+        max_run_length=4,
+    )
     args.update(kwargs)
     with pytest.raises(ValueError, match=message):
         moca.run_length_log_predictive(**args)

@@ -109,7 +109,10 @@ def test_float32_in_float32_out_with_float64_accuracy():
 def test_splitting_the_batch_over_threads_changes_no_bit():
     prior = random_prior(3, 2, seed=9)
     g = torch.Generator().manual_seed(9)
-    phi, y = torch.randn(7, 25, 3, generator=g, dtype=torch.float64), torch.randn(7, 25, 2, generator=g, dtype=torch.float64)
+    phi, y = (
+        torch.randn(7, 25, 3, generator=g, dtype=torch.float64),
+        torch.randn(7, 25, 2, generator=g, dtype=torch.float64),
+    )
     threads = torch.get_num_threads()
     results = []
     try:

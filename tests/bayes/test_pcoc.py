@@ -47,7 +47,10 @@ def test_sequential_updates_equal_one_batch_update():
     for i in range(12):
         stats = pcoc.update(stats, noise_var, phi[i : i + 1], labels[i : i + 1])
     batch = pcoc.update(stats0, noise_var, phi, labels)
-    for a, b in zip((stats.precision, stats.natural_mean, stats.concentration), (batch.precision, batch.natural_mean, batch.concentration)):
+    for a, b in zip(
+        (stats.precision, stats.natural_mean, stats.concentration),
+        (batch.precision, batch.natural_mean, batch.concentration),
+    ):
         assert torch.allclose(a, b, atol=1e-12)
 
 
@@ -56,7 +59,9 @@ def test_soft_updates_with_one_hot_weights_equal_hard_updates():
     phi, labels = _samples(15)
     hard = pcoc.update(stats0, noise_var, phi, labels)
     soft = pcoc.soft_update(stats0, noise_var, phi, torch.nn.functional.one_hot(labels, 3).double())
-    for a, b in zip((hard.precision, hard.natural_mean, hard.concentration), (soft.precision, soft.natural_mean, soft.concentration)):
+    for a, b in zip(
+        (hard.precision, hard.natural_mean, hard.concentration), (soft.precision, soft.natural_mean, soft.concentration)
+    ):
         assert torch.allclose(a, b, atol=1e-12)
 
 

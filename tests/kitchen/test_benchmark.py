@@ -37,9 +37,17 @@ def test_calibration_rejects_bad_input(bad):
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("sources", ("video",)), ("systems", ("gpt",)), ("targets", ()), ("adapt_demos", 11), ("jobs", 0),
-     ("target_episodes", 5), ("step_overrides", {"bc": (10, 0)}), ("step_overrides", {"act": (0, 5)})],
-)  # fmt: skip
+    [
+        ("sources", ("video",)),
+        ("systems", ("gpt",)),
+        ("targets", ()),
+        ("adapt_demos", 11),
+        ("jobs", 0),
+        ("target_episodes", 5),
+        ("step_overrides", {"bc": (10, 0)}),
+        ("step_overrides", {"act": (0, 5)}),
+    ],
+)
 def test_invalid_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         BenchmarkSettings(**{field: value})
@@ -56,9 +64,34 @@ def test_quick_and_explicit_step_counts_replace_the_defaults():
 def test_a_tiny_benchmark_of_bc_and_maseil_writes_a_consistent_report(tmp_path, monkeypatch, demos_path):
     monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
     out, results = tmp_path / "bench", tmp_path / "results"
-    args = ["--sources", "human", "--targets", "MBLS", "--systems", "bc,maseil", "--seeds", "0", "--out", str(out),
-            "--results-dir", str(results), "--demos", str(demos_path), "--adapt-demos", "2", "--n-eval-episodes", "2",
-            "--episode-length", "12", "--jobs", "2", "--steps", "bc=20,5", "--steps", "maseil=2,0"]  # fmt: skip
+    args = [
+        "--sources",
+        "human",
+        "--targets",
+        "MBLS",
+        "--systems",
+        "bc,maseil",
+        "--seeds",
+        "0",
+        "--out",
+        str(out),
+        "--results-dir",
+        str(results),
+        "--demos",
+        str(demos_path),
+        "--adapt-demos",
+        "2",
+        "--n-eval-episodes",
+        "2",
+        "--episode-length",
+        "12",
+        "--jobs",
+        "2",
+        "--steps",
+        "bc=20,5",
+        "--steps",
+        "maseil=2,0",
+    ]
     report = benchmark.main(args)
     scores = report["scores"]["human"]
     assert set(scores) == {"bc", "maseil (fixed)", "maseil (closed_loop)", "maseil (fixed, pieces 10)"}
@@ -69,7 +102,10 @@ def test_a_tiny_benchmark_of_bc_and_maseil_writes_a_consistent_report(tmp_path, 
     assert maseil["adapt"]["kind"] == "conjugate" and maseil["adapt"]["adapt_s"] > 0
     assert "calibration" not in bc["measure"] and bc["measure"]["latency"]["median_ms"] > 0
     calibration = maseil["measure"]["calibration"]
-    assert 0 <= calibration["coverage_90"] <= 1 and calibration["demos"] == report["data"]["target/human/MBLS"]["n_target_demos"] - 2
+    assert (
+        0 <= calibration["coverage_90"] <= 1
+        and calibration["demos"] == report["data"]["target/human/MBLS"]["n_target_demos"] - 2
+    )
     assert maseil["measure"]["long_demo_adaptation"]["steps"] == benchmark.ADAPT_STREAM_STEPS
     assert set(report["segmentation"]) == {f"MBLS/{rule}" for rule in benchmark.SEGMENTATION_RULES}
     # Diagnosis: the MASEIL cell adapted again at the ground-truth boundaries of the same demos, and scored.
@@ -77,7 +113,9 @@ def test_a_tiny_benchmark_of_bc_and_maseil_writes_a_consistent_report(tmp_path, 
     assert len(oracle["eval"]["scores"]) == 2 and oracle["eval"]["switching"] == "fixed"
     assert "bc" not in {k.split("/")[2] for k, r in report["cells"].items() if "oracle" in r}
     adapted = json.loads((out / "human/MBLS/maseil/seed0/adapt_oracle/checkpoint/adaptation.json").read_text())
-    assert adapted["changepoints_column"] == "subtask_boundary" and adapted["plan_r_max"] == oracle["adapt"]["plan_r_max"]
+    assert (
+        adapted["changepoints_column"] == "subtask_boundary" and adapted["plan_r_max"] == oracle["adapt"]["plan_r_max"]
+    )
 
     # The adaptation variant: the same pre-trained checkpoint, adapted again with its extra argument.
     variant = json.loads((out / "human/MBLS/maseil/seed0/adapt_fixed_pieces_10/checkpoint/adaptation.json").read_text())
@@ -105,7 +143,10 @@ def test_readme_block_is_replaced_by_the_reports_command_and_table(tmp_path):
     benchmark.update_readme(readme, report)
     text = readme.read_text()
     assert "old numbers" not in text and text.startswith("intro\n") and text.endswith(f"{end}\noutro\n")
-    assert "`python -m lerobot_maseil.kitchen.benchmark`\n\n| source | system | MBLS |\n|---|---|---|\n| human | bc | 1.00 |\n" in text
+    assert (
+        "`python -m lerobot_maseil.kitchen.benchmark`\n\n| source | system | MBLS |\n|---|---|---|\n| human | bc | 1.00 |\n"
+        in text
+    )
     assert "prose" not in text and "more" not in text
 
 

@@ -68,8 +68,10 @@ def test_labels_of_an_incomplete_episode_point_at_the_next_subtask():
 
 def test_round_trip_frames_boundaries_and_labels(tmp_path, human_episodes, demo_files):
     # One episode of every order, KBLH included (its stored goal is wrong and must be rebuilt).
-    picks = {name: next(i for i, ep in enumerate(human_episodes) if ep.task_order == order)
-             for name, order in NAMED_TASK_ORDERS.items()}  # fmt: skip
+    picks = {
+        name: next(i for i, ep in enumerate(human_episodes) if ep.task_order == order)
+        for name, order in NAMED_TASK_ORDERS.items()
+    }
     episodes = [human_episodes[i] for i in picks.values()]
     root = write_kitchen_dataset(episodes, tmp_path / "ds", "local/kitchen_rt")
     ds = LeRobotDataset("local/kitchen_rt", root=root)
@@ -83,7 +85,9 @@ def test_round_trip_frames_boundaries_and_labels(tmp_path, human_episodes, demo_
         np.testing.assert_array_equal(table["frame_index"][rows], np.arange(len(rows)))
         np.testing.assert_array_equal(table[OBS_STATE][rows], episode.states[:, :9])
         np.testing.assert_array_equal(table[OBS_ENV_STATE][rows][:, :21], episode.states[:, 9:])
-        np.testing.assert_allclose(table[OBS_ENV_STATE][rows][:, 21:], np.tile(goal_vector(episode.task_order), (len(rows), 1)))
+        np.testing.assert_allclose(
+            table[OBS_ENV_STATE][rows][:, 21:], np.tile(goal_vector(episode.task_order), (len(rows), 1))
+        )
         np.testing.assert_array_equal(table[ACTION][rows], episode.actions)
         source_goal = demo_files[name]["observations"][0, 30:]
         if name == "KBLH":
@@ -116,7 +120,9 @@ def test_scripted_episodes_use_the_same_schema(tmp_path):
     rng = np.random.default_rng(0)
     states = rng.normal(0, 0.01, (20, 30)).astype(np.float32)
     states[10:, 22] = -0.75
-    episode = KitchenEpisode(states, rng.uniform(-1, 1, (20, 9)).astype(np.float32), ("microwave", "kettle"), "scripted")
+    episode = KitchenEpisode(
+        states, rng.uniform(-1, 1, (20, 9)).astype(np.float32), ("microwave", "kettle"), "scripted"
+    )
     ds = LeRobotDataset("local/s", root=write_kitchen_dataset([episode], tmp_path / "s", "local/s"))
     assert ds.meta.features[OBS_ENV_STATE]["shape"] == (51,)
     assert ds.hf_dataset.with_format("numpy")[:][SUBTASK_BOUNDARY].astype(bool).nonzero()[0].tolist() == [10]
@@ -138,7 +144,9 @@ def test_splits_are_per_order_and_deterministic(human_episodes):
 
 def test_convert_cli_main(tmp_path, demos_path, capsys):
     out = tmp_path / "conv"
-    convert_main(["--out", str(out), "--demos", str(demos_path), "--orders", "MKTL,KBLH", "--max-episodes-per-order", "1"])
+    convert_main(
+        ["--out", str(out), "--demos", str(demos_path), "--orders", "MKTL,KBLH", "--max-episodes-per-order", "1"]
+    )
     assert f"wrote {out}" in capsys.readouterr().out
     ds = LeRobotDataset("local/franka_kitchen_human", root=out)
     assert ds.num_episodes == 2
@@ -166,8 +174,12 @@ def test_convert_overwrite_never_deletes_the_demos_or_a_folder_it_did_not_write(
 
 def test_a_kitchen_dataset_written_here_can_be_overwritten(tmp_path):
     rng = np.random.default_rng(0)
-    episode = KitchenEpisode(rng.normal(0, 0.01, (6, 30)).astype(np.float32),
-                             rng.uniform(-1, 1, (6, 9)).astype(np.float32), ("microwave",), "scripted")  # fmt: skip
+    episode = KitchenEpisode(
+        rng.normal(0, 0.01, (6, 30)).astype(np.float32),
+        rng.uniform(-1, 1, (6, 9)).astype(np.float32),
+        ("microwave",),
+        "scripted",
+    )
     root = write_kitchen_dataset([episode], tmp_path / "s", "local/s", progress=False)
     write_kitchen_dataset([episode, episode], root, "local/s", overwrite=True, progress=False)
     assert LeRobotDataset("local/s", root=root).num_episodes == 2
@@ -178,8 +190,12 @@ def test_a_truncated_or_incomplete_demo_file_is_named_with_what_is_wrong(tmp_pat
     from lerobot_maseil.kitchen.dataset import load_human_demos
 
     n = 12
-    arrays = dict(observations=np.zeros((n, 60)), actions=np.zeros((n, 9)), episode_index=np.repeat([0, 1], n // 2),
-                  task_order=np.array(["microwave", "kettle", "light switch", "slide cabinet"]))  # fmt: skip
+    arrays = dict(
+        observations=np.zeros((n, 60)),
+        actions=np.zeros((n, 9)),
+        episode_index=np.repeat([0, 1], n // 2),
+        task_order=np.array(["microwave", "kettle", "light switch", "slide cabinet"]),
+    )
     file = tmp_path / "demos.npz"
     np.savez(file, **arrays)
     assert [len(ep.actions) for ep in load_human_demos(tmp_path)] == [6, 6]

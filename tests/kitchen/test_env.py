@@ -86,8 +86,12 @@ def test_out_of_order_completion_scores_less(quiet_env):
     state = quiet_env.state
     # MBLS, but the bottom burner is turned on before the microwave is opened, and left on.
     total = 0.0
-    for done in [("bottom burner",), ("bottom burner", "microwave"), ("bottom burner", "microwave", "light switch"),
-                 ("bottom burner", "microwave", "light switch", "slide cabinet")]:  # fmt: skip
+    for done in [
+        ("bottom burner",),
+        ("bottom burner", "microwave"),
+        ("bottom burner", "microwave", "light switch"),
+        ("bottom burner", "microwave", "light switch", "slide cabinet"),
+    ]:
         quiet_env.set_state(with_done(state, *done))
         _, reward, _, _, info = quiet_env.step(ZERO)
         total += reward

@@ -32,9 +32,16 @@ def test_last_train_log_reads_the_loss_parts(tmp_path):
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("source", "video"), ("targets", ("XYZW",)), ("adapt_demos", 11), ("switching", ("sometimes",)),
-     ("train_steps", 0), ("adapt_demos", 0), ("action_label", "noisy")],
-)  # fmt: skip
+    [
+        ("source", "video"),
+        ("targets", ("XYZW",)),
+        ("adapt_demos", 11),
+        ("switching", ("sometimes",)),
+        ("train_steps", 0),
+        ("adapt_demos", 0),
+        ("action_label", "noisy"),
+    ],
+)
 def test_invalid_settings_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         ProtocolSettings(**{field: value})
@@ -58,10 +65,30 @@ def test_a_training_override_beats_the_protocols_defaults_but_not_the_flags_it_o
 def test_a_tiny_scripted_protocol_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
     out = tmp_path / "protocol"
-    args = ["--source", "scripted", "--targets", "MBLS", "--out", str(out), "--play-orders", "2",
-            "--target-episodes", "2", "--adapt-demos", "2", "--train-steps", "2", "--batch-size", "2",
-            "--n-eval-episodes", "2", "--episode-length", "12", "--policy-override=--policy.chunk_size=40",
-            "--policy-override=--policy.max_run_length=20"]  # fmt: skip
+    args = [
+        "--source",
+        "scripted",
+        "--targets",
+        "MBLS",
+        "--out",
+        str(out),
+        "--play-orders",
+        "2",
+        "--target-episodes",
+        "2",
+        "--adapt-demos",
+        "2",
+        "--train-steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--n-eval-episodes",
+        "2",
+        "--episode-length",
+        "12",
+        "--policy-override=--policy.chunk_size=40",
+        "--policy-override=--policy.max_run_length=20",
+    ]
     report = protocol.main(args)
     target = report["targets"]["MBLS"]
     assert set(target["eval"]) == {"fixed", "closed_loop"}
@@ -71,7 +98,9 @@ def test_a_tiny_scripted_protocol_runs_every_stage_and_resumes(tmp_path, monkeyp
     assert target["train"]["steps"] == 2 and target["train"]["wall_s"] > 0
     assert 0.0 <= target["segment"]["f1"] <= 1.0 and target["segment"]["episodes"] == 2
     assert target["latency"]["median_ms"] > 0
-    assert ("microwave", "bottom burner", "light switch", "slide cabinet") not in map(tuple, target["data"]["train_orders"])
+    assert ("microwave", "bottom burner", "light switch", "slide cabinet") not in map(
+        tuple, target["data"]["train_orders"]
+    )
     saved = json.loads((out / "report.json").read_text())
     plot = saved["targets"]["MBLS"]["segment"]["plots"][0]  # paths relative to the report
     assert not plot.startswith("/") and (out / plot).is_file()

@@ -21,12 +21,26 @@ DS, DE, DA, N_OBJ = 9, 51, 9, 21
 
 def make_policy(seed: int = 0, **overrides) -> MaseilPolicy:
     kwargs = dict(
-        input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (DS,)), OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (DE,))},
+        input_features={
+            OBS_STATE: PolicyFeature(FeatureType.STATE, (DS,)),
+            OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (DE,)),
+        },
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, (DA,))},
-        device="cpu", chunk_size=24, max_run_length=12, n_skills=3, n_phi=6, segmenter_hidden_dims=[16],
-        primitive_hidden_dims=[16], lstm_hidden_dim=8, lstm_n_layers=1, embedding_dim=4, min_segment_length=3,
-        changepoint_threshold=0.3, segmentation_rule="k_segments", k_segments=3,
-    )  # fmt: skip
+        device="cpu",
+        chunk_size=24,
+        max_run_length=12,
+        n_skills=3,
+        n_phi=6,
+        segmenter_hidden_dims=[16],
+        primitive_hidden_dims=[16],
+        lstm_hidden_dim=8,
+        lstm_n_layers=1,
+        embedding_dim=4,
+        min_segment_length=3,
+        changepoint_threshold=0.3,
+        segmentation_rule="k_segments",
+        k_segments=3,
+    )
     kwargs.update(overrides)
     torch.manual_seed(seed)
     return MaseilPolicy(MaseilConfig(**kwargs))
@@ -65,8 +79,12 @@ def reference_segments(policy: MaseilPolicy, obs: dict, action: torch.Tensor) ->
 def conditioned(policy: MaseilPolicy, skill: int, pieces: list[tuple[dict, torch.Tensor, int, int]]) -> alpaca.Stats:
     """Head `skill` conditioned on the concatenation of demo pieces (obs, action, start, end)."""
     with torch.no_grad():
-        phi = torch.cat([policy.model.primitive_backbone(torch.cat([o[OBS_STATE][s:e], o[OBS_ENV_STATE][s:e]], -1))
-                         for o, _, s, e in pieces])  # fmt: skip
+        phi = torch.cat(
+            [
+                policy.model.primitive_backbone(torch.cat([o[OBS_STATE][s:e], o[OBS_ENV_STATE][s:e]], -1))
+                for o, _, s, e in pieces
+            ]
+        )
         y = torch.cat([a[s:e] for _, a, s, e in pieces])
         return alpaca.batch_posterior(policy.model.primitive_prior().head(skill), phi, y)
 
@@ -85,7 +103,10 @@ def test_multi_demo_plan_matches_a_per_demo_loop(conditioning):
         expected = labels[0] if counts[labels[0]] == best else max(counts, key=counts.get)
         assert int(plan.skills[k]) == expected
         assert int(plan.r_max[k]) == round(sum(r[k][1] - r[k][0] for r in refs) / 3)
-        ends = [torch.cat([o[OBS_STATE][r[k][1] - 1], o[OBS_ENV_STATE][r[k][1] - 1, :N_OBJ]]) for (o, _), r in zip(demos, refs)]
+        ends = [
+            torch.cat([o[OBS_STATE][r[k][1] - 1], o[OBS_ENV_STATE][r[k][1] - 1, :N_OBJ]])
+            for (o, _), r in zip(demos, refs)
+        ]
         torch.testing.assert_close(plan.end_state[k], torch.stack(ends).mean(0))
         if conditioning == "segment":
             pieces = [(o, a, r[k][0], r[k][1]) for (o, a), r in zip(demos, refs)]
@@ -116,7 +137,9 @@ def test_majority_vote_tie_break_and_demos_of_different_segment_counts(monkeypat
     policy = make_policy(n_skills=3)
     demos = [make_demo(seed, 24) for seed in (1, 2, 3)]
     labels = torch.tensor([0, 1, 2, 0, 2, 2, 1, 2, 0])  # per demo (3 segments each): majority [0, 2, x]
-    monkeypatch.setattr(policy.model, "skill_log_posterior", lambda seg: torch.log(torch.nn.functional.one_hot(labels, 3) + 1e-9))
+    monkeypatch.setattr(
+        policy.model, "skill_log_posterior", lambda seg: torch.log(torch.nn.functional.one_hot(labels, 3) + 1e-9)
+    )
     plan = adapt(policy, [o for o, _ in demos], [a for _, a in demos])
     assert plan.skills.tolist() == [0, 2, 2]  # position 2: 2, 2, 0 -> 2
     labels = torch.tensor([0, 1, 2, 1, 0, 0])  # two demos disagree everywhere but at nothing: first demo wins ties
@@ -194,7 +217,13 @@ def observation(values: list[float], g: torch.Generator) -> dict[str, torch.Tens
     of the environment state is random (the rule must ignore it)."""
     v = torch.tensor(values)[:, None]
     state = v + 0.01 * torch.randn(len(values), DS, generator=g)
-    env = torch.cat([v + 0.01 * torch.randn(len(values), N_OBJ, generator=g), 5 * torch.randn(len(values), DE - N_OBJ, generator=g)], -1)
+    env = torch.cat(
+        [
+            v + 0.01 * torch.randn(len(values), N_OBJ, generator=g),
+            5 * torch.randn(len(values), DE - N_OBJ, generator=g),
+        ],
+        -1,
+    )
     return {OBS_STATE: state, OBS_ENV_STATE: env}
 
 
@@ -249,7 +278,9 @@ def test_closed_loop_with_a_minimum_fraction_holds_each_skill_until_r_max_then_u
     expected_1 = [0] * 6 + [1] * 6 + [2] * 3
     for t in range(len(expected_0)):
         batch = observation([trajectory_0[t], trajectory_1[t]], g)
-        torch.testing.assert_close(policy.select_action(batch), expected_action(policy, plan, batch, [expected_0[t], expected_1[t]]))
+        torch.testing.assert_close(
+            policy.select_action(batch), expected_action(policy, plan, batch, [expected_0[t], expected_1[t]])
+        )
 
 
 @pytest.mark.parametrize("features", ["robot+objects", "robot"])
@@ -266,9 +297,15 @@ def test_closed_loop_on_robot_state_only_ignores_the_objects(features):
 
 
 def test_switching_config_is_validated():
-    for field, value in (("switching", "sometimes"), ("switch_threshold", 0.0), ("switch_timeout", -1.0),
-                         ("head_conditioning", "demo"), ("switch_features", "goal"), ("switch_min_fraction", -0.1),
-                         ("switch_min_fraction", 1.5)):  # fmt: skip
+    for field, value in (
+        ("switching", "sometimes"),
+        ("switch_threshold", 0.0),
+        ("switch_timeout", -1.0),
+        ("head_conditioning", "demo"),
+        ("switch_features", "goal"),
+        ("switch_min_fraction", -0.1),
+        ("switch_min_fraction", 1.5),
+    ):
         with pytest.raises(ValueError, match=field):
             make_policy(**{field: value})
 
@@ -288,18 +325,35 @@ def kitchen_like(tmp_path_factory):
     from lerobot_maseil.policy import make_maseil_pre_post_processors
 
     rng = np.random.default_rng(0)
-    episodes = [KitchenEpisode(rng.normal(size=(n, 30)).astype(np.float32), rng.uniform(-1, 1, (n, 9)).astype(np.float32),
-                               ("microwave", "kettle", "light switch", "slide cabinet"), "scripted") for n in (12, 40, 3)]  # fmt: skip
+    episodes = [
+        KitchenEpisode(
+            rng.normal(size=(n, 30)).astype(np.float32),
+            rng.uniform(-1, 1, (n, 9)).astype(np.float32),
+            ("microwave", "kettle", "light switch", "slide cabinet"),
+            "scripted",
+        )
+        for n in (12, 40, 3)
+    ]
     base = tmp_path_factory.mktemp("adapt")
     root = write_kitchen_dataset(episodes, base / "ds", "local/ds")
     meta = LeRobotDataset("local/ds", root=root).meta
     features = dataset_to_policy_features(meta.features)
     torch.manual_seed(0)
     config = MaseilConfig(
-        input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE)}, output_features={ACTION: features[ACTION]},
-        device="cpu", chunk_size=16, max_run_length=8, n_skills=3, n_phi=6, segmenter_hidden_dims=[8],
-        primitive_hidden_dims=[8], lstm_hidden_dim=8, lstm_n_layers=1, embedding_dim=4, min_segment_length=4,
-    )  # fmt: skip
+        input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE)},
+        output_features={ACTION: features[ACTION]},
+        device="cpu",
+        chunk_size=16,
+        max_run_length=8,
+        n_skills=3,
+        n_phi=6,
+        segmenter_hidden_dims=[8],
+        primitive_hidden_dims=[8],
+        lstm_hidden_dim=8,
+        lstm_n_layers=1,
+        embedding_dim=4,
+        min_segment_length=4,
+    )
     policy = MaseilPolicy(config)
     checkpoint = base / "trained"
     policy.save_pretrained(checkpoint)
@@ -339,8 +393,15 @@ def test_adapt_checkpoint_names_inputs_far_outside_the_training_range(tmp_path, 
 def test_adapt_checkpoint_normalises_adapts_and_writes_a_loadable_checkpoint(tmp_path, kitchen_like, capsys):
     root, checkpoint, stats, episodes = kitchen_like
     out = tmp_path / "adapted"
-    main([f"--policy.path={checkpoint}", f"--dataset.root={root}", "--episodes=1,0", f"--output_dir={out}",
-          "--policy.switching=closed_loop"])  # fmt: skip
+    main(
+        [
+            f"--policy.path={checkpoint}",
+            f"--dataset.root={root}",
+            "--episodes=1,0",
+            f"--output_dir={out}",
+            "--policy.switching=closed_loop",
+        ]
+    )
     printed = capsys.readouterr().out
     assert "adaptation wall time:" in printed and f"wrote {out}" in printed
     record = json.loads((out / "adaptation.json").read_text())
@@ -391,8 +452,10 @@ def test_adapt_checkpoint_errors(tmp_path, kitchen_like):
 
     act = tmp_path / "act"
     act.mkdir()
-    ACTConfig(input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (9,))},
-              output_features={ACTION: PolicyFeature(FeatureType.ACTION, (9,))})._save_pretrained(act)  # fmt: skip
+    ACTConfig(
+        input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (9,))},
+        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (9,))},
+    )._save_pretrained(act)
     with pytest.raises(ValueError, match="policy type 'act', not 'maseil'"):
         adapt_checkpoint(act, root, [0], tmp_path / "a")
     with pytest.raises(FileNotFoundError, match="no config.json"):
@@ -406,8 +469,17 @@ def test_adaptation_can_cut_the_demos_into_a_known_number_of_subtasks(tmp_path, 
     """Segmentation settings are test-time choices: a known number K of subtasks gives a K-step plan."""
     root, checkpoint, _, _ = kitchen_like
     out = tmp_path / "k4"
-    main([f"--policy.path={checkpoint}", f"--dataset.root={root}", "--episodes=1", f"--output_dir={out}",
-          "--policy.segmentation_rule=k_segments", "--policy.k_segments=5", "--policy.min_segment_length=5"])  # fmt: skip
+    main(
+        [
+            f"--policy.path={checkpoint}",
+            f"--dataset.root={root}",
+            "--episodes=1",
+            f"--output_dir={out}",
+            "--policy.segmentation_rule=k_segments",
+            "--policy.k_segments=5",
+            "--policy.min_segment_length=5",
+        ]
+    )
     record = json.loads((out / "adaptation.json").read_text())
     assert record["segmentation"]["segmentation_rule"] == "k_segments" and record["segmentation"]["k_segments"] == 5
     assert len(record["plan_skills"]) == 5 and sum(record["plan_r_max"]) == 40
@@ -481,12 +553,23 @@ def test_adapt_checkpoint_can_cut_at_a_dataset_column(tmp_path, kitchen_like):
     states = rng.normal(0, 0.01, (120, 30)).astype(np.float32)
     for name, frame in (("microwave", 30), ("kettle", 70)):
         states[frame:, list(SUBTASK_STATE_INDICES[name])] = SUBTASK_GOALS[name]
-    episode = KitchenEpisode(states, rng.uniform(-1, 1, (120, 9)).astype(np.float32),
-                             ("microwave", "kettle", "light switch", "slide cabinet"), "scripted")  # fmt: skip
+    episode = KitchenEpisode(
+        states,
+        rng.uniform(-1, 1, (120, 9)).astype(np.float32),
+        ("microwave", "kettle", "light switch", "slide cabinet"),
+        "scripted",
+    )
     root = write_kitchen_dataset([episode], tmp_path / "ds", "local/ds")
     out = tmp_path / "oracle"
-    main([f"--policy.path={checkpoint}", f"--dataset.root={root}", "--episodes=0", f"--output_dir={out}",
-          "--changepoints_column=subtask_boundary"])  # fmt: skip
+    main(
+        [
+            f"--policy.path={checkpoint}",
+            f"--dataset.root={root}",
+            "--episodes=0",
+            f"--output_dir={out}",
+            "--changepoints_column=subtask_boundary",
+        ]
+    )
     record = json.loads((out / "adaptation.json").read_text())
     assert record["changepoints_column"] == "subtask_boundary"
     assert record["plan_r_max"] == [30, 40, 50]
@@ -501,8 +584,15 @@ def test_adapt_overwrite_never_deletes_its_inputs_or_a_folder_it_did_not_write(t
     before = {p: p.stat().st_mtime_ns for p in (*root.rglob("*"), *checkpoint.rglob("*"))}
     for out in (root, checkpoint, checkpoint.parent, root.parent):
         with pytest.raises(ValueError, match="input --(policy.path|dataset.root)"):
-            main([f"--policy.path={checkpoint}", f"--dataset.root={root}", "--episodes=0", f"--output_dir={out}",
-                  "--overwrite"])  # fmt: skip
+            main(
+                [
+                    f"--policy.path={checkpoint}",
+                    f"--dataset.root={root}",
+                    "--episodes=0",
+                    f"--output_dir={out}",
+                    "--overwrite",
+                ]
+            )
     assert {p: p.stat().st_mtime_ns for p in (*root.rglob("*"), *checkpoint.rglob("*"))} == before
     foreign = tmp_path / "notes"
     foreign.mkdir()
@@ -541,8 +631,10 @@ def test_adapt_checkpoint_records_the_demos_task_in_the_checkpoint(tmp_path, kit
 
 def test_a_truncated_checkpoint_file_or_a_dataset_of_other_shapes_is_named(tmp_path, kitchen_like):
     root, checkpoint, _, episodes = kitchen_like
-    for name, match in (("config.json", "config.json is not valid JSON"),
-                        ("model.safetensors", "model.safetensors is truncated or corrupt")):  # fmt: skip
+    for name, match in (
+        ("config.json", "config.json is not valid JSON"),
+        ("model.safetensors", "model.safetensors is truncated or corrupt"),
+    ):
         broken = tmp_path / f"broken_{name}"
         shutil.copytree(checkpoint, broken)
         whole = (broken / name).read_bytes()
@@ -561,13 +653,21 @@ def test_a_truncated_checkpoint_file_or_a_dataset_of_other_shapes_is_named(tmp_p
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     seven = tmp_path / "seven"  # a 7-dim action where the policy was trained on 9
-    features = {OBS_STATE: {"dtype": "float32", "shape": (9,), "names": None},
-                OBS_ENV_STATE: {"dtype": "float32", "shape": (51,), "names": None},
-                ACTION: {"dtype": "float32", "shape": (7,), "names": None}}  # fmt: skip
+    features = {
+        OBS_STATE: {"dtype": "float32", "shape": (9,), "names": None},
+        OBS_ENV_STATE: {"dtype": "float32", "shape": (51,), "names": None},
+        ACTION: {"dtype": "float32", "shape": (7,), "names": None},
+    }
     ds = LeRobotDataset.create(repo_id="local/seven", fps=10, features=features, root=seven, use_videos=False)
     for _ in range(20):
-        ds.add_frame({OBS_STATE: np.zeros(9, np.float32), OBS_ENV_STATE: np.zeros(51, np.float32),
-                      ACTION: np.zeros(7, np.float32), "task": "t"})  # fmt: skip
+        ds.add_frame(
+            {
+                OBS_STATE: np.zeros(9, np.float32),
+                OBS_ENV_STATE: np.zeros(51, np.float32),
+                ACTION: np.zeros(7, np.float32),
+                "task": "t",
+            }
+        )
     ds.save_episode()
     ds.finalize()
     with pytest.raises(ValueError, match=r"feature action has shape \(7,\), the policy was trained on \(9,\)"):

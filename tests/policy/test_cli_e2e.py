@@ -10,15 +10,27 @@ from tests.cli import BIN, TINY_POLICY, convert_tiny_kitchen
 from tests.cli import run_cli as run
 
 
-
 @pytest.mark.slow
 def test_lerobot_train_maseil_checkpoint_resume_and_reload(tmp_path, demos_path):
     data = convert_tiny_kitchen(tmp_path, demos_path)
 
     train_dir = tmp_path / "train"
-    result = run([str(BIN / "lerobot-train"), "--dataset.repo_id=local/kitchen", f"--dataset.root={data}", *TINY_POLICY,
-                  "--steps=3", "--batch_size=2", "--save_freq=3", "--log_freq=1", "--num_workers=0",
-                  "--wandb.enable=false", f"--output_dir={train_dir}"], tmp_path)  # fmt: skip
+    result = run(
+        [
+            str(BIN / "lerobot-train"),
+            "--dataset.repo_id=local/kitchen",
+            f"--dataset.root={data}",
+            *TINY_POLICY,
+            "--steps=3",
+            "--batch_size=2",
+            "--save_freq=3",
+            "--log_freq=1",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            f"--output_dir={train_dir}",
+        ],
+        tmp_path,
+    )
     log = result.stdout + result.stderr
     assert "e_nll:" in log and "skill_usage_entropy:" in log and "step:3 " in log
     checkpoint = train_dir / "checkpoints" / "000003" / "pretrained_model"
@@ -26,8 +38,10 @@ def test_lerobot_train_maseil_checkpoint_resume_and_reload(tmp_path, demos_path)
     assert config["type"] == "maseil" and config["chunk_size"] == 32 and config["n_skills"] == 3
     assert (checkpoint / "model.safetensors").exists()
 
-    result = run([str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true",
-                  "--steps=5"], tmp_path)  # fmt: skip
+    result = run(
+        [str(BIN / "lerobot-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true", "--steps=5"],
+        tmp_path,
+    )
     log = result.stdout + result.stderr
     assert "step:4 " in log and "step:5 " in log and "step:1 " not in log
     assert (train_dir / "checkpoints" / "000005" / "pretrained_model" / "model.safetensors").exists()
@@ -50,7 +64,9 @@ def test_lerobot_train_maseil_checkpoint_resume_and_reload(tmp_path, demos_path)
 
     stats = LeRobotDatasetMetadata("local/kitchen", root=data).stats
     for step in ("000003", "000005"):
-        pre, post = make_pre_post_processors(policy.config, pretrained_path=str(train_dir / "checkpoints" / step / "pretrained_model"))
+        pre, post = make_pre_post_processors(
+            policy.config, pretrained_path=str(train_dir / "checkpoints" / step / "pretrained_model")
+        )
         x = {OBS_STATE: torch.ones(9), "observation.environment_state": torch.zeros(51), ACTION: torch.ones(9)}
         out = pre(x)
         mean, std = (torch.as_tensor(stats[ACTION][k]).float() for k in ("mean", "std"))
@@ -69,10 +85,25 @@ def test_lerobot_train_maseil_with_two_cpu_processes(tmp_path, demos_path, monke
     data = convert_tiny_kitchen(tmp_path, demos_path)
     train_dir = tmp_path / "train"
     monkeypatch.setenv("ACCELERATE_USE_CPU", "true")  # inherited by run(): no CUDA probing in the workers
-    result = run([str(BIN / "torchrun"), "--standalone", "--nproc_per_node=2", str(BIN / "lerobot-train"),
-                  "--dataset.repo_id=local/kitchen", f"--dataset.root={data}", *TINY_POLICY,
-                  "--steps=3", "--batch_size=2", "--save_freq=3", "--log_freq=1", "--num_workers=0",
-                  "--wandb.enable=false", f"--output_dir={train_dir}"], tmp_path)  # fmt: skip
+    result = run(
+        [
+            str(BIN / "torchrun"),
+            "--standalone",
+            "--nproc_per_node=2",
+            str(BIN / "lerobot-train"),
+            "--dataset.repo_id=local/kitchen",
+            f"--dataset.root={data}",
+            *TINY_POLICY,
+            "--steps=3",
+            "--batch_size=2",
+            "--save_freq=3",
+            "--log_freq=1",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            f"--output_dir={train_dir}",
+        ],
+        tmp_path,
+    )
     log = result.stdout + result.stderr
     assert "Effective batch size: 2 x 2 = 4" in log, log[-3000:]
     assert "step:3 smpl:12 " in log  # samples counted over both processes

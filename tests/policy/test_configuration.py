@@ -73,7 +73,8 @@ def test_k_segments_must_cover_the_window():
 
 
 @pytest.mark.parametrize(
-    ("missing", "field"), [(OBS_STATE, "input_features"), (OBS_ENV_STATE, "input_features"), (ACTION, "output_features")]
+    ("missing", "field"),
+    [(OBS_STATE, "input_features"), (OBS_ENV_STATE, "input_features"), (ACTION, "output_features")],
 )
 def test_validate_features_names_what_is_missing(missing, field):
     inputs = {k: v for k, v in FEATURES["input_features"].items() if k != missing}

@@ -84,8 +84,10 @@ def test_hub_errors_name_the_repo_and_the_missing_file(offline_cache, adapted_po
 
     act = tmp_path / "act"
     act.mkdir()
-    ACTConfig(input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (9,))},
-              output_features={ACTION: PolicyFeature(FeatureType.ACTION, (9,))})._save_pretrained(act)  # fmt: skip
+    ACTConfig(
+        input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (9,))},
+        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (9,))},
+    )._save_pretrained(act)
     place_in_cache(act, offline_cache, "someone/act-policy")
     with pytest.raises(ValueError, match="policy type 'act', not 'maseil'"):
         MaseilPolicy.from_pretrained("someone/act-policy")
@@ -100,11 +102,22 @@ def test_adapt_command_takes_a_hub_id_offline(tmp_path, kitchen_like):  # noqa: 
     root, checkpoint, _, _ = kitchen_like
     cache = tmp_path / "hf_home" / "hub"
     place_in_cache(checkpoint, cache, "someone/maseil-skills")
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "HF_HOME": str(tmp_path / "hf_home"), "HF_HUB_CACHE": str(cache),
-           "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled"}  # fmt: skip
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_HOME": str(tmp_path / "hf_home"),
+        "HF_HUB_CACHE": str(cache),
+        "OMP_NUM_THREADS": "1",
+        "WANDB_MODE": "disabled",
+    }
     out = tmp_path / "adapted"
-    args = [str(BIN / "lerobot-maseil-adapt"), "--policy.path=someone/maseil-skills", f"--dataset.root={root}",
-            "--episodes=0,1", f"--output_dir={out}"]  # fmt: skip
+    args = [
+        str(BIN / "lerobot-maseil-adapt"),
+        "--policy.path=someone/maseil-skills",
+        f"--dataset.root={root}",
+        "--episodes=0,1",
+        f"--output_dir={out}",
+    ]
     result = subprocess.run(args, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-4000:]
     assert "adaptation wall time:" in result.stdout
@@ -114,7 +127,10 @@ def test_adapt_command_takes_a_hub_id_offline(tmp_path, kitchen_like):  # noqa: 
 
 
 def test_every_way_a_user_loads_an_adapted_checkpoint_acts_with_its_training_stats(
-    tmp_path, offline_cache, kitchen_like, monkeypatch  # noqa: F811
+    tmp_path,
+    offline_cache,
+    kitchen_like,  # noqa: F811  (the fixture imported above)
+    monkeypatch,
 ):
     """LeRobot #4647: a config read with PreTrainedConfig.from_pretrained has pretrained_path None, so
     make_pre_post_processors(config, pretrained_path=config.pretrained_path) builds new processors with
@@ -134,8 +150,10 @@ def test_every_way_a_user_loads_an_adapted_checkpoint_acts_with_its_training_sta
     place_in_cache(adapted, offline_cache, "someone/adapted")
     x = {OBS_STATE: torch.ones(1, DS), OBS_ENV_STATE: torch.full((1, DE), 0.5)}
     eps = MaseilPolicy.from_pretrained(adapted).config.normalization_eps
-    expected = {k: (x[k] - torch.as_tensor(stats[k]["mean"]).float()) / (torch.as_tensor(stats[k]["std"]).float() + eps + 1e-8)
-                for k in x}  # fmt: skip
+    expected = {
+        k: (x[k] - torch.as_tensor(stats[k]["mean"]).float()) / (torch.as_tensor(stats[k]["std"]).float() + eps + 1e-8)
+        for k in x
+    }
     reference = MaseilPolicy.from_pretrained(adapted).select_action(expected)
 
     def acts_with_training_stats(policy, preprocessor):
@@ -150,12 +168,23 @@ def test_every_way_a_user_loads_an_adapted_checkpoint_acts_with_its_training_sta
     policy, pre, _ = load_checkpoint("someone/adapted")
     acts_with_training_stats(policy, pre)
     config = MaseilPolicy.from_pretrained("someone/adapted").config
-    acts_with_training_stats(MaseilPolicy.from_pretrained("someone/adapted"),
-                             make_pre_post_processors(config, pretrained_path="someone/adapted")[0])  # fmt: skip
+    acts_with_training_stats(
+        MaseilPolicy.from_pretrained("someone/adapted"),
+        make_pre_post_processors(config, pretrained_path="someone/adapted")[0],
+    )
 
     # lerobot-eval --policy.path=...: its own parser, make_policy and make_pre_post_processors calls
-    monkeypatch.setattr(sys, "argv", ["lerobot-eval", f"--policy.path={adapted}", "--policy.device=cpu",
-                                      "--env.type=franka_kitchen", "--env.task_order=MBLS"])  # fmt: skip
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        [
+            "lerobot-eval",
+            f"--policy.path={adapted}",
+            "--policy.device=cpu",
+            "--env.type=franka_kitchen",
+            "--env.task_order=MBLS",
+        ],
+    )
 
     def parsed(cfg):
         return cfg
@@ -176,5 +205,7 @@ def test_every_way_a_user_loads_an_adapted_checkpoint_acts_with_its_training_sta
         with pytest.raises(RuntimeError, match="built without loading that checkpoint's weights.*#4647"):
             blind.select_action(expected)
     else:  # LeRobot fixed #4647: the same path then loads the checkpoint
-        acts_with_training_stats(make_policy(cfg=config, env_cfg=FrankaKitchenEnvConfig(task_order="MBLS")),
-                                 make_pre_post_processors(config, pretrained_path=config.pretrained_path)[0])  # fmt: skip
+        acts_with_training_stats(
+            make_policy(cfg=config, env_cfg=FrankaKitchenEnvConfig(task_order="MBLS")),
+            make_pre_post_processors(config, pretrained_path=config.pretrained_path)[0],
+        )

@@ -18,12 +18,24 @@ LOG_KEYS = {"e_nll", "reconstruction", "kl", "segments_per_window", "skill_usage
 
 def make_config(**overrides) -> MaseilConfig:
     kwargs = dict(
-        input_features={OBS_STATE: PolicyFeature(FeatureType.STATE, (DS,)), OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (DE,))},
+        input_features={
+            OBS_STATE: PolicyFeature(FeatureType.STATE, (DS,)),
+            OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (DE,)),
+        },
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, (DA,))},
-        device="cpu", chunk_size=T, max_run_length=12, n_skills=3, n_phi=6, segmenter_hidden_dims=[16],
-        primitive_hidden_dims=[16], lstm_hidden_dim=8, lstm_n_layers=2, embedding_dim=4, min_segment_length=3,
+        device="cpu",
+        chunk_size=T,
+        max_run_length=12,
+        n_skills=3,
+        n_phi=6,
+        segmenter_hidden_dims=[16],
+        primitive_hidden_dims=[16],
+        lstm_hidden_dim=8,
+        lstm_n_layers=2,
+        embedding_dim=4,
+        min_segment_length=3,
         changepoint_threshold=0.3,
-    )  # fmt: skip
+    )
     kwargs.update(overrides)
     return MaseilConfig(**kwargs)
 
@@ -56,8 +68,16 @@ def test_forward_is_finite_logs_its_parts_and_reaches_every_parameter():
     loss.backward()
     no_grad = [n for n, p in policy.named_parameters() if p.grad is None or not bool(p.grad.abs().sum() > 0)]
     assert not no_grad, f"no gradient reaches {no_grad}"
-    for module in ("segmenter.backbone", "segmenter.prior", "segmenter.hazard_logit", "primitive_backbone",
-                   "primitive_prior", "lstm", "projection", "pcoc"):  # fmt: skip
+    for module in (
+        "segmenter.backbone",
+        "segmenter.prior",
+        "segmenter.hazard_logit",
+        "primitive_backbone",
+        "primitive_prior",
+        "lstm",
+        "projection",
+        "pcoc",
+    ):
         assert any(n.startswith(f"model.{module}") for n, _ in policy.named_parameters()), module
 
 
@@ -70,7 +90,9 @@ def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration(information_weight):
     loss, info = policy.forward(batch)
     model = policy.model
     mask = ~batch["action_is_pad"]
-    ll = model.segmenter.log_predictive(model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask)
+    ll = model.segmenter.log_predictive(
+        model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask
+    )
     from lerobot_maseil.bayes import moca
 
     filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
@@ -87,7 +109,9 @@ def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration(information_weight):
             a = batch[ACTION][b, s:e]
             phi = model.primitive_backbone(x)
             log_lik = torch.stack([alpaca.segment_log_evidence(prior.head(z), phi, a) for z in range(3)])
-            _, (h, _) = model.lstm(torch.cat([batch[OBS_STATE][b, s:e], batch[OBS_ENV_STATE][b, s:e, :21], a], -1)[None])
+            _, (h, _) = model.lstm(
+                torch.cat([batch[OBS_STATE][b, s:e], batch[OBS_ENV_STATE][b, s:e, :21], a], -1)[None]
+            )
             log_q = pcoc.class_log_posterior(pcoc_stats, model.pcoc.noise_var, model.projection(h[-1, 0]))
             q = log_q.exp()
             nelbo = nelbo - (q * log_lik).sum() + (q * (log_q - math.log(1 / 3))).sum()
@@ -186,7 +210,9 @@ def test_segment_embedding_is_the_last_state_of_each_segment_alone(seed):
     values = (torch.randn(4, longest, model.config.hierarchy_input_dim, generator=g) * mask[..., None]).requires_grad_()
     segments = Segments(values, mask, lengths, torch.zeros(4, dtype=torch.long), torch.zeros(4, dtype=torch.long))
     batched = model.embed(segments)
-    alone = torch.cat([model.projection(model.lstm(values[j : j + 1, :n])[1][0][-1]) for j, n in enumerate(lengths.tolist())])
+    alone = torch.cat(
+        [model.projection(model.lstm(values[j : j + 1, :n])[1][0][-1]) for j, n in enumerate(lengths.tolist())]
+    )
     torch.testing.assert_close(batched, alone)
     grad_batched = torch.autograd.grad(batched.square().sum(), values)[0]
     grad_alone = torch.autograd.grad(alone.square().sum(), values)[0]
@@ -206,7 +232,9 @@ def test_other_segmentation_rules_train(rule):
 def _window_changepoints(policy: MaseilPolicy, batch: dict[str, torch.Tensor]) -> torch.Tensor:
     model = policy.model
     mask = torch.ones(B, T, dtype=torch.bool)
-    ll = model.segmenter.log_predictive(model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask)
+    ll = model.segmenter.log_predictive(
+        model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask
+    )
     return model.segment(ll, moca.run_length_filter(ll, model.segmenter.hazard_logit, mask), mask)
 
 
@@ -266,7 +294,9 @@ def test_adapt_then_select_action_runs_each_conditioned_skill_for_r_max_steps(ph
         k = min(sum(step >= e for e in ends), 2)
         step_phase = torch.full((2,), min((step - starts[k]) / (ends[k] - starts[k]), 1.0))
         phi_obs = features(torch.cat([obs[OBS_STATE], obs[OBS_ENV_STATE]], -1), step_phase)
-        expected, expected_var = alpaca.predictive(alpaca.Stats(plan.cov[k], plan.natural_mean[k]), plan.noise_var[k], phi_obs)
+        expected, expected_var = alpaca.predictive(
+            alpaca.Stats(plan.cov[k], plan.natural_mean[k]), plan.noise_var[k], phi_obs
+        )
         assert policy.predict_action_chunk(obs).shape == (2, 1, DA)
         mean, var = policy.action_predictive(obs)  # the active head's predictive, without a step on the clock
         torch.testing.assert_close(mean, expected)
@@ -333,7 +363,9 @@ def test_the_one_e_step_is_the_composition_it_replaces(rule, monkeypatch):
     policy = make_policy(segmentation_rule=rule, k_segments=3)
     model, batch = policy.model, make_batch(pad_from={2: 17})
     mask = ~batch["action_is_pad"]
-    ll = model.segmenter.log_predictive(model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask)
+    ll = model.segmenter.log_predictive(
+        model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask
+    )
     filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
     with torch.no_grad():  # as the E-step runs it (the compiled kernel where available)
         smoothed = moca.run_length_smoother(ll, filtered, model.segmenter.hazard_logit, mask)
