@@ -60,6 +60,20 @@ def test_smoothed_rule_keeps_changepoints_apart_and_above_threshold(probs, min_l
         bounds = [0, *steps, len(probs)]
         assert all(b - a >= min_len for a, b in zip(bounds, bounds[1:]))
     assert all(probs[t] > threshold for t in steps)
+    assert steps == _smoothed_rule_by_hand(probs, threshold, min_len)  # and finds every one it should
+
+
+def _smoothed_rule_by_hand(probs: list[float], threshold: float, min_len: int) -> list[int]:
+    """The rule's definition, step by step: above the threshold, the largest within min_len - 1 steps on either
+    side (the earlier step wins a tie, by the rule's 1e-12 t / T nudge), at least min_len from either end."""
+    n = len(probs)
+    ranked = [p - (1e-12 * t) / n for t, p in enumerate(probs)]
+    found = []
+    for t in range(min_len, n - min_len + 1):
+        window = range(max(0, t - min_len + 1), min(n, t + min_len))
+        if probs[t] > threshold and all(ranked[t] >= ranked[u] for u in window):
+            found.append(t)
+    return found
 
 
 @settings(max_examples=60, deadline=None)

@@ -185,6 +185,16 @@ def test_batched_envs_seeded_and_scored():
         obs, reward, terminated, truncated, info = vec.step(np.zeros((2, 9)))
     assert reward.shape == (2,) and truncated.all() and not terminated.any()
     assert info["is_success"].shape == (2,)
+    np.testing.assert_array_equal(reward, [0.0, 0.0])  # zero velocity from the start state completes nothing
+    np.testing.assert_array_equal(info["score"], [0, 0])
+    # Seeded: the same seeds give the same noisy observations, env i of the batch is a single env with seed i,
+    # and the two seeds differ (v1's observation noise).
+    first = vec.reset(seed=[0, 1])[0]["agent_pos"]
+    np.testing.assert_array_equal(vec.reset(seed=[0, 1])[0]["agent_pos"], first)
+    single = cfg.make_env()
+    np.testing.assert_array_equal(single.reset(seed=1)[0]["agent_pos"], first[1])
+    assert not np.array_equal(first[0], first[1])
+    single.close()
     vec.close()
 
 

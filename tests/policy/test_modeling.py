@@ -81,11 +81,16 @@ def test_forward_is_finite_logs_its_parts_and_reaches_every_parameter():
         assert any(n.startswith(f"model.{module}") for n, _ in policy.named_parameters()), module
 
 
-@pytest.mark.parametrize("information_weight", [0.0, 0.7])
-def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration(information_weight):
+@pytest.mark.parametrize(
+    "information_weight, rule",
+    [(0.0, "smoothed"), (0.7, "smoothed"), (0.0, "filtered"), (0.0, "map_drop"), (0.0, "k_segments")],
+)
+def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration(information_weight, rule):
     """Recompute the M-step from its definition with a Python loop over segments and skills, and the optional
-    w (log N - I(z; segment)) term from the segments' q."""
-    policy = make_policy(skill_information_weight=information_weight)
+    w (log N - I(z; segment)) term from the segments' q; under every segmentation rule."""
+    policy = make_policy(
+        skill_information_weight=information_weight, segmentation_rule=rule, k_segments=3, map_drop_zeta=3
+    )
     batch = make_batch(pad_from={0: 20})
     loss, info = policy.forward(batch)
     model = policy.model
