@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.dataset_checks import check_dataset_finite, check_finite
+from tests.checkpoints import tiny_checkpoint
 from tests.cli import BIN, TINY_POLICY, run_cli
 
 BAD = "column 'action' is NaN or inf at episode 1, frame 7 (entries [2]); 1 such frame(s) in episode(s) [1]"
@@ -30,11 +30,9 @@ def test_check_finite_names_the_first_bad_frame_and_counts_the_rest():
 def bad_dataset(tmp_path_factory):
     """Three random kitchen-shaped episodes, one NaN in episode 1's action at frame 7, and a checkpoint."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.utils.feature_utils import dataset_to_policy_features
 
     from lerobot_maseil.kitchen.dataset import write_kitchen_dataset
     from lerobot_maseil.kitchen.tasks import KitchenEpisode
-    from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, make_maseil_pre_post_processors
 
     rng = np.random.default_rng(0)
     episodes = [
@@ -50,28 +48,8 @@ def bad_dataset(tmp_path_factory):
     base = tmp_path_factory.mktemp("nan")
     root = write_kitchen_dataset(episodes, base / "ds", "local/ds", progress=False)
     meta = LeRobotDatasetMetadata("local/ds", root=root)
-    features = dataset_to_policy_features(meta.features)
-    config = MaseilConfig(
-        input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE)},
-        output_features={ACTION: features[ACTION]},
-        device="cpu",
-        chunk_size=16,
-        max_run_length=8,
-        n_skills=2,
-        n_phi=4,
-        segmenter_hidden_dims=[8],
-        primitive_hidden_dims=[8],
-        lstm_hidden_dim=8,
-        lstm_n_layers=1,
-        embedding_dim=4,
-        min_segment_length=4,
-    )
-    torch.manual_seed(0)
-    checkpoint = base / "trained"
-    MaseilPolicy(config).save_pretrained(checkpoint)
     clean = {k: {s: np.nan_to_num(np.asarray(v)) for s, v in stats.items()} for k, stats in meta.stats.items()}
-    for processor in make_maseil_pre_post_processors(config, clean):
-        processor.save_pretrained(checkpoint)
+    checkpoint = tiny_checkpoint(root, base / "trained", "local/ds", clean)
     return root, checkpoint
 
 

@@ -15,6 +15,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from lerobot_maseil.bayes import alpaca, moca
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, SkillPlan, adapt
 from lerobot_maseil.policy.adapt_command import adapt_checkpoint, main
+from tests.checkpoints import tiny_checkpoint
 
 DS, DE, DA, N_OBJ = 9, 51, 9, 21
 
@@ -318,11 +319,9 @@ def kitchen_like(tmp_path_factory):
     """A 3-episode LeRobotDataset of random kitchen-shaped episodes (12, 40, 3 steps) and a trained-style
     checkpoint (config, weights, processors normalising with the dataset's stats)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.utils.feature_utils import dataset_to_policy_features
 
     from lerobot_maseil.kitchen.dataset import write_kitchen_dataset
     from lerobot_maseil.kitchen.tasks import KitchenEpisode
-    from lerobot_maseil.policy import make_maseil_pre_post_processors
 
     rng = np.random.default_rng(0)
     episodes = [
@@ -337,28 +336,7 @@ def kitchen_like(tmp_path_factory):
     base = tmp_path_factory.mktemp("adapt")
     root = write_kitchen_dataset(episodes, base / "ds", "local/ds")
     meta = LeRobotDataset("local/ds", root=root).meta
-    features = dataset_to_policy_features(meta.features)
-    torch.manual_seed(0)
-    config = MaseilConfig(
-        input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE)},
-        output_features={ACTION: features[ACTION]},
-        device="cpu",
-        chunk_size=16,
-        max_run_length=8,
-        n_skills=3,
-        n_phi=6,
-        segmenter_hidden_dims=[8],
-        primitive_hidden_dims=[8],
-        lstm_hidden_dim=8,
-        lstm_n_layers=1,
-        embedding_dim=4,
-        min_segment_length=4,
-    )
-    policy = MaseilPolicy(config)
-    checkpoint = base / "trained"
-    policy.save_pretrained(checkpoint)
-    pre, post = make_maseil_pre_post_processors(config, meta.stats)
-    pre.save_pretrained(checkpoint), post.save_pretrained(checkpoint)
+    checkpoint = tiny_checkpoint(root, base / "trained", "local/ds")
     return root, checkpoint, meta.stats, episodes
 
 
