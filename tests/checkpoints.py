@@ -8,9 +8,9 @@ import torch
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 
-def tiny_checkpoint(dataset_root: Path, out: Path, repo_id: str, stats: dict | None = None) -> Path:
-    """Config from the dataset's features, weights with seed 0, processors normalising with `stats` (default:
-    the dataset's own), all under `out`."""
+def tiny_checkpoint(dataset_root: Path, out: Path, repo_id: str, stats: dict | None = None, **overrides) -> Path:
+    """Config from the dataset's features (and `overrides` of the small sizes below), weights with seed 0,
+    processors normalising with `stats` (default: the dataset's own), all under `out`."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
@@ -18,10 +18,7 @@ def tiny_checkpoint(dataset_root: Path, out: Path, repo_id: str, stats: dict | N
 
     meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
     features = dataset_to_policy_features(meta.features)
-    config = MaseilConfig(
-        input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE)},
-        output_features={ACTION: features[ACTION]},
-        device="cpu",
+    sizes = dict(
         chunk_size=16,
         max_run_length=8,
         n_skills=3,
@@ -32,6 +29,12 @@ def tiny_checkpoint(dataset_root: Path, out: Path, repo_id: str, stats: dict | N
         lstm_n_layers=1,
         embedding_dim=4,
         min_segment_length=4,
+    )
+    config = MaseilConfig(
+        input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE)},
+        output_features={ACTION: features[ACTION]},
+        device="cpu",
+        **(sizes | overrides),
     )
     torch.manual_seed(0)
     MaseilPolicy(config).save_pretrained(out)

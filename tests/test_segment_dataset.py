@@ -18,10 +18,10 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import segmentation
+from tests.checkpoints import tiny_checkpoint
 from tests.conftest import require_demos
 
 pytestmark = pytest.mark.slow
@@ -54,43 +54,18 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def checkpoint(dataset, tmp_path_factory):
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    import lerobot_maseil.plugin  # noqa: F401
-    from lerobot_maseil.policy import (
-        MaseilConfig,
-        MaseilPolicy,
-        make_maseil_pre_post_processors,
-    )
-
-    meta = LeRobotDatasetMetadata(REPO_ID, root=dataset)
-    config = MaseilConfig(
-        input_features={
-            OBS_STATE: PolicyFeature(FeatureType.STATE, (9,)),
-            OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (51,)),
-        },
-        output_features={ACTION: PolicyFeature(FeatureType.ACTION, (9,))},
-        device="cpu",
+    sizes = dict(
         chunk_size=32,
         max_run_length=80,
-        n_skills=3,
         n_phi=8,
         segmenter_hidden_dims=[16],
         primitive_hidden_dims=[16],
         lstm_hidden_dim=16,
-        lstm_n_layers=1,
-        embedding_dim=4,
         k_segments=4,
         changepoint_threshold=0.3,
+        min_segment_length=15,
     )
-    torch.manual_seed(0)
-    policy = MaseilPolicy(config)
-    out = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
-    policy.save_pretrained(out)
-    pre, post = make_maseil_pre_post_processors(config, dataset_stats=meta.stats)
-    pre.save_pretrained(out)
-    post.save_pretrained(out)
-    return out
+    return tiny_checkpoint(dataset, tmp_path_factory.mktemp("ckpt") / "pretrained_model", REPO_ID, **sizes)
 
 
 def tree_hashes(root: Path) -> dict[str, str]:
