@@ -83,7 +83,7 @@ def read_episodes(
 ) -> list[dict[str, torch.Tensor]]:
     """The raw (unnormalised) state, environment state and action of each episode, in the given order, and
     any `extra_columns` (as stored)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = require_dataset(dataset_root)
     episodes = [int(e) for e in episodes]
@@ -92,7 +92,7 @@ def read_episodes(
     if len(set(episodes)) != len(episodes):
         raise ValueError(f"--episodes: repeated episodes in {episodes}")
     repo_id = repo_id or f"local/{root.name}"
-    total = LeRobotDatasetMetadata(repo_id, root=root).total_episodes
+    total = dataset_metadata(root, repo_id).total_episodes
     missing = [e for e in episodes if not 0 <= e < total]
     if missing:
         raise ValueError(f"--episodes: {missing} not in {root} (it has episodes 0..{total - 1})")
@@ -113,26 +113,21 @@ def read_episodes(
     return [{key: torch.from_numpy(arrays[key][index == e]) for key in arrays} for e in episodes]
 
 
-def episode_tasks(dataset_root: str | Path, episodes: Sequence[int], repo_id: str | None = None) -> list[str]:
-    """The distinct `task` strings of `episodes` of a LeRobotDataset, in first-seen order."""
+def dataset_metadata(dataset_root: str | Path, repo_id: str | None = None):
+    """The LeRobotDatasetMetadata of a local dataset (its features, episodes and their tasks)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    root = Path(dataset_root)
-    table = LeRobotDatasetMetadata(repo_id or f"local/{root.name}", root=root).episodes
-    return list(dict.fromkeys(task for e in episodes for task in table[int(e)]["tasks"]))
+    root = require_dataset(dataset_root)
+    return LeRobotDatasetMetadata(repo_id or f"local/{root.name}", root=root)
 
 
-def dataset_features(dataset_root: str | Path, repo_id: str | None = None) -> dict[str, dict]:
-    """The `features` metadata of a LeRobotDataset."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    root = Path(dataset_root)
-    return LeRobotDatasetMetadata(repo_id or f"local/{root.name}", root=root).features
+def episode_tasks(meta, episodes: Sequence[int]) -> list[str]:
+    """The distinct `task` strings of `episodes` of a dataset (its metadata), in first-seen order."""
+    return list(dict.fromkeys(task for e in episodes for task in meta.episodes[int(e)]["tasks"]))
 
 
-def feature_names(dataset_root: str | Path, repo_id: str | None = None) -> dict[str, list[str]]:
-    """Entry names of the observation features of a LeRobotDataset (indices where it has none)."""
-    features = dataset_features(dataset_root, repo_id)
+def feature_names(features: dict[str, dict]) -> dict[str, list[str]]:
+    """Entry names of the observation features of a dataset (its `features` metadata; indices where it has none)."""
     names = {}
     for key in (OBS_STATE, OBS_ENV_STATE):
         given, size = features[key].get("names"), int(np.prod(features[key]["shape"]))
@@ -181,7 +176,8 @@ def adapt_checkpoint(
     if unknown:
         raise ValueError(f"overrides: only {CONFIG_OVERRIDES} can be changed at adaptation, got {sorted(unknown)}")
     policy, preprocessor, postprocessor = load_checkpoint(policy_path, **overrides)
-    check_features(dataset_features(dataset_root, repo_id), policy.config, f"--dataset.root={dataset_root}")
+    meta = dataset_metadata(dataset_root, repo_id)  # read once: features, and the episodes' tasks
+    check_features(meta.features, policy.config, f"--dataset.root={dataset_root}")
     raw = read_episodes(dataset_root, episodes, repo_id, [changepoints_column] if changepoints_column else [])
     shortest = max(2, policy.config.min_segment_length)
     short = {e: len(d[ACTION]) for e, d in zip(episodes, raw) if len(d[ACTION]) < shortest}
@@ -195,7 +191,7 @@ def adapt_checkpoint(
             flags[true_boundaries(d.pop(changepoints_column))] = True
             changepoints.append(flags)
     demos = [preprocessor(dict(d)) for d in raw]  # normalised as at training time, on the policy's device
-    out_of_range = inputs_out_of_range(demos, feature_names(dataset_root, repo_id))
+    out_of_range = inputs_out_of_range(demos, feature_names(meta.features))
     if out_of_range:
         warnings.warn(
             f"adaptation demos: inputs more than {OUT_OF_RANGE_STD:g} training standard deviations from the "
@@ -207,7 +203,7 @@ def adapt_checkpoint(
     observations = [{k: d[k] for k in (OBS_STATE, OBS_ENV_STATE)} for d in demos]
     actions = [d[ACTION] for d in demos]
 
-    policy.config.adaptation_tasks = episode_tasks(dataset_root, episodes, repo_id)  # saved in config.json
+    policy.config.adaptation_tasks = episode_tasks(meta, episodes)  # saved in config.json
     start = time.perf_counter()
     plan = adapt(policy, observations, actions, changepoints)
     if plan.skills.is_cuda:
