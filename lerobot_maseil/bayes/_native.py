@@ -87,13 +87,19 @@ def _build(compiler: str) -> Path:
     return target
 
 
+_unavailable: dict[str, tuple[str, str]] = {}  # why the last _library() call returned None (see unavailable_reason)
+
+
 @functools.cache
 def _library() -> ctypes.CDLL | None:
+    _unavailable.clear()
     if os.environ.get(_DISABLE_ENV, "1") == "0":
+        _unavailable["reason"] = ("switched off", f"{_DISABLE_ENV}=0")
         return None
     compiler = _compiler()
     if compiler is None:
         logger.warning("no C compiler found: MOCA inference runs in torch (slower, same result)")
+        _unavailable["reason"] = ("no compiler", "none of $CC, cc, gcc found")
         return None
     try:
         path = _build(compiler)
@@ -104,7 +110,7 @@ def _library() -> ctypes.CDLL | None:
             lib = ctypes.CDLL(str(_build(compiler)))
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
         logger.warning("compiled MOCA kernels unavailable, inference runs in torch: %s", err)
-        _build_errors.append(f"{type(err).__name__}: {err}")
+        _unavailable["reason"] = ("build failed", f"{type(err).__name__}: {err}")
         return None
     lattice = lib.maseil_lattice_log_predictive
     lattice.restype = ctypes.c_int
@@ -126,20 +132,11 @@ def available() -> bool:
     return _library() is not None
 
 
-_build_errors: list[str] = []  # why the build failed, when a compiler was found and it did
-
-
 def unavailable_reason() -> tuple[str, str] | None:
-    """None when the kernels are available; else (kind, detail), kind one of "switched off"
-    (LEROBOT_MASEIL_NATIVE=0), "no compiler" (none found: the torch forms serve, by design) and "build failed"
-    (a compiler was found and the source did not build or load: a bug, not an environment)."""
-    if available():
-        return None
-    if os.environ.get(_DISABLE_ENV, "1") == "0":
-        return "switched off", f"{_DISABLE_ENV}=0"
-    if _compiler() is None:
-        return "no compiler", "none of $CC, cc, gcc found"
-    return "build failed", _build_errors[-1] if _build_errors else "unknown"
+    """None when the kernels are available; else (kind, detail), as `_library` found it: kind one of "switched
+    off" (LEROBOT_MASEIL_NATIVE=0), "no compiler" (none found: the torch forms serve, by design) and "build
+    failed" (a compiler was found and the source did not build or load: a bug, not an environment)."""
+    return None if available() else _unavailable["reason"]
 
 
 _switched_off = False

@@ -40,8 +40,7 @@ def e_step(model, state: Tensor, env_state: Tensor, action: Tensor, mask: Tensor
     filtered = moca.run_length_filter(ll, segmenter.hazard_logit, mask)
     smoothed = None
     if smooth or model.config.segmentation_rule == "smoothed":
-        with torch.no_grad():
-            smoothed = moca.run_length_smoother(ll.detach(), _detached(filtered), segmenter.hazard_logit.detach(), mask)
+        smoothed = _smooth(ll, filtered, segmenter.hazard_logit, mask)
     changepoints = cut(model.config, ll, filtered, mask, smoothed)
     return EStep(ll, filtered, changepoints, smoothed)
 
@@ -68,14 +67,17 @@ def cut(
     if smoothed is None:
         if hazard_logit is None:
             raise ValueError("cut: the smoothed rule needs the smoother's output or the hazard logit")
-        smoothed = moca.run_length_smoother(ll.detach(), _detached(filtered), hazard_logit.detach(), mask)
+        smoothed = _smooth(ll, filtered, hazard_logit, mask)
     return segmentation.smoothed_changepoints(
         smoothed.changepoint_prob, config.changepoint_threshold, config.min_segment_length, mask
     )
 
 
-def _detached(filtered: moca.FilterOutput) -> moca.FilterOutput:
-    return moca.FilterOutput(*(x.detach() for x in (filtered.nll, filtered.log_belief, filtered.log_posterior)))
+@torch.no_grad()
+def _smooth(ll: Tensor, filtered: moca.FilterOutput, hazard_logit: Tensor, mask: Tensor) -> moca.SmootherOutput:
+    """The smoother on detached inputs: the cut passes no gradient (and so the compiled kernel serves)."""
+    detached = moca.FilterOutput(*(x.detach() for x in (filtered.nll, filtered.log_belief, filtered.log_posterior)))
+    return moca.run_length_smoother(ll.detach(), detached, hazard_logit.detach(), mask)
 
 
 def _k_segments(config, ll: Tensor, mask: Tensor) -> Tensor:

@@ -34,6 +34,7 @@ def test_a_kernel_that_does_not_build_is_reported_as_a_build_failure(tmp_path, m
         with pytest.raises(pytest.fail.Exception, match="do not build with the compiler found here"):
             require_compiled_kernels()
         monkeypatch.setenv("LEROBOT_MASEIL_NATIVE", "0")
+        _native._library.cache_clear()
         assert _native.unavailable_reason()[0] == "switched off"
         monkeypatch.delenv("LEROBOT_MASEIL_NATIVE")
         monkeypatch.delenv("CC", raising=False)
