@@ -34,7 +34,8 @@ def check_finite(
     columns: Mapping[str, np.ndarray], episode_index: np.ndarray, frame_index: np.ndarray, source: str
 ) -> None:
     """Raise a ValueError naming the first NaN / inf of `columns` ({name: (N, ...) values of N frames}) by
-    column, episode, frame and entry, with the count of such frames and the episodes that hold them."""
+    column, episode, frame and entry, with the count of such frames and the episodes that hold them; the
+    message starts with `source` (where the columns come from) unless it is empty."""
     for key, values in columns.items():
         values = np.asarray(values).reshape(len(values), -1)  # (N, D)
         finite = np.isfinite(values)
@@ -45,7 +46,7 @@ def check_finite(
         entries = np.flatnonzero(~finite[first]).tolist()
         episodes = sorted(set(np.asarray(episode_index)[bad_rows].tolist()))
         raise ValueError(
-            f"{source}: column {key!r} is NaN or inf at episode {int(episode_index[first])}, frame "
+            f"{source + ': ' if source else ''}column {key!r} is NaN or inf at episode {int(episode_index[first])}, frame "
             f"{int(frame_index[first])} (entries {entries[:8]}{' ...' if len(entries) > 8 else ''}); "
             f"{len(bad_rows)} such frame(s) in episode(s) {episodes[:10]}{' ...' if len(episodes) > 10 else ''}. "
             "Fix them, or drop those episodes (lerobot-edit-dataset --operation.type delete_episodes)"

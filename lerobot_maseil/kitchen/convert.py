@@ -1,6 +1,7 @@
 """Convert the shared human kitchen demos to a local LeRobotDataset v3.
 
-python -m lerobot_maseil.kitchen.convert --out DIR [--demos PATH] [--orders MBLS,MKSH] [--overwrite]
+Usage:
+    python -m lerobot_maseil.kitchen.convert --out DIR [--demos PATH] [--orders MBLS,MKSH] [--overwrite]
 """
 
 from __future__ import annotations

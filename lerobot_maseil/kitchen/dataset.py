@@ -27,6 +27,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from tqdm import tqdm
 
+from lerobot_maseil.dataset_checks import check_finite
 from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
 from lerobot_maseil.kitchen.tasks import (
@@ -154,15 +155,11 @@ def _read_demo_file(file: Path) -> tuple[tuple[str, ...], list[np.ndarray], list
             f"{len(episode_index)} rows; they must have one per frame"
         )
     cuts = np.flatnonzero(episode_index[1:] != episode_index[:-1]) + 1
-    states = np.split(observations[:, :STATE_DIM].astype(np.float32), cuts)
-    actions = np.split(actions.astype(np.float32), cuts)
-    for k, (first, s, a) in enumerate(zip(np.r_[0, cuts], states, actions, strict=True)):
-        bad = ~(np.isfinite(s).all(1) & np.isfinite(a).all(1))
-        if bad.any():
-            raise ValueError(
-                f"episode {k} (episode_index {episode_index[first]}): NaN or inf at frame {int(np.flatnonzero(bad)[0])}"
-            )
-    return order, states, actions
+    starts = np.r_[0, cuts]
+    frame_index = np.arange(len(episode_index)) - np.repeat(starts, np.diff(np.r_[starts, len(episode_index)]))
+    state = observations[:, :STATE_DIM].astype(np.float32)
+    check_finite({"observations": state, "actions": actions}, episode_index, frame_index, "")
+    return order, np.split(state, cuts), np.split(actions.astype(np.float32), cuts)
 
 
 def episode_frames(episode: KitchenEpisode) -> dict[str, np.ndarray]:

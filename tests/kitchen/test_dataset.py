@@ -212,5 +212,7 @@ def test_a_truncated_or_incomplete_demo_file_is_named_with_what_is_wrong(tmp_pat
     broken = arrays["observations"].copy()
     broken[8, 3] = np.nan
     np.savez(file, **(arrays | {"observations": broken}))
-    with pytest.raises(ValueError, match=r"demos.npz: episode 1 \(episode_index 1\): NaN or inf at frame 2"):
+    with pytest.raises(
+        ValueError, match=r"demos.npz: column 'observations' is NaN or inf at episode 1, frame 2 \(entries \[3\]\)"
+    ):
         load_human_demos(tmp_path)
