@@ -42,12 +42,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from lerobot.utils.constants import ACTION
 from tqdm import tqdm
 
 from lerobot_maseil.bayes import segmentation
 from lerobot_maseil.command_line import run_command
-from lerobot_maseil.dataset_checks import check_features, check_finite
+from lerobot_maseil.dataset_checks import POLICY_COLUMNS, check_features, check_finite
 from lerobot_maseil.ground_truth import DEFAULT_END_MARGIN, SUBTASK_BOUNDARY, true_boundaries
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory, scratch_sibling, write_json_atomic
 from lerobot_maseil.plotting import plot_run_length_belief
@@ -65,7 +65,7 @@ NEW_FEATURES: dict[str, dict] = {
     SKILL_INDEX: {"dtype": "int64", "shape": (1,), "names": None},
     CHANGEPOINT_PROB: {"dtype": "float32", "shape": (1,), "names": None},
 }
-REQUIRED_FEATURES = (OBS_STATE, OBS_ENV_STATE, ACTION)
+REQUIRED_FEATURES = tuple(POLICY_COLUMNS)  # state, environment state, action
 SUMMARY_DIR = "segmentation"
 OUTPUT_KIND = "segmented dataset"  # the marker lerobot-maseil-segment leaves in (and asks of) --output_dir
 DEFAULT_TOLERANCE = 10
