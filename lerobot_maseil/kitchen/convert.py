@@ -13,6 +13,7 @@ from pathlib import Path
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.io_utils import claim_output_dir
 from lerobot_maseil.kitchen.dataset import OUTPUT_KIND, default_demos_path, load_human_demos, write_kitchen_dataset
+from lerobot_maseil.kitchen.kinematics import STATE_FEATURES
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
 
 
@@ -23,9 +24,11 @@ def convert_human_demos(
     repo_id: str = "local/franka_kitchen_human",
     max_episodes_per_order: int | None = None,
     overwrite: bool = False,
+    state_features: str = "joints",
 ) -> Path:
     """Load the npz demos (optionally some orders, the first n episodes of each) and write them to `out`
-    (never over the demos, nor over a directory that is not a kitchen dataset written here)."""
+    (never over the demos, nor over a directory that is not a kitchen dataset written here).
+    `state_features="kinematic"` adds the end-effector features to observation.state (kinematics.py)."""
     demos = Path(demos) if demos is not None else default_demos_path()
     guard = {"inputs": {"--demos": demos}, "flag": "--out"}
     claim_output_dir(out, OUTPUT_KIND, overwrite=overwrite, **guard)  # before loading anything
@@ -39,7 +42,7 @@ def convert_human_demos(
             if seen[ep.task_order] <= max_episodes_per_order:
                 kept.append(ep)
         episodes = kept
-    return write_kitchen_dataset(episodes, out, repo_id, overwrite=overwrite, **guard)
+    return write_kitchen_dataset(episodes, out, repo_id, overwrite=overwrite, state_features=state_features, **guard)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -52,9 +55,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--repo-id", default="local/franka_kitchen_human")
     parser.add_argument("--max-episodes-per-order", type=int, default=None)
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument(
+        "--state-features", choices=STATE_FEATURES, default="joints", help="observation.state (kinematics.py)"
+    )
     args = parser.parse_args(argv)
     orders = None if args.orders is None else [o.strip() for o in args.orders.split(",") if o.strip()]
-    root = convert_human_demos(args.out, args.demos, orders, args.repo_id, args.max_episodes_per_order, args.overwrite)
+    root = convert_human_demos(
+        args.out, args.demos, orders, args.repo_id, args.max_episodes_per_order, args.overwrite, args.state_features
+    )
     print(f"wrote {root}")
 
 

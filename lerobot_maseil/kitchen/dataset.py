@@ -30,11 +30,14 @@ from tqdm import tqdm
 from lerobot_maseil.dataset_checks import check_finite
 from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
+from lerobot_maseil.kitchen.kinematics import check_state_features, observation_state, state_feature_names
 from lerobot_maseil.kitchen.tasks import (
     OBJECT_QPOS_DIM,
     ROBOT_QPOS_DIM,
     STATE_DIM,
+    SUBTASKS,
     KitchenEpisode,
+    check_goal,
     goal_vector,
     resolve_task_order,
     subtask_labels,
@@ -71,17 +74,25 @@ OBJECT_JOINT_NAMES = [
 ]
 assert len(OBJECT_JOINT_NAMES) == OBJECT_QPOS_DIM
 
-KITCHEN_FEATURES: dict[str, dict] = {
-    OBS_STATE: {"dtype": "float32", "shape": (ROBOT_QPOS_DIM,), "names": ROBOT_JOINT_NAMES},
-    OBS_ENV_STATE: {
-        "dtype": "float32",
-        "shape": (OBJECT_QPOS_DIM + STATE_DIM,),
-        "names": OBJECT_JOINT_NAMES + [f"goal.{n}" for n in ROBOT_JOINT_NAMES + OBJECT_JOINT_NAMES],
-    },
-    ACTION: {"dtype": "float32", "shape": (ROBOT_QPOS_DIM,), "names": ROBOT_JOINT_NAMES},
-    SUBTASK_INDEX: {"dtype": "int64", "shape": (1,), "names": None},
-    SUBTASK_BOUNDARY: {"dtype": "bool", "shape": (1,), "names": None},
-}
+
+def kitchen_features(state_features: str = "joints") -> dict[str, dict]:
+    """The dataset's features; `state_features="kinematic"` adds the end-effector features to
+    observation.state (kinematics.py)."""
+    state_names = state_feature_names(state_features, ROBOT_JOINT_NAMES)
+    return {
+        OBS_STATE: {"dtype": "float32", "shape": (len(state_names),), "names": state_names},
+        OBS_ENV_STATE: {
+            "dtype": "float32",
+            "shape": (OBJECT_QPOS_DIM + STATE_DIM,),
+            "names": OBJECT_JOINT_NAMES + [f"goal.{n}" for n in ROBOT_JOINT_NAMES + OBJECT_JOINT_NAMES],
+        },
+        ACTION: {"dtype": "float32", "shape": (ROBOT_QPOS_DIM,), "names": ROBOT_JOINT_NAMES},
+        SUBTASK_INDEX: {"dtype": "int64", "shape": (1,), "names": None},
+        SUBTASK_BOUNDARY: {"dtype": "bool", "shape": (1,), "names": None},
+    }
+
+
+KITCHEN_FEATURES: dict[str, dict] = kitchen_features()
 
 
 def task_string(task_order: Sequence[str]) -> str:
@@ -162,14 +173,24 @@ def _read_demo_file(file: Path) -> tuple[tuple[str, ...], list[np.ndarray], list
     return order, np.split(state, cuts), np.split(actions.astype(np.float32), cuts)
 
 
-def episode_frames(episode: KitchenEpisode) -> dict[str, np.ndarray]:
-    """Column arrays of one episode in the dataset schema, (T, ...) each."""
+def episode_frames(
+    episode: KitchenEpisode, state_features: str = "joints", goal: str = "order"
+) -> dict[str, np.ndarray]:
+    """Column arrays of one episode in the dataset schema, (T, ...) each.
+
+    goal: "order" (the order's goal, what every method sees) or "current_subtask" (DIAGNOSTIC, ground truth:
+    each frame's goal is that of the subtask being worked on, from the labels; for ladder rows that are told
+    the true subtask, never for the method)."""
+    check_goal(goal)
     T = episode.states.shape[0]
-    goal = np.broadcast_to(goal_vector(episode.task_order), (T, STATE_DIM))
     subtask_index, boundary = subtask_labels(episode.states, episode.task_order)
+    if goal == "order":
+        goal_frames = np.broadcast_to(goal_vector(episode.task_order), (T, STATE_DIM))
+    else:
+        goal_frames = np.stack([goal_vector([SUBTASKS[i]]) for i in subtask_index])
     return {
-        OBS_STATE: episode.states[:, :ROBOT_QPOS_DIM].astype(np.float32),  # (T, 9)
-        OBS_ENV_STATE: np.concatenate([episode.states[:, ROBOT_QPOS_DIM:], goal], axis=1).astype(np.float32),
+        OBS_STATE: observation_state(episode.states, state_features),  # (T, 9) or (T, 9 + 39)
+        OBS_ENV_STATE: np.concatenate([episode.states[:, ROBOT_QPOS_DIM:], goal_frames], axis=1).astype(np.float32),
         ACTION: episode.actions.astype(np.float32),  # (T, 9)
         SUBTASK_INDEX: subtask_index,  # (T,)
         SUBTASK_BOUNDARY: boundary,  # (T,)
@@ -186,6 +207,8 @@ def write_kitchen_dataset(
     progress: bool = True,
     inputs: dict[str, str | Path | None] | None = None,
     flag: str = "root",
+    state_features: str = "joints",
+    goal: str = "order",
 ) -> Path:
     """Write `episodes` (human or scripted, any mix of orders) as a local LeRobotDataset v3 at `root`.
 
@@ -193,7 +216,8 @@ def write_kitchen_dataset(
     absent or complete. Refuses an existing `root` unless `overwrite=True`, and even then one that is not a
     kitchen dataset written here, or that overlaps one of `inputs` ({flag: path}, e.g. the source demos; `flag`
     names `root` in the messages), see `io_utils.claim_output_dir`. Nothing is pushed to the hub.
-    Read it back with `LeRobotDataset(repo_id, root=root)`. Returns `root`.
+    Read it back with `LeRobotDataset(repo_id, root=root)`. Returns `root`. `state_features` and `goal`: see
+    `kitchen_features` and `episode_frames` ("current_subtask" is a ground-truth diagnostic).
     """
     root = Path(root)
     if not episodes:
@@ -201,12 +225,14 @@ def write_kitchen_dataset(
     bad = [i for i, ep in enumerate(episodes) if not isinstance(ep, KitchenEpisode)]
     if bad:
         raise ValueError(f"episodes: items {bad[:5]} are not KitchenEpisode")
+    check_state_features(state_features)
+    check_goal(goal)
     claim_output_dir(root, OUTPUT_KIND, overwrite=overwrite, inputs=inputs, flag=flag)
     with replaced_directory(root, OUTPUT_KIND) as tmp:
         dataset = LeRobotDataset.create(
             repo_id=repo_id,
             fps=fps,
-            features=KITCHEN_FEATURES,
+            features=kitchen_features(state_features),
             root=tmp,
             robot_type="franka_kitchen",
             use_videos=False,
@@ -214,7 +240,7 @@ def write_kitchen_dataset(
         for index, episode in enumerate(
             tqdm(episodes, desc=f"writing {root.name}", unit="episode", disable=not progress)
         ):
-            frames = episode_frames(episode)
+            frames = episode_frames(episode, state_features, goal)
             T = len(episode.actions)
             dataset.save_episode(
                 episode_data={
@@ -230,6 +256,31 @@ def write_kitchen_dataset(
             )
         dataset.finalize()
     return root
+
+
+def read_kitchen_episodes(root: str | Path) -> list[KitchenEpisode]:
+    """The episodes of a kitchen dataset written by `write_kitchen_dataset` (any `state_features` / `goal`),
+    back as KitchenEpisodes: the 30-dim state is the stored robot joints + object joints, which is all that
+    was written from, so `write_kitchen_dataset(read_kitchen_episodes(a), b, ...)` rewrites the same
+    episodes in another layout without recording them again."""
+    import pyarrow.parquet as pq
+
+    from lerobot_maseil.dataset_checks import EPISODE_INDEX, FRAME_INDEX, read_columns
+
+    root = Path(root)
+    columns = read_columns(root, [OBS_STATE, OBS_ENV_STATE, ACTION, "task_index"])
+    tasks = pq.read_table(root / "meta" / "tasks.parquet").to_pandas()
+    task_of = dict(zip(tasks["task_index"], tasks.index, strict=True))
+    states = np.concatenate(
+        [columns[OBS_STATE][:, :ROBOT_QPOS_DIM], columns[OBS_ENV_STATE][:, :OBJECT_QPOS_DIM]], axis=1
+    ).astype(np.float32)
+    episodes = []
+    for index in dict.fromkeys(columns[EPISODE_INDEX].tolist()):
+        rows = np.flatnonzero(columns[EPISODE_INDEX] == index)
+        rows = rows[np.argsort(columns[FRAME_INDEX][rows])]
+        order = resolve_task_order(task_of[int(columns["task_index"][rows[0]])])
+        episodes.append(KitchenEpisode(states[rows], columns[ACTION][rows], order, "dataset"))
+    return episodes
 
 
 def select_orders(episodes: Sequence[KitchenEpisode], orders: Sequence[str]) -> list[KitchenEpisode]:

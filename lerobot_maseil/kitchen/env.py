@@ -5,6 +5,7 @@ with velocities. The project scores the D4RL-style *ordered* prefix (tasks.Order
 the dataset layout of `lerobot_maseil.kitchen.dataset`, so this env emits exactly that layout:
 
     agent_pos          (9,)  robot joint positions            -> observation.state
+                       (48,) with state_features="kinematic": plus end-effector features (kinematics.py)
     environment_state  (51,) object joint positions (21) + goal (30) -> observation.environment_state
 
 (LeRobot's `preprocess_observation` maps `agent_pos` / `environment_state` to OBS_STATE / OBS_ENV_STATE.)
@@ -39,12 +40,18 @@ from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
 from lerobot.envs.configs import EnvConfig  # noqa: E402
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE  # noqa: E402
 
+from lerobot_maseil.kitchen.kinematics import (  # noqa: E402
+    check_state_features,
+    observation_state,
+    state_dim,
+)
 from lerobot_maseil.kitchen.tasks import (  # noqa: E402
     GOAL_DIM,
     OBJECT_QPOS_DIM,
     ROBOT_QPOS_DIM,
     STATE_DIM,
     OrderedProgress,
+    check_goal,
     goal_vector,
     resolve_task_order,
 )
@@ -163,6 +170,8 @@ class FrankaKitchenOrderedEnv(gym.Env):
         render_width: int = 160,
         render_height: int = 160,
         render_shadows: bool = False,
+        state_features: str = "joints",
+        goal: str = "order",
     ):
         import gymnasium_robotics
 
@@ -172,6 +181,10 @@ class FrankaKitchenOrderedEnv(gym.Env):
             raise ValueError(f"init_state: expected one of {INIT_STATES}, got {init_state!r}")
         if init_state == "dataset" and (start_states is None or len(start_states) == 0):
             raise ValueError("init_state='dataset' needs start_states (N, 30); got none")
+        check_state_features(state_features)
+        check_goal(goal)
+        self.state_features = state_features
+        self.goal = goal
         self.init_state = init_state
         self.start_states = None if start_states is None else np.asarray(start_states, dtype=np.float64)
         self.render_mode = render_mode
@@ -204,7 +217,7 @@ class FrankaKitchenOrderedEnv(gym.Env):
         self.task_description = self.task
         self.observation_space = gym.spaces.Dict(
             {
-                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (ROBOT_QPOS_DIM,), np.float32),
+                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (state_dim(state_features),), np.float32),
                 "environment_state": gym.spaces.Box(-np.inf, np.inf, (ENV_STATE_DIM,), np.float32),
             }
         )
@@ -220,20 +233,28 @@ class FrankaKitchenOrderedEnv(gym.Env):
 
         Also refreshes v1's last observed robot qpos, which its velocity controller integrates from.
         """
+        return self._observation(self._put_state(state))
+
+    def _put_state(self, state: np.ndarray) -> dict:
         state = np.asarray(state, dtype=np.float64)
         if state.shape != (STATE_DIM,):
             raise ValueError(f"state: expected shape ({STATE_DIM},), got {state.shape}")
         qpos = self._kitchen.data.qpos.copy()
         qpos[:STATE_DIM] = state
         self._robot.set_state(qpos, np.zeros_like(self._kitchen.data.qvel))  # sets qpos/qvel + mj_forward
-        return self._observation(self._kitchen._get_obs(self._robot._get_obs()))
+        return self._kitchen._get_obs(self._robot._get_obs())
 
     def _observation(self, v1_obs: dict) -> dict[str, np.ndarray]:
         obs = v1_obs["observation"]  # (59,), with v1's observation noise
-        objects = obs[_V1_OBJECT_QPOS]  # (21,)
+        observed = np.concatenate([obs[:ROBOT_QPOS_DIM], obs[_V1_OBJECT_QPOS]])  # (30,): what the policy sees
+        if self.goal == "order":
+            goal = self._goal
+        else:  # diagnostic: the goal of the first subtask the ordered progress has not credited yet
+            goal = goal_vector([self.task_order[min(self._progress.score, len(self.task_order) - 1)]])
         return {
-            "agent_pos": obs[:ROBOT_QPOS_DIM].astype(np.float32),
-            "environment_state": np.concatenate([objects, self._goal]).astype(np.float32),
+            # kinematic features from the observed (noisy) joints, as a real robot would compute them
+            "agent_pos": observation_state(observed, self.state_features),
+            "environment_state": np.concatenate([observed[ROBOT_QPOS_DIM:], goal]).astype(np.float32),
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -242,17 +263,16 @@ class FrankaKitchenOrderedEnv(gym.Env):
             seed, self._pending_seed = self._pending_seed, None
         super().reset(seed=seed)
         v1_obs, _ = self._env.reset(seed=seed)
-        obs = self._observation(v1_obs)
         if options and options.get("state") is not None:  # explicit start, e.g. a demo's first frame
-            obs = self.set_state(options["state"])
+            v1_obs = self._put_state(options["state"])
         elif self.init_state == "d4rl":
-            obs = self.set_state(D4RL_INIT_STATE)
+            v1_obs = self._put_state(D4RL_INIT_STATE)
         elif self.init_state == "dataset":
-            obs = self.set_state(self.start_states[self.np_random.integers(len(self.start_states))])
+            v1_obs = self._put_state(self.start_states[self.np_random.integers(len(self.start_states))])
         self._progress.reset()
         self._progress.update(self.state)  # a start state can already satisfy subtasks; no reward for it
         self._t = 0
-        return obs, self._info()
+        return self._observation(v1_obs), self._info()
 
     def step(self, action):
         action = np.asarray(action, dtype=np.float64)
@@ -305,6 +325,10 @@ class FrankaKitchenEnvConfig(EnvConfig):
     render_width: int = 160
     render_height: int = 160
     render_shadows: bool = False  # shadow maps cost ~10x a frame under a software GL
+    # observation.state: "joints" (robot qpos) or "kinematic" (plus end-effector features, kinematics.py); must
+    # match the training dataset's. goal: "order", or the DIAGNOSTIC "current_subtask" (tasks.GOALS).
+    state_features: str = "joints"
+    goal: str = "order"
     robot_noise_ratio: float = 0.01
     object_noise_ratio: float = 0.0005
     init_state: str = "v1_default"
@@ -349,6 +373,12 @@ class FrankaKitchenEnvConfig(EnvConfig):
                 "FrankaKitchenEnvConfig.init_state_path: give it exactly when init_state='dataset' "
                 f"(init_state={self.init_state!r}, init_state_path={self.init_state_path!r})"
             )
+        for name, check in (("state_features", check_state_features), ("goal", check_goal)):
+            try:
+                check(getattr(self, name))
+            except ValueError as err:
+                raise ValueError(f"FrankaKitchenEnvConfig.{err}") from err
+        self.features["agent_pos"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim(self.state_features),))
         for name in ("robot_noise_ratio", "object_noise_ratio"):
             if getattr(self, name) < 0:
                 raise ValueError(f"FrankaKitchenEnvConfig.{name}: must be >= 0, got {getattr(self, name)}")
@@ -365,6 +395,8 @@ class FrankaKitchenEnvConfig(EnvConfig):
             "render_width": self.render_width,
             "render_height": self.render_height,
             "render_shadows": self.render_shadows,
+            "state_features": self.state_features,
+            "goal": self.goal,
         }
 
     def make_env(self, index: int = 0) -> FrankaKitchenOrderedEnv:

@@ -37,6 +37,7 @@ import numpy as np
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.experiments.stages import BIN, relative_paths, run_adapt, run_cli, run_segment, run_stage
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
+from lerobot_maseil.kitchen.kinematics import STATE_FEATURES, check_state_features
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, resolve_task_order
 from lerobot_maseil.plotting import save_figure
 
@@ -60,6 +61,8 @@ class ProtocolSettings:
     # expert's own, DART-style, so that the clone learns recoveries; "applied": the noisy one).
     action_noise: float = 0.1
     action_label: str = "clean"
+    # observation.state of every dataset and of the eval env: "joints" or "kinematic" (kitchen/kinematics.py).
+    state_features: str = "joints"
     # Training.
     train_config: Path = DEFAULT_TRAIN_CONFIG
     train_steps: int = 1200
@@ -80,6 +83,7 @@ class ProtocolSettings:
 
         if self.action_label not in ACTION_LABELS:
             raise ValueError(f"action_label: expected one of {ACTION_LABELS}, got {self.action_label!r}")
+        check_state_features(self.state_features)
         if self.source not in SOURCES:
             raise ValueError(f"source: expected one of {SOURCES}, got {self.source!r}")
         self.targets = tuple(self.targets)
@@ -134,7 +138,7 @@ def write_training_data(out: Path, source: str, excluded: Sequence[str], s: Prot
         from lerobot_maseil.kitchen.convert import convert_human_demos
 
         others = [o for o in NAMED_TASK_ORDERS if o not in excluded]
-        convert_human_demos(out, s.demos_path, others, overwrite=True)
+        convert_human_demos(out, s.demos_path, others, overwrite=True, state_features=s.state_features)
         return {"train": str(out), "train_orders": others}
     from lerobot_maseil.kitchen.expert import sample_feasible_orders
     from lerobot_maseil.kitchen.record_expert import record
@@ -143,7 +147,15 @@ def write_training_data(out: Path, source: str, excluded: Sequence[str], s: Prot
     # A few spare draws, so that the excluded orders can be dropped and `play_orders` remain.
     pool = sample_feasible_orders(s.play_orders + len(banned), seed=s.seed)
     play = [o for o in pool if o not in banned][: s.play_orders]
-    summary = record(play, out, seed=s.seed, action_noise=s.action_noise, action_label=s.action_label, overwrite=True)
+    summary = record(
+        play,
+        out,
+        seed=s.seed,
+        action_noise=s.action_noise,
+        action_label=s.action_label,
+        overwrite=True,
+        state_features=s.state_features,
+    )
     if not summary["written"]:
         raise RuntimeError(f"scripted expert wrote no training episodes: {summary}")
     return {
@@ -158,7 +170,7 @@ def write_target_demos(out: Path, source: str, target: str, s: ProtocolSettings,
     if source == "human":
         from lerobot_maseil.kitchen.convert import convert_human_demos
 
-        convert_human_demos(out, s.demos_path, [target], overwrite=True)
+        convert_human_demos(out, s.demos_path, [target], overwrite=True, state_features=s.state_features)
         return {"target": str(out)}
     from lerobot_maseil.kitchen.record_expert import record
 
@@ -170,6 +182,7 @@ def write_target_demos(out: Path, source: str, target: str, s: ProtocolSettings,
         action_noise=s.action_noise,
         action_label=s.action_label,
         overwrite=True,
+        state_features=s.state_features,
     )
     if not summary["written"]:
         raise RuntimeError(f"scripted expert wrote no {target} episodes: {summary}")
@@ -190,6 +203,7 @@ def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
         "target": target,
         "seed": s.seed,
         "demos_path": s.demos_path,
+        "state_features": s.state_features,
         **(
             {}
             if s.source == "human"
@@ -272,8 +286,10 @@ def run_kitchen_eval(
     batch_size: int,
     seed: int,
     threads: int,
+    env_args: Sequence[str] = (),
 ) -> dict:
-    """`lerobot-eval --env.type=franka_kitchen` of a checkpoint in `stage/run`: its scores and wall time."""
+    """`lerobot-eval --env.type=franka_kitchen` of a checkpoint in `stage/run`: its scores and wall time.
+    `env_args`: more --env.* arguments (e.g. --env.state_features=kinematic)."""
     run_dir = stage / "run"
     if run_dir.exists():  # an interrupted earlier run of this stage: start it again
         shutil.rmtree(run_dir)
@@ -286,6 +302,7 @@ def run_kitchen_eval(
         f"--env.task_order={target}",
         f"--env.init_state={init_state}",
         f"--env.episode_length={episode_length}",
+        *env_args,
         f"--eval.n_episodes={n_episodes}",
         f"--eval.batch_size={min(batch_size, n_episodes)}",
         f"--seed={seed}",
@@ -325,12 +342,14 @@ def stage_evaluate(s: ProtocolSettings, target: str, root: Path, adapted: dict, 
                 s.eval_batch_size,
                 s.seed,
                 s.threads,
+                [f"--env.state_features={s.state_features}"],
             ),
         }
 
     inputs = {
         "checkpoint": adapted["checkpoint"],
         "policy_args": policy_args,
+        "state_features": s.state_features,
         "episode_length": s.episode_length,
         "n_episodes": s.n_eval_episodes,
         "seed": s.seed,
@@ -447,6 +466,7 @@ def command_line(s: ProtocolSettings) -> str:
         "target_episodes",
         "action_noise",
         "action_label",
+        "state_features",
         "train_steps",
         "batch_size",
         "adapt_demos",
@@ -561,6 +581,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--action-noise", type=float, default=d["action_noise"].default)
     p.add_argument("--action-label", choices=("applied", "clean"), default=d["action_label"].default)
+    p.add_argument("--state-features", choices=STATE_FEATURES, default=d["state_features"].default)
     p.add_argument("--train-config", type=Path, default=d["train_config"].default)
     p.add_argument("--switching", default=",".join(SWITCHING))
     p.add_argument("--policy-override", action="append", default=[], help="extra lerobot-train argument (repeatable)")
@@ -572,6 +593,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         demos_path=a.demos,
         action_noise=a.action_noise,
         action_label=a.action_label,
+        state_features=a.state_features,
         train_config=a.train_config,
         switching=tuple(x.strip() for x in a.switching.split(",") if x.strip()),
         policy_overrides=tuple(a.policy_override),

@@ -28,6 +28,7 @@ from lerobot_maseil.kitchen.expert import (
     rollout_expert,
     sample_feasible_orders,
 )
+from lerobot_maseil.kitchen.kinematics import STATE_FEATURES, check_state_features
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, KitchenEpisode, resolve_task_order
 
 DEFAULT_MAX_STEPS = 600  # 4-subtask episodes take ~250-400 steps
@@ -56,6 +57,7 @@ def record(
     repo_id: str = "local/kitchen_scripted",
     overwrite: bool = False,
     write: bool = True,
+    state_features: str = "joints",
 ) -> dict:
     """Roll out the expert `episodes_per_order` times per order and write the successful episodes to `out`.
 
@@ -64,6 +66,7 @@ def record(
     """
     if episodes_per_order < 1:
         raise ValueError(f"episodes_per_order: expected >= 1, got {episodes_per_order}")
+    check_state_features(state_features)
     orders = [resolve_task_order(o) for o in orders]
     if not orders:
         raise ValueError("orders: expected at least one task order")
@@ -110,7 +113,7 @@ def record(
         "written": False,
     }
     if write and kept:
-        write_kitchen_dataset(kept, out, repo_id, overwrite=overwrite, flag="--out")
+        write_kitchen_dataset(kept, out, repo_id, overwrite=overwrite, flag="--out", state_features=state_features)
         (Path(out) / "expert_rollouts.json").write_text(json.dumps(summary | {"episodes": rollouts}, indent=1))
         summary["written"] = True
     return summary
@@ -134,6 +137,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--max-steps", type=int, default=DEFAULT_MAX_STEPS)
     parser.add_argument("--repo-id", type=str, default="local/kitchen_scripted")
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument(
+        "--state-features", choices=STATE_FEATURES, default="joints", help="observation.state (kinematics.py)"
+    )
     args = parser.parse_args(argv)
     if args.task_orders is not None:
         orders = parse_task_orders(args.task_orders)
@@ -149,6 +155,7 @@ def main(argv=None) -> dict:
         max_steps=args.max_steps,
         repo_id=args.repo_id,
         overwrite=args.overwrite,
+        state_features=args.state_features,
     )
     print(
         f"{summary['successful']}/{summary['rollouts']} successful episodes"

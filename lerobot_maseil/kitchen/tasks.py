@@ -94,6 +94,18 @@ def goal_vector(task_order: Sequence[str]) -> np.ndarray:
     return goal
 
 
+# What the goal part of observation.environment_state holds. "order": the task order's goal (what every method
+# sees). "current_subtask": DIAGNOSTIC ground truth, the goal of the one subtask being worked on (the labels
+# in a dataset, the env's ordered progress in a rollout): a policy given it is told the true subtask and is
+# switched the moment the env credits it, the "skill library alone" row of the ladder, never the method.
+GOALS = ("order", "current_subtask")
+
+
+def check_goal(goal: str) -> None:
+    if goal not in GOALS:
+        raise ValueError(f"goal: expected one of {GOALS}, got {goal!r}")
+
+
 def subtask_distance(state: np.ndarray, name: str) -> np.ndarray:
     """L2 distance of the subtask's object joints to their goal; `state` is (..., 30), result (...)."""
     state = np.asarray(state)
@@ -169,7 +181,7 @@ class KitchenEpisode:
     states: np.ndarray  # (T, 30) float32
     actions: np.ndarray  # (T, 9) float32, joint-velocity commands in [-1, 1]
     task_order: tuple[str, ...]
-    source: str  # "human" or "scripted"
+    source: str  # "human", "scripted", or "dataset" (read back by dataset.read_kitchen_episodes)
 
     def __post_init__(self):
         if self.states.ndim != 2 or self.states.shape[1] != STATE_DIM:

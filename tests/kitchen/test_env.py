@@ -116,6 +116,8 @@ def test_start_state_already_done_is_not_rewarded(quiet_env):
         ({"episode_length": 0}, "episode_length"),
         ({"robot_noise_ratio": -1.0}, "robot_noise_ratio"),
         ({"render_mode": "human"}, "render_mode"),
+        ({"state_features": "pixels"}, "state_features"),
+        ({"goal": "next"}, "goal"),
     ],
 )
 def test_config_rejects_bad_values_naming_the_field(kwargs, field):
