@@ -10,7 +10,7 @@ OUT ?= outputs/demo
 DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
 
-.PHONY: venv ffmpeg-libs test lint format demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick clean
+.PHONY: venv ffmpeg-libs test lint format demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick bench-ladder clean
 
 venv: $(STAMP)
 
@@ -74,6 +74,13 @@ bench-kitchen: $(STAMP)
 
 bench-kitchen-quick: $(STAMP)
 	$(PY) -m lerobot_maseil.kitchen.benchmark --quick
+
+# Issue 14's ladder: the protocol with parts of MASEIL replaced by ground truth (DIAGNOSTIC rows), joint vs
+# end-effector observations, both sources (~6 h on 2 cores for 3 seeds; LADDER_ARGS="--seeds 0" for one);
+# writes benchmarks/results/ladder.{json,md}. Runs resume by stage under outputs/ladder.
+LADDER_ARGS ?=
+bench-ladder: $(STAMP)
+	$(PY) -m lerobot_maseil.experiments.ladder $(LADDER_ARGS)
 
 # Every bad input of docs/reliability.md, run against the real tools; rewrites that table (~6 min, needs the demos).
 reliability: $(STAMP)

@@ -10,7 +10,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
 SEGMENTATION_RULES = ("smoothed", "filtered", "map_drop", "k_segments")
-SWITCHING_RULES = ("fixed", "closed_loop")
+SWITCHING_RULES = ("fixed", "closed_loop", "env_progress")
 HEAD_CONDITIONING_RULES = ("segment", "skill", "aligned")
 SWITCH_FEATURES = ("robot+objects", "robot")
 MAX_ADAPT_DEMOS = 10
@@ -95,7 +95,10 @@ class MaseilConfig(PreTrainedConfig):
         switching: How `select_action` moves from one skill of the adapted plan to the next: "fixed" (the
             paper: skill k runs for exactly r_max_k steps, its demo segment's length) or "closed_loop" (switch
             as soon as the current normalised robot + object state is within `switch_threshold` of the end
-            state of the skill's demo segment, with `switch_timeout` x r_max_k steps as a time-out).
+            state of the skill's demo segment, with `switch_timeout` x r_max_k steps as a time-out) or, a
+            DIAGNOSTIC that uses ground truth, "env_progress" (switch when the goal part of
+            observation.environment_state changes: with the kitchen env's `--env.goal=current_subtask` that is
+            the moment the env credits a subtask; the issue-14 ladder's "true switching" rows, never the method).
         switch_threshold: Root-mean-square distance per dimension, in normalised robot + object state, below
             which the closed-loop rule considers the skill done.
         switch_timeout: Time-out of the closed-loop rule as a multiple of r_max (> 0).

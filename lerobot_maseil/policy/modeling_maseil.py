@@ -297,6 +297,7 @@ class MaseilPolicy(PreTrainedPolicy):
         """Restart the plan from its first skill in every environment (called at every environment reset)."""
         self._skill = None
         self._steps = None
+        self._last_goal = None  # the "env_progress" rule's goal at the previous step, (B, d_goal)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict]:
         """Training loss of a batch of windows; reads only state, environment state, action and action_is_pad."""
@@ -353,6 +354,9 @@ class MaseilPolicy(PreTrainedPolicy):
         r_max = plan.r_max[skill]  # (B,)
         if self.config.switching == "fixed":
             done = steps >= r_max
+        elif self.config.switching == "env_progress":  # DIAGNOSTIC: the env's goal names the current subtask
+            goal = batch[OBS_ENV_STATE][..., self.config.n_object_dims :]
+            done = (goal != self._last_goal).any(-1)
         else:
             cfg = self.config
             x = torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE][..., : cfg.n_object_dims]], -1)
@@ -439,4 +443,5 @@ class MaseilPolicy(PreTrainedPolicy):
         skill, steps = self._switch(plan, batch)
         action, _ = self._predictive(plan, batch, skill, steps)
         self._skill, self._steps = skill, steps + 1
+        self._last_goal = batch[OBS_ENV_STATE][..., self.config.n_object_dims :].clone()
         return action

@@ -297,6 +297,27 @@ def test_closed_loop_on_robot_state_only_ignores_the_objects(features):
     torch.testing.assert_close(policy.select_action(batch), expected_action(policy, plan, batch, [expected]))
 
 
+def test_env_progress_switches_the_step_after_the_goal_changes_and_never_on_time():
+    """The DIAGNOSTIC rule of the ladder: a change of the goal part is the env crediting a subtask."""
+    policy = make_policy(switching="env_progress")
+    plan = hand_made_plan(policy)  # r_max 4, 3, 5: the rule must ignore them
+    policy.set_plan(plan)
+    g = torch.Generator().manual_seed(5)
+    goals = torch.randn(3, DE - N_OBJ, generator=g)
+    # env 0's goal changes at step 2 and step 9 (long past r_max); env 1's never does.
+    goal_index_0 = [0, 0, 1, 1, 1, 1, 1, 1, 1, 2, 2, 2]
+    expected_0 = [0, 0, 1, 1, 1, 1, 1, 1, 1, 2, 2, 2]
+    for t, k0 in enumerate(expected_0):
+        batch = observation([1.0, 2.0], g)  # at skill ends: the closed-loop rule would switch, this one must not
+        batch[OBS_ENV_STATE][0, N_OBJ:] = goals[goal_index_0[t]]
+        batch[OBS_ENV_STATE][1, N_OBJ:] = goals[0]
+        torch.testing.assert_close(policy.select_action(batch), expected_action(policy, plan, batch, [k0, 0]))
+    policy.reset()  # a new episode starts at the first skill whatever the goal
+    batch = observation([0.0, 0.0], g)
+    batch[OBS_ENV_STATE][:, N_OBJ:] = goals[2]
+    torch.testing.assert_close(policy.select_action(batch), expected_action(policy, plan, batch, [0, 0]))
+
+
 def test_switching_config_is_validated():
     for field, value in (
         ("switching", "sometimes"),

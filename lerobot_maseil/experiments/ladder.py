@@ -1,0 +1,452 @@
+"""The ladder of issue 14: the few-shot kitchen protocol with parts of the method replaced by ground truth.
+
+    python -m lerobot_maseil.experiments.ladder --sources human,scripted --seeds 0,1,2   (make bench-ladder)
+
+Each row runs the same protocol (kitchen/protocol.py: the target order never trained on, its demos for
+adaptation, lerobot-eval on the target, 10 episodes), so that a row's drop from the row above says what
+costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of theirs reaches the method.
+
+    expert               DIAGNOSTIC (scripted source): the scripted expert on the target, noise-free: the
+                         check that the harness scores right (4.0 by construction). Its own rollouts in the
+                         env, not lerobot-eval.
+    oracle_skill_bc      DIAGNOSTIC: a skill-conditioned state-feedback policy (goal_bc, a 3 x 256 MLP) given
+                         the true current subtask (the goal of the subtask being worked on, from the labels in
+                         training and from the env's ordered progress at test time: switched the moment the
+                         env credits it), trained on the same training data as MASEIL and nothing of the
+                         target: what a skill library trained on this data can do at all.
+    maseil_true_segments_env_progress
+                         DIAGNOSTIC: the method's checkpoint, adapted on the target demos cut at their true
+                         subtask boundaries (`lerobot-maseil-adapt --changepoints_column=subtask_boundary`; PCOC
+                         still names each segment's skill), switched the moment the env credits a subtask
+                         (`--policy.switching=env_progress` with `--env.goal=current_subtask`).
+    maseil_true_segments DIAGNOSTIC: the same plan with the method's fixed r_max switching.
+    maseil_fixed         the method: E-step segments, PCOC skills, adapted on the target demos, fixed r_max.
+    maseil_closed_loop   the same checkpoint with the closed-loop switching rule.
+
+Every row runs once per `state_features` ("joints": robot joint positions; "kinematic": plus the end
+effector's pose and its vectors to the objects' handle sites, kitchen/kinematics.py), since that is the
+lead the issue names. The issue's rows 3-5 train MASEIL's heads on true segments with true skill ids; that
+training path is not built yet, so the true-segment rows here change the adaptation and the switching only
+(the primed numbers say so).
+
+The MASEIL rows are kitchen/protocol.py's own stages at out/<source>/seed<k>/maseil_<features> (a protocol
+run with the same settings there is picked up, not repeated); the oracle rows reuse its data stage. Runs
+resume by stage; the report (report.json / report.md, beside `--results`) is rebuilt from every finished
+stage at the end, so two ladder processes with different --seeds may share one --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_maseil.command_line import run_command
+from lerobot_maseil.experiments.stages import relative_paths, run_adapt, run_stage
+from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
+from lerobot_maseil.kitchen.kinematics import STATE_FEATURES
+from lerobot_maseil.kitchen.protocol import (
+    SOURCES,
+    ProtocolSettings,
+    run_kitchen_eval,
+    run_lerobot_train,
+    run_target,
+    score_summary,
+    stage_data,
+)
+from lerobot_maseil.kitchen.tasks import resolve_task_order
+
+ROWS = (
+    "expert",
+    "oracle_skill_bc",
+    "maseil_true_segments_env_progress",
+    "maseil_true_segments",
+    "maseil_fixed",
+    "maseil_closed_loop",
+)
+DIAGNOSTIC_ROWS = ROWS[:4]
+ROW_TITLES = {
+    "expert": "1. scripted expert (DIAGNOSTIC: harness check)",
+    "oracle_skill_bc": "2. skill-conditioned MLP told the true subtask, switched on env completion (DIAGNOSTIC)",
+    "maseil_true_segments_env_progress": "4'. MASEIL adapted on the demos' true segments, switched on env "
+    "completion (DIAGNOSTIC)",
+    "maseil_true_segments": "5'. MASEIL adapted on the demos' true segments, fixed r_max (DIAGNOSTIC)",
+    "maseil_fixed": "6. MASEIL: E-step segments, PCOC skills, fixed r_max",
+    "maseil_closed_loop": "6'. MASEIL: the same, closed-loop switching",
+}
+MASEIL_ROWS = ROWS[2:]
+# The two true-segment rows: (switching rule, extra env arguments) of their lerobot-eval.
+TRUE_SEGMENT_EVALS = {
+    "maseil_true_segments_env_progress": ("env_progress", ("--env.goal=current_subtask",)),
+    "maseil_true_segments": ("fixed", ()),
+}
+
+
+@dataclass
+class LadderSettings:
+    """Everything that decides a ladder run; stored in its report."""
+
+    sources: tuple[str, ...] = SOURCES
+    targets: tuple[str, ...] = ("MBLS", "MKSH", "MKTL")
+    seeds: tuple[int, ...] = (0, 1, 2)
+    state_features: tuple[str, ...] = STATE_FEATURES
+    rows: tuple[str, ...] = ROWS
+    out: Path = Path("outputs/ladder")
+    results: Path = Path("benchmarks/results/ladder")  # report.json / report.md go to <results>.{json,md}
+    # The protocol (MASEIL rows): what the issue's baseline table used.
+    train_steps: int = 250
+    batch_size: int = 8
+    adapt_demos: int = 5
+    n_eval_episodes: int = 10
+    play_orders: int = 40
+    primitive_features: str = "robot"  # the measured best of the protocol table (0.67 / 1.70 / 1.33)
+    # The oracle skill-conditioned MLP.
+    oracle_steps: int = 5000
+    oracle_batch_size: int = 64
+    threads: int = 1
+    extra_policy_overrides: tuple[str, ...] = field(default_factory=tuple)
+
+    def __post_init__(self):
+        for name, allowed in (("sources", SOURCES), ("state_features", STATE_FEATURES), ("rows", ROWS)):
+            values = tuple(getattr(self, name))
+            bad = [v for v in values if v not in allowed]
+            if bad or not values:
+                raise ValueError(f"{name}: expected a non-empty subset of {allowed}, got {values}")
+            setattr(self, name, values)
+        self.targets = tuple(self.targets)
+        for t in self.targets:
+            resolve_task_order(t)
+        self.seeds = tuple(int(s) for s in self.seeds)
+        for name in ("train_steps", "batch_size", "n_eval_episodes", "oracle_steps", "oracle_batch_size", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        self.out = Path(self.out).resolve()
+        self.results = Path(self.results)
+
+    def protocol(self, source: str, seed: int, state_features: str) -> ProtocolSettings:
+        """The protocol run whose stages the MASEIL rows are (and whose data the oracle rows train on)."""
+        return ProtocolSettings(
+            source=source,
+            targets=self.targets,
+            out=self.out / source / f"seed{seed}" / f"maseil_{state_features}",
+            play_orders=self.play_orders,
+            state_features=state_features,
+            train_steps=self.train_steps,
+            batch_size=self.batch_size,
+            policy_overrides=(f"--policy.primitive_features={self.primitive_features}", *self.extra_policy_overrides),
+            adapt_demos=self.adapt_demos,
+            n_eval_episodes=self.n_eval_episodes,
+            seed=seed,
+            threads=self.threads,
+        )
+
+
+# --- rows ---------------------------------------------------------------------------------------------------
+def row_expert(s: ProtocolSettings, target: str, root: Path) -> dict:
+    """The scripted expert, noise-free, `n_eval_episodes` rollouts of the target from v1's default start."""
+    from lerobot_maseil.kitchen.record_expert import record
+
+    def compute(stage: Path) -> dict:
+        start = time.perf_counter()
+        summary = record(
+            [resolve_task_order(target)],
+            stage,
+            episodes_per_order=s.n_eval_episodes,
+            action_noise=0.0,
+            seed=s.seed + 700_000,
+            write=False,
+        )
+        n = len(resolve_task_order(target))
+        scores = [float(n)] * summary["successful"] + [float(f["score"]) for f in summary["failed"]]
+        return {**score_summary(scores, n), "wall_s": time.perf_counter() - start}
+
+    return run_stage(root / "expert", compute, {"target": target, "n": s.n_eval_episodes, "seed": s.seed})
+
+
+def row_oracle_skill_bc(s: ProtocolSettings, target: str, root: Path, ladder: LadderSettings) -> dict:
+    """DIAGNOSTIC: goal_bc on the protocol's training data with each frame's goal replaced by its true current
+    subtask's goal, evaluated with the env giving the same (goal=current_subtask)."""
+    from lerobot_maseil.kitchen.dataset import read_kitchen_episodes, write_kitchen_dataset
+
+    data = stage_data(s, target, root)
+    oracle = root / "oracle_skill_bc"
+    labelled = run_stage(
+        oracle / "data",
+        lambda stage: {
+            "train": str(
+                write_kitchen_dataset(
+                    read_kitchen_episodes(data["train"]),
+                    stage / "train",
+                    "local/kitchen_oracle",
+                    state_features=s.state_features,
+                    goal="current_subtask",
+                    progress=False,
+                )
+            )
+        },
+        {"train": data["train"], "state_features": s.state_features, "goal": "current_subtask"},
+    )
+    args = [
+        "--policy.type=goal_bc",
+        "--policy.device=cpu",
+        "--policy.push_to_hub=false",
+        "--dataset.repo_id=local/kitchen_oracle",
+        f"--dataset.root={labelled['train']}",
+        "--wandb.enable=false",
+    ]
+    steps, batch = ladder.oracle_steps, ladder.oracle_batch_size
+    train = run_stage(
+        oracle / "train",
+        lambda stage: run_lerobot_train(stage, args, steps, batch, s.seed, s.threads),
+        {"args": args, "steps": steps, "batch_size": batch, "seed": s.seed},
+    )
+    env_args = [f"--env.state_features={s.state_features}", "--env.goal=current_subtask"]
+    evaluation = run_stage(
+        oracle / "eval",
+        lambda stage: run_kitchen_eval(
+            stage,
+            train["checkpoint"],
+            [],
+            target,
+            s.eval_init_state(),
+            s.episode_length,
+            s.n_eval_episodes,
+            s.eval_batch_size,
+            s.seed,
+            s.threads,
+            env_args,
+        ),
+        {"checkpoint": train["checkpoint"], "env_args": env_args, "n": s.n_eval_episodes, "seed": s.seed},
+    )
+    return {**evaluation, "train_wall_s": train["wall_s"]}
+
+
+def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str, target: str) -> dict[str, dict]:
+    """Every requested row of one (source, seed, state_features, target): {row: result}."""
+    s = ladder.protocol(source, seed, state_features)
+    root = s.out / s.source / target
+    rows: dict[str, dict] = {}
+    tag = f"[ladder {source} seed {seed} {state_features} {target}]"
+    if "expert" in ladder.rows and source == "scripted" and state_features == ladder.state_features[0]:
+        print(f"{tag} expert", flush=True)
+        rows["expert"] = row_expert(s, target, root)
+    if "oracle_skill_bc" in ladder.rows:
+        print(f"{tag} oracle skill-conditioned MLP", flush=True)
+        rows["oracle_skill_bc"] = row_oracle_skill_bc(s, target, root, ladder)
+    if set(MASEIL_ROWS) & set(ladder.rows):
+        print(f"{tag} MASEIL (the protocol's stages)", flush=True)
+        method = run_target(s, target)
+        for switching, result in method["eval"].items():
+            rows[f"maseil_{switching}"] = {
+                **result,
+                "train_wall_s": method["train"]["wall_s"],
+                "boundary_f1": method["segment"]["summary"].get("boundary_f1"),
+            }
+        if set(TRUE_SEGMENT_EVALS) & set(ladder.rows):
+            print(f"{tag} MASEIL adapted on the true segments (DIAGNOSTIC)", flush=True)
+            rows.update(rows_true_segments(s, target, root, method, ladder))
+    return rows
+
+
+def rows_true_segments(s: ProtocolSettings, target: str, root: Path, method: dict, ladder: LadderSettings) -> dict:
+    """DIAGNOSTIC: the protocol's checkpoint adapted on the target demos cut at their true subtask boundaries,
+    evaluated with each rule of TRUE_SEGMENT_EVALS."""
+    checkpoint, demos = method["train"]["checkpoint"], method["data"]["target"]
+    truth = ["--changepoints_column=subtask_boundary"]
+    adapted = run_stage(
+        root / "adapt_true_segments",
+        lambda stage: run_adapt(stage, checkpoint, demos, s.adapt_demos, s.threads, truth),
+        {"checkpoint": checkpoint, "demos": demos, "n_demos": s.adapt_demos, "args": truth},
+    )
+    rows = {}
+    for row, (switching, env_extra) in TRUE_SEGMENT_EVALS.items():
+        if row not in ladder.rows:
+            continue
+        policy_args = [f"--policy.switching={switching}"]
+        env_args = [f"--env.state_features={s.state_features}", *env_extra]
+        rows[row] = run_stage(
+            root / f"eval_{row}",
+            lambda stage, p=policy_args, e=env_args: run_kitchen_eval(
+                stage,
+                adapted["checkpoint"],
+                p,
+                target,
+                s.eval_init_state(),
+                s.episode_length,
+                s.n_eval_episodes,
+                s.eval_batch_size,
+                s.seed,
+                s.threads,
+                e,
+            ),
+            {"checkpoint": adapted["checkpoint"], "policy_args": policy_args, "env_args": env_args, "seed": s.seed},
+        )
+    return rows
+
+
+# --- report -------------------------------------------------------------------------------------------------
+def collect(ladder: LadderSettings, results: dict) -> dict:
+    """{source: {row: {features: {target: {"per_seed": [...], "mean": m, "std": sd}}}}} over the seeds present."""
+    table: dict = {}
+    for (source, seed, features, target), rows in sorted(results.items()):
+        for row, result in rows.items():
+            cell = table.setdefault(source, {}).setdefault(row, {}).setdefault(features, {}).setdefault(target, {})
+            cell.setdefault("seeds", []).append(seed)
+            cell.setdefault("per_seed", []).append(result["mean"])
+    for rows in table.values():
+        for by_features in rows.values():
+            for by_target in by_features.values():
+                for cell in by_target.values():
+                    cell["mean"] = float(np.mean(cell["per_seed"]))
+                    cell["std"] = float(np.std(cell["per_seed"]))
+    return table
+
+
+def markdown(ladder: LadderSettings, table: dict) -> str:
+    lines = [
+        "# The ladder (issue 14): where the kitchen score is lost",
+        "",
+        "Held-out target order, its demos only for adaptation, lerobot-eval, "
+        f"{ladder.n_eval_episodes} episodes per cell; mean score of 4 (seed-to-seed std) over the seeds listed. "
+        "Rows marked DIAGNOSTIC use ground-truth labels (never the method). `joints`: observation.state is the "
+        "robot's joint positions; `kinematic`: plus the end effector's pose and its vectors to the handle sites "
+        "(MuJoCo forward kinematics of the observed joints, no labels).",
+        "",
+        f"Command: `{command_line(ladder)}`",
+        "",
+    ]
+    for source, rows in table.items():
+        lines += [f"## {source} demos", "", "| row | features | " + " | ".join(ladder.targets) + " | mean | seeds |"]
+        lines.append("|---|---|" + "---|" * (len(ladder.targets) + 2))
+        for row in ROWS:
+            for features in STATE_FEATURES:
+                cells = rows.get(row, {}).get(features)
+                if not cells:
+                    continue
+                means = [cells[t]["mean"] for t in ladder.targets if t in cells]
+                text = [
+                    f"{cells[t]['mean']:.2f} ({cells[t]['std']:.2f})" if t in cells else "-" for t in ladder.targets
+                ]
+                seeds = sorted({seed for t in cells for seed in cells[t]["seeds"]})
+                mean = f"{np.mean(means):.2f}" if len(means) == len(ladder.targets) else "-"
+                lines.append(f"| {ROW_TITLES[row]} | {features} | " + " | ".join(text) + f" | {mean} | {seeds} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def command_line(ladder: LadderSettings) -> str:
+    defaults = LadderSettings()
+    args = []
+    for name in ("sources", "targets", "seeds", "state_features", "rows"):
+        if getattr(ladder, name) != getattr(defaults, name):
+            args.append(f"--{name.replace('_', '-')} {','.join(str(v) for v in getattr(ladder, name))}")
+    for name in (
+        "train_steps",
+        "batch_size",
+        "adapt_demos",
+        "n_eval_episodes",
+        "play_orders",
+        "primitive_features",
+        "oracle_steps",
+        "oracle_batch_size",
+    ):
+        if getattr(ladder, name) != getattr(defaults, name):
+            args.append(f"--{name.replace('_', '-')} {getattr(ladder, name)}")
+    return "python -m lerobot_maseil.experiments.ladder " + " ".join(args)
+
+
+def finished_cells(ladder: LadderSettings) -> dict:
+    """Every finished row on disk under `ladder.out` for the requested sources / targets / features, over all
+    seeds found there (so that runs of other --seeds into the same --out join the report)."""
+    from lerobot_maseil.experiments.stages import stage_result
+
+    results = {}
+    for source in ladder.sources:
+        for seed_dir in sorted((ladder.out / source).glob("seed*")):
+            seed = int(seed_dir.name.removeprefix("seed"))
+            for features in ladder.state_features:
+                for target in ladder.targets:
+                    root = seed_dir / f"maseil_{features}" / source / target
+                    rows = {}
+                    if (r := stage_result(root / "expert")) is not None:
+                        rows["expert"] = r
+                    if (r := stage_result(root / "oracle_skill_bc" / "eval")) is not None:
+                        rows["oracle_skill_bc"] = r
+                    for switching in ("fixed", "closed_loop"):
+                        if (r := stage_result(root / f"eval_{switching}")) is not None:
+                            rows[f"maseil_{switching}"] = r
+                    for row in TRUE_SEGMENT_EVALS:
+                        if (r := stage_result(root / f"eval_{row}")) is not None:
+                            rows[row] = r
+                    rows = {k: v for k, v in rows.items() if k in ladder.rows}
+                    if rows:
+                        results[(source, seed, features, target)] = rows
+    return results
+
+
+def write_report(ladder: LadderSettings) -> dict:
+    table = collect(ladder, finished_cells(ladder))
+    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(ladder).items()}
+    report = relative_paths({"settings": settings, "command": command_line(ladder), "table": table}, ladder.out)
+    ladder.results.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(ladder.results.with_suffix(".json"), report)
+    write_text_atomic(ladder.results.with_suffix(".md"), markdown(ladder, table))
+    return report
+
+
+def run_ladder(ladder: LadderSettings) -> dict:
+    for source in ladder.sources:
+        for seed in ladder.seeds:
+            for features in ladder.state_features:
+                for target in ladder.targets:
+                    run_cell(ladder, source, seed, features, target)
+                    write_report(ladder)  # after every cell, so that a long run shows its table as it goes
+    return write_report(ladder)
+
+
+def _csv(text: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    d = LadderSettings.__dataclass_fields__
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--sources", default=",".join(SOURCES))
+    p.add_argument("--targets", default="MBLS,MKSH,MKTL")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--state-features", default=",".join(STATE_FEATURES))
+    p.add_argument("--rows", default=",".join(ROWS))
+    p.add_argument("--out", type=Path, default=d["out"].default)
+    p.add_argument("--results", type=Path, default=d["results"].default, help="report path without suffix")
+    ints = ("train_steps", "batch_size", "adapt_demos", "n_eval_episodes", "play_orders", "oracle_steps")
+    for name in (*ints, "oracle_batch_size", "threads"):
+        p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
+    p.add_argument("--primitive-features", default=d["primitive_features"].default)
+    p.add_argument("--report-only", action="store_true", help="rebuild the report from the finished stages")
+    a = p.parse_args(argv)
+    ladder = LadderSettings(
+        sources=_csv(a.sources),
+        targets=_csv(a.targets),
+        seeds=tuple(int(x) for x in _csv(a.seeds)),
+        state_features=_csv(a.state_features),
+        rows=_csv(a.rows),
+        out=a.out,
+        results=a.results,
+        primitive_features=a.primitive_features,
+        **{k: getattr(a, k) for k in (*ints, "oracle_batch_size", "threads")},
+    )
+    report = write_report(ladder) if a.report_only else run_ladder(ladder)
+    print(markdown(ladder, report["table"]))
+    return report
+
+
+def cli() -> None:
+    run_command(main, "python -m lerobot_maseil.experiments.ladder")
+
+
+if __name__ == "__main__":
+    cli()

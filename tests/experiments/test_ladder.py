@@ -1,0 +1,76 @@
+"""The issue-14 ladder: its settings, the harness check row, and the report it rebuilds from finished stages."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from lerobot_maseil.experiments.ladder import (
+    ROW_TITLES,
+    LadderSettings,
+    collect,
+    finished_cells,
+    markdown,
+    row_expert,
+    write_report,
+)
+from lerobot_maseil.experiments.stages import finish_stage
+from lerobot_maseil.kitchen.protocol import score_summary
+
+
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        ({"sources": ("human", "youtube")}, "sources"),
+        ({"rows": ("oracle",)}, "rows"),
+        ({"state_features": ()}, "state_features"),
+        ({"oracle_steps": 0}, "oracle_steps"),
+        ({"targets": ("XYZW",)}, "XYZW"),
+    ],
+)
+def test_settings_name_what_is_wrong(kwargs, field, tmp_path):
+    with pytest.raises(ValueError, match=field):
+        LadderSettings(out=tmp_path, **kwargs)
+
+
+def test_the_expert_row_scores_the_expert_full_marks(tmp_path):
+    """The harness check: the noise-free scripted expert completes MBLS, and the row says so."""
+    s = LadderSettings(out=tmp_path, n_eval_episodes=2).protocol("scripted", 0, "joints")
+    result = row_expert(s, "MBLS", tmp_path / "cell")
+    assert result["scores"] == [4.0, 4.0] and result["mean"] == 4.0
+    assert json.loads((tmp_path / "cell" / "expert" / "result.json").read_text())["mean"] == 4.0
+
+
+def test_the_report_pools_every_finished_seed_on_disk(tmp_path):
+    ladder = LadderSettings(out=tmp_path / "runs", results=tmp_path / "ladder", targets=("MBLS", "MKSH"))
+    scores = {  # (seed, features, target, stage) -> episode scores
+        (0, "joints", "MBLS", "eval_fixed"): [1.0, 2.0],
+        (1, "joints", "MBLS", "eval_fixed"): [2.0, 3.0],
+        (0, "joints", "MKSH", "eval_fixed"): [0.0, 0.0],
+        (0, "kinematic", "MBLS", "oracle_skill_bc/eval"): [4.0, 3.0],
+        (0, "kinematic", "MBLS", "eval_maseil_true_segments"): [1.0, 1.0],
+    }
+    for (seed, features, target, stage), values in scores.items():
+        root = ladder.out / "human" / f"seed{seed}" / f"maseil_{features}" / "human" / target
+        finish_stage(root / stage, score_summary(values))
+    (ladder.out / "human" / "seed0" / "maseil_joints" / "human" / "MKTL" / "eval_fixed").mkdir(parents=True)
+
+    table = collect(ladder, finished_cells(ladder))
+    mbls = table["human"]["maseil_fixed"]["joints"]["MBLS"]
+    assert mbls["seeds"] == [0, 1] and mbls["per_seed"] == [1.5, 2.5]
+    assert mbls["mean"] == 2.0 and mbls["std"] == pytest.approx(np.std([1.5, 2.5]))
+    assert table["human"]["oracle_skill_bc"]["kinematic"]["MBLS"]["per_seed"] == [3.5]
+    assert table["human"]["maseil_true_segments"]["kinematic"]["MBLS"]["mean"] == 1.0
+    assert "MKTL" not in table["human"]["maseil_fixed"]["joints"]  # no result, no cell
+
+    text = markdown(ladder, table)
+    row = next(line for line in text.splitlines() if line.startswith(f"| {ROW_TITLES['maseil_fixed']} | joints"))
+    assert row == f"| {ROW_TITLES['maseil_fixed']} | joints | 2.00 (0.50) | 0.00 (0.00) | 1.00 | [0, 1] |"
+    oracle = next(line for line in text.splitlines() if line.startswith(f"| {ROW_TITLES['oracle_skill_bc']}"))
+    assert oracle.endswith("| kinematic | 3.50 (0.00) | - | - | [0] |")  # no mean over a missing target
+
+    report = write_report(ladder)
+    assert json.loads((tmp_path / "ladder.json").read_text()) == json.loads(json.dumps(report))
+    assert (tmp_path / "ladder.md").read_text() == text
