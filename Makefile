@@ -10,7 +10,7 @@ OUT ?= outputs/demo
 DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
 
-.PHONY: venv ffmpeg-libs test lint format demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick bench-ladder clean
+.PHONY: venv ffmpeg-libs test lint format demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick bench-ladder bench-train clean
 
 venv: $(STAMP)
 
@@ -74,6 +74,13 @@ bench-kitchen: $(STAMP)
 
 bench-kitchen-quick: $(STAMP)
 	$(PY) -m lerobot_maseil.kitchen.benchmark --quick
+
+# lerobot-train's wall per step against the model's own step, LeRobot's reads vs the plugin's (fast_windows), per
+# num_workers (~6 min on 2 cores; BENCH_TRAIN_ARGS=--full adds the config's 20,000 steps); writes
+# benchmarks/results/train.{json,md}. Run it on a quiet machine: it times the whole CPU.
+BENCH_TRAIN_ARGS ?=
+bench-train: $(STAMP)
+	$(PY) benchmarks/bench_train.py --out benchmarks/results $(BENCH_TRAIN_ARGS)
 
 # Issue 14's ladder: the protocol with parts of MASEIL replaced by ground truth (DIAGNOSTIC rows), joint vs
 # end-effector observations, both sources (~6 h on 2 cores for 3 seeds; LADDER_ARGS="--seeds 0" for one);

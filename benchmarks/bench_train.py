@@ -1,0 +1,222 @@
+"""Training speed of the kitchen config (issue 18): lerobot-train's wall per step against the model's own step.
+
+    .venv/bin/python benchmarks/bench_train.py [--out benchmarks/results] [--steps 60] [--full]   (make bench-train)
+
+On the human demos of three orders (MKSH, MKTL, KBLH), with `configs/train_maseil_kitchen.json`:
+- data path: one LeRobotDataset sample (the policy's 250-step windows of three keys), LeRobot's own reads
+  against the plugin's one-slice reads (lerobot_maseil.fast_windows), interleaved A B A B.
+- model step: forward + backward + gradient clipping + AdamW on one preprocessed batch of the config's size,
+  in process, after warm-up (what the update costs with no data path at all).
+- lerobot-train: the real command for `--steps` steps, per (reads, num_workers): its own logged per-step
+  times (`updt_s` + `data_s`, averaged over the log windows after the first).
+- `--full`: the config's 20,000 steps once, as a user runs it; its wall time is `full_training_minutes`.
+  Without it that key is null and `projected_full_training_minutes` says what the measured per-step wall
+  would give (a projection, named as one).
+
+Every figure runs in one invocation, so the ratios compare like with like on this noisy machine. Writes
+train.json (top level: `lerobot_train_over_model_step` for the config as a user runs it, with its
+num_workers and the plugin's reads, and `full_training_minutes`) and train.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "train_maseil_kitchen.json"
+ORDERS = ("MKSH", "MKTL", "KBLH")
+BIN = Path(sys.executable).parent
+
+
+def training_data(work: Path) -> Path:
+    from lerobot_maseil.kitchen.convert import convert_human_demos
+
+    root = work / "data"
+    if not (root / "meta" / "info.json").exists():
+        convert_human_demos(root, orders=list(ORDERS), overwrite=True)
+    return root
+
+
+def config_value(key: str):
+    return json.loads(CONFIG.read_text())[key]
+
+
+def config_and_dataset(root: Path):
+    """(the config's MaseilConfig, the dataset's metadata, the dataset with the policy's windows), as lerobot-train
+    builds them."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    from lerobot_maseil.policy import MaseilConfig
+
+    policy = json.loads(CONFIG.read_text())["policy"]
+    cfg = MaseilConfig(**{k: v for k, v in policy.items() if k != "type"})
+    meta = LeRobotDatasetMetadata("local/bench_train", root=root)
+    return (
+        cfg,
+        meta,
+        LeRobotDataset("local/bench_train", root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta)),
+    )
+
+
+def data_path_ms(root: Path, rounds: int = 3, samples: int = 30) -> dict:
+    """Median ms per sample of LeRobotDataset.__getitem__, LeRobot's reads vs the plugin's, interleaved."""
+    from lerobot_maseil import fast_windows
+
+    _, _, dataset = config_and_dataset(root)
+    rng = np.random.default_rng(0)
+    times: dict[str, list[float]] = {"lerobot": [], "fast_windows": []}
+    for _ in range(rounds):
+        for mode in times:
+            (fast_windows.install if mode == "fast_windows" else fast_windows.uninstall)()
+            for i in rng.integers(0, len(dataset), samples):
+                start = time.perf_counter()
+                dataset[int(i)]
+                times[mode].append((time.perf_counter() - start) * 1e3)
+    fast_windows.install()
+    return {mode: float(np.median(t)) for mode, t in times.items()}
+
+
+def model_step_s(root: Path, warmup: int = 3, steps: int = 15) -> dict:
+    """Median seconds of forward + backward + clip + AdamW on one preprocessed batch, in process."""
+    import torch
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+
+    import lerobot_maseil.plugin  # noqa: F401  (registers maseil, as lerobot-train's plugin discovery does)
+
+    cfg, meta, dataset = config_and_dataset(root)
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=meta)
+    preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=config_value("batch_size"), shuffle=True)
+    batch = preprocessor(next(iter(loader)))
+    optimizer = cfg.get_optimizer_preset().build(policy.parameters())
+    times = []
+    for k in range(warmup + steps):
+        start = time.perf_counter()
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm)
+        optimizer.step()
+        optimizer.zero_grad()
+        if k >= warmup:
+            times.append(time.perf_counter() - start)
+    return {"median_s": float(np.median(times)), "min_s": float(np.min(times)), "threads": torch.get_num_threads()}
+
+
+def lerobot_train(root: Path, work: Path, steps: int, num_workers: int, fast: bool, log_freq: int = 10) -> dict:
+    """The real lerobot-train on the config for `steps` steps: its logged per-step update and data times."""
+    out = Path(tempfile.mkdtemp(dir=work)) / "run"
+    args = [
+        str(BIN / "lerobot-train"),
+        f"--config_path={CONFIG}",
+        f"--dataset.root={root}",
+        "--dataset.repo_id=local/bench_train",
+        f"--output_dir={out}",
+        f"--steps={steps}",
+        f"--save_freq={steps}",
+        f"--log_freq={log_freq}",
+        f"--num_workers={num_workers}",
+    ]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "LEROBOT_MASEIL_FAST_WINDOWS": str(int(fast))}
+    start = time.perf_counter()
+    done = subprocess.run(args, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - start
+    if done.returncode != 0:
+        raise RuntimeError(f"lerobot-train failed ({done.returncode}):\n{done.stderr[-3000:]}")
+    log = done.stdout + done.stderr
+    windows = [(float(u), float(d)) for u, d in re.findall(r"updt_s:([\d.]+) data_s:([\d.]+)", log)][1:]
+    if not windows:
+        raise RuntimeError(f"lerobot-train logged no step times after its first window:\n{log[-2000:]}")
+    update, data = (float(np.mean(x)) for x in zip(*windows, strict=True))
+    return {"update_s": update, "data_s": data, "step_s": update + data, "command_wall_s": wall}
+
+
+def markdown(report: dict) -> str:
+    lines = [
+        "# Training speed of the kitchen config (issue 18)",
+        "",
+        f"`{report['command']}` on {report['machine']}; human demos of {', '.join(ORDERS)} "
+        f"({report['frames']} frames), batch {report['batch_size']}, windows of {report['chunk_size']} steps.",
+        "",
+        "| what | LeRobot's reads | plugin's reads (fast_windows) |",
+        "|---|---|---|",
+        f"| one sample's data path (ms, median) | {report['data_path_ms']['lerobot']:.1f} | "
+        f"{report['data_path_ms']['fast_windows']:.1f} |",
+    ]
+    for w in report["num_workers"]:
+        a, b = report["lerobot_train"][f"lerobot_w{w}"], report["lerobot_train"][f"fast_windows_w{w}"]
+        lines.append(
+            f"| lerobot-train s/step, num_workers={w} (update + data) | {a['step_s']:.3f} ({a['update_s']:.3f} + "
+            f"{a['data_s']:.3f}) | {b['step_s']:.3f} ({b['update_s']:.3f} + {b['data_s']:.3f}) |"
+        )
+    m = report["model_step"]
+    full = report["full_training_minutes"]
+    lines += [
+        "",
+        f"Model step alone (forward + backward + clip + AdamW, {m['threads']} threads): {m['median_s']:.3f} s median.",
+        f"**lerobot_train_over_model_step** (config's num_workers={report['config_num_workers']}, plugin's reads): "
+        f"{report['lerobot_train_over_model_step']:.2f} (goal <= 1.3).",
+        f"**full_training_minutes** (20,000 steps): {'not run (--full)' if full is None else f'{full:.1f}'}; "
+        f"projected from the measured step: {report['projected_full_training_minutes']:.0f} min (goal <= 30).",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    parser.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_train")
+    parser.add_argument("--steps", type=int, default=60, help="lerobot-train steps per measured run")
+    parser.add_argument("--full", action="store_true", help="also train the config's 20,000 steps once")
+    args = parser.parse_args()
+    args.work.mkdir(parents=True, exist_ok=True)
+    root = training_data(args.work)
+    config_workers = config_value("num_workers")
+    workers = sorted({0, config_workers})
+    report: dict = {
+        "command": "python benchmarks/bench_train.py" + (" --full" if args.full else "") + f" --steps {args.steps}",
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "frames": json.loads((root / "meta" / "info.json").read_text())["total_frames"],
+        "batch_size": config_value("batch_size"),
+        "chunk_size": json.loads(CONFIG.read_text())["policy"]["chunk_size"],
+        "config_num_workers": config_workers,
+        "num_workers": workers,
+    }
+    report["data_path_ms"] = data_path_ms(root)
+    report["model_step"] = model_step_s(root)
+    runs = {}
+    for w in workers:  # A B per num_workers, side by side
+        for fast in (False, True):
+            runs[f"{'fast_windows' if fast else 'lerobot'}_w{w}"] = lerobot_train(root, args.work, args.steps, w, fast)
+    report["lerobot_train"] = runs
+    user = runs[f"fast_windows_w{config_workers}"]
+    report["lerobot_train_over_model_step"] = user["step_s"] / report["model_step"]["median_s"]
+    report["projected_full_training_minutes"] = 20_000 * user["step_s"] / 60
+    report["full_training_minutes"] = None
+    if args.full:
+        start = time.perf_counter()
+        lerobot_train(root, args.work, 20_000, config_workers, True, log_freq=500)
+        report["full_training_minutes"] = (time.perf_counter() - start) / 60
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(args.out / "train.json", report)
+    write_text_atomic(args.out / "train.md", markdown(report))
+    print(markdown(report))
+
+
+if __name__ == "__main__":
+    main()
