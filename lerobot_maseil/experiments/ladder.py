@@ -52,7 +52,7 @@ from lerobot_maseil.kitchen.kinematics import STATE_FEATURES
 from lerobot_maseil.kitchen.protocol import (
     SOURCES,
     ProtocolSettings,
-    run_kitchen_eval,
+    evaluate_on_target,
     run_lerobot_train,
     run_target,
     score_summary,
@@ -204,23 +204,16 @@ def row_oracle_skill_bc(s: ProtocolSettings, target: str, root: Path, ladder: La
         lambda stage: run_lerobot_train(stage, args, steps, batch, s.seed, s.threads),
         {"args": args, "steps": steps, "batch_size": batch, "seed": s.seed},
     )
-    env_args = [f"--env.state_features={s.state_features}", "--env.goal=current_subtask"]
+    told = ["--env.goal=current_subtask"]
     evaluation = run_stage(
         oracle / "eval",
-        lambda stage: run_kitchen_eval(
-            stage,
-            train["checkpoint"],
-            [],
-            target,
-            s.eval_init_state(),
-            s.episode_length,
-            s.n_eval_episodes,
-            s.eval_batch_size,
-            s.seed,
-            s.threads,
-            env_args,
-        ),
-        {"checkpoint": train["checkpoint"], "env_args": env_args, "n": s.n_eval_episodes, "seed": s.seed},
+        lambda stage: evaluate_on_target(s, stage, train["checkpoint"], target, env_args=told),
+        {
+            "checkpoint": train["checkpoint"],
+            "env_args": [f"--env.state_features={s.state_features}", *told],
+            "n": s.n_eval_episodes,
+            "seed": s.seed,
+        },
     )
     return {**evaluation, "train_wall_s": train["wall_s"]}
 
@@ -267,23 +260,15 @@ def rows_true_segments(s: ProtocolSettings, target: str, root: Path, method: dic
         if row not in ladder.rows:
             continue
         policy_args = [f"--policy.switching={switching}"]
-        env_args = [f"--env.state_features={s.state_features}", *env_extra]
         rows[row] = run_stage(
             root / f"eval_{row}",
-            lambda stage, p=policy_args, e=env_args: run_kitchen_eval(
-                stage,
-                adapted["checkpoint"],
-                p,
-                target,
-                s.eval_init_state(),
-                s.episode_length,
-                s.n_eval_episodes,
-                s.eval_batch_size,
-                s.seed,
-                s.threads,
-                e,
-            ),
-            {"checkpoint": adapted["checkpoint"], "policy_args": policy_args, "env_args": env_args, "seed": s.seed},
+            lambda stage, p=policy_args, e=env_extra: evaluate_on_target(s, stage, adapted["checkpoint"], target, p, e),
+            {
+                "checkpoint": adapted["checkpoint"],
+                "policy_args": policy_args,
+                "env_args": [f"--env.state_features={s.state_features}", *env_extra],
+                "seed": s.seed,
+            },
         )
     return rows
 

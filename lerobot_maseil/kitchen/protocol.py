@@ -320,6 +320,31 @@ def run_kitchen_eval(
     return {"args": args[1:], "wall_s": wall, **score_summary(scores)}
 
 
+def evaluate_on_target(
+    s: ProtocolSettings,
+    stage: Path,
+    checkpoint: str,
+    target: str,
+    policy_args: Sequence[str] = (),
+    env_args: Sequence[str] = (),
+) -> dict:
+    """`run_kitchen_eval` of `checkpoint` on `target` with the protocol's evaluation settings (the datasets'
+    observation layout, start state, episode length and count, seed, threads), plus `env_args`."""
+    return run_kitchen_eval(
+        stage,
+        checkpoint,
+        policy_args,
+        target,
+        s.eval_init_state(),
+        s.episode_length,
+        s.n_eval_episodes,
+        s.eval_batch_size,
+        s.seed,
+        s.threads,
+        [f"--env.state_features={s.state_features}", *env_args],
+    )
+
+
 def switching_args(switching: str, closed_loop_args: Sequence[str]) -> list[str]:
     """lerobot-eval arguments of a MASEIL switching rule."""
     return [f"--policy.switching={switching}", *(closed_loop_args if switching == "closed_loop" else ())]
@@ -329,22 +354,7 @@ def stage_evaluate(s: ProtocolSettings, target: str, root: Path, adapted: dict, 
     policy_args = switching_args(switching, s.closed_loop_args)
 
     def compute(stage: Path) -> dict:
-        return {
-            "switching": switching,
-            **run_kitchen_eval(
-                stage,
-                adapted["checkpoint"],
-                policy_args,
-                target,
-                s.eval_init_state(),
-                s.episode_length,
-                s.n_eval_episodes,
-                s.eval_batch_size,
-                s.seed,
-                s.threads,
-                [f"--env.state_features={s.state_features}"],
-            ),
-        }
+        return {"switching": switching, **evaluate_on_target(s, stage, adapted["checkpoint"], target, policy_args)}
 
     inputs = {
         "checkpoint": adapted["checkpoint"],
