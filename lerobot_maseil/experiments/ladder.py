@@ -20,6 +20,10 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          still names each segment's skill), switched the moment the env credits a subtask
                          (`--policy.switching=env_progress` with `--env.goal=current_subtask`).
     maseil_true_segments DIAGNOSTIC: the same plan with the method's fixed r_max switching.
+    maseil_aligned       the method's checkpoint adapted with head_conditioning="aligned": every target demo
+                         is time-warped onto the first and conditions the plan step it aligns with (the
+                         default conditions each step on the first demo alone when the demos' segment counts
+                         differ), fixed r_max. No labels.
     maseil_fixed         the method: E-step segments, PCOC skills, adapted on the target demos, fixed r_max.
     maseil_closed_loop   the same checkpoint with the closed-loop switching rule.
 
@@ -65,6 +69,7 @@ ROWS = (
     "oracle_skill_bc",
     "maseil_true_segments_env_progress",
     "maseil_true_segments",
+    "maseil_aligned",
     "maseil_fixed",
     "maseil_closed_loop",
 )
@@ -75,14 +80,21 @@ ROW_TITLES = {
     "maseil_true_segments_env_progress": "4'. MASEIL adapted on the demos' true segments, switched on env "
     "completion (DIAGNOSTIC)",
     "maseil_true_segments": "5'. MASEIL adapted on the demos' true segments, fixed r_max (DIAGNOSTIC)",
+    "maseil_aligned": "6+. MASEIL, every demo conditions the plan (head_conditioning=aligned), fixed r_max",
     "maseil_fixed": "6. MASEIL: E-step segments, PCOC skills, fixed r_max",
     "maseil_closed_loop": "6'. MASEIL: the same, closed-loop switching",
 }
 MASEIL_ROWS = ROWS[2:]
-# The two true-segment rows: (switching rule, extra env arguments) of their lerobot-eval.
-TRUE_SEGMENT_EVALS = {
-    "maseil_true_segments_env_progress": ("env_progress", ("--env.goal=current_subtask",)),
-    "maseil_true_segments": ("fixed", ()),
+# Rows that re-adapt the protocol's trained checkpoint: row -> (adaptation, switching rule, extra env arguments).
+# An adaptation is a set of lerobot-maseil-adapt arguments, run once per cell and shared by its rows.
+ADAPTATIONS = {
+    "true_segments": ("--changepoints_column=subtask_boundary",),  # DIAGNOSTIC: the labels' boundaries
+    "aligned": ("--policy.head_conditioning=aligned",),
+}
+READAPTED_ROWS = {
+    "maseil_true_segments_env_progress": ("true_segments", "env_progress", ("--env.goal=current_subtask",)),
+    "maseil_true_segments": ("true_segments", "fixed", ()),
+    "maseil_aligned": ("aligned", "fixed", ()),
 }
 
 
@@ -239,32 +251,35 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
                 "train_wall_s": method["train"]["wall_s"],
                 "boundary_f1": method["segment"]["summary"].get("boundary_f1"),
             }
-        if set(TRUE_SEGMENT_EVALS) & set(ladder.rows):
-            print(f"{tag} MASEIL adapted on the true segments (DIAGNOSTIC)", flush=True)
-            rows.update(rows_true_segments(s, target, root, method, ladder))
+        if set(READAPTED_ROWS) & set(ladder.rows):
+            print(f"{tag} MASEIL re-adapted ({', '.join(r for r in READAPTED_ROWS if r in ladder.rows)})", flush=True)
+            rows.update(rows_readapted(s, target, root, method, ladder))
     return rows
 
 
-def rows_true_segments(s: ProtocolSettings, target: str, root: Path, method: dict, ladder: LadderSettings) -> dict:
-    """DIAGNOSTIC: the protocol's checkpoint adapted on the target demos cut at their true subtask boundaries,
-    evaluated with each rule of TRUE_SEGMENT_EVALS."""
+def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict, ladder: LadderSettings) -> dict:
+    """The READAPTED_ROWS asked for: the protocol's checkpoint adapted again on the same target demos with each
+    needed ADAPTATIONS entry, then evaluated with the row's switching rule."""
     checkpoint, demos = method["train"]["checkpoint"], method["data"]["target"]
-    truth = ["--changepoints_column=subtask_boundary"]
-    adapted = run_stage(
-        root / "adapt_true_segments",
-        lambda stage: run_adapt(stage, checkpoint, demos, s.adapt_demos, s.threads, truth),
-        {"checkpoint": checkpoint, "demos": demos, "n_demos": s.adapt_demos, "args": truth},
-    )
+    wanted = [row for row in READAPTED_ROWS if row in ladder.rows]
+    adapted = {}
+    for name in dict.fromkeys(READAPTED_ROWS[row][0] for row in wanted):
+        extra = ADAPTATIONS[name]
+        adapted[name] = run_stage(
+            root / f"adapt_{name}",
+            lambda stage, e=extra: run_adapt(stage, checkpoint, demos, s.adapt_demos, s.threads, e),
+            {"checkpoint": checkpoint, "demos": demos, "n_demos": s.adapt_demos, "args": list(extra)},
+        )
     rows = {}
-    for row, (switching, env_extra) in TRUE_SEGMENT_EVALS.items():
-        if row not in ladder.rows:
-            continue
+    for row in wanted:
+        name, switching, env_extra = READAPTED_ROWS[row]
+        plan = adapted[name]["checkpoint"]
         policy_args = [f"--policy.switching={switching}"]
         rows[row] = run_stage(
             root / f"eval_{row}",
-            lambda stage, p=policy_args, e=env_extra: evaluate_on_target(s, stage, adapted["checkpoint"], target, p, e),
+            lambda stage, c=plan, p=policy_args, e=env_extra: evaluate_on_target(s, stage, c, target, p, e),
             {
-                "checkpoint": adapted["checkpoint"],
+                "checkpoint": plan,
                 "policy_args": policy_args,
                 "env_args": [f"--env.state_features={s.state_features}", *env_extra],
                 "seed": s.seed,
@@ -364,7 +379,7 @@ def finished_cells(ladder: LadderSettings) -> dict:
                     for switching in ("fixed", "closed_loop"):
                         if (r := stage_result(root / f"eval_{switching}")) is not None:
                             rows[f"maseil_{switching}"] = r
-                    for row in TRUE_SEGMENT_EVALS:
+                    for row in READAPTED_ROWS:
                         if (r := stage_result(root / f"eval_{row}")) is not None:
                             rows[row] = r
                     rows = {k: v for k, v in rows.items() if k in ladder.rows}
