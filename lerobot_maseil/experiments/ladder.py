@@ -114,7 +114,9 @@ class LadderSettings:
     batch_size: int = 8
     adapt_demos: int = 5
     n_eval_episodes: int = 10
+    episode_length: int = 280
     play_orders: int = 40
+    target_episodes: int = 10  # scripted: rollouts of the target (the first adapt_demos adapt)
     primitive_features: str = "robot"  # the measured best of the protocol table (0.67 / 1.70 / 1.33)
     # The oracle skill-conditioned MLP.
     oracle_steps: int = 5000
@@ -133,7 +135,16 @@ class LadderSettings:
         for t in self.targets:
             resolve_task_order(t)
         self.seeds = tuple(int(s) for s in self.seeds)
-        for name in ("train_steps", "batch_size", "n_eval_episodes", "oracle_steps", "oracle_batch_size", "threads"):
+        self.extra_policy_overrides = tuple(self.extra_policy_overrides)
+        positive = (
+            "train_steps",
+            "batch_size",
+            "n_eval_episodes",
+            "episode_length",
+            "oracle_steps",
+            "oracle_batch_size",
+        )
+        for name in (*positive, "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
         self.out = Path(self.out).resolve()
@@ -146,6 +157,8 @@ class LadderSettings:
             targets=self.targets,
             out=self.out / source / f"seed{seed}" / f"maseil_{state_features}",
             play_orders=self.play_orders,
+            target_episodes=self.target_episodes,
+            episode_length=self.episode_length,
             state_features=state_features,
             train_steps=self.train_steps,
             batch_size=self.batch_size,
@@ -249,7 +262,7 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
             rows[f"maseil_{switching}"] = {
                 **result,
                 "train_wall_s": method["train"]["wall_s"],
-                "boundary_f1": method["segment"]["summary"].get("boundary_f1"),
+                "boundary_f1": method["segment"]["f1"],
             }
         if set(READAPTED_ROWS) & set(ladder.rows):
             print(f"{tag} MASEIL re-adapted ({', '.join(r for r in READAPTED_ROWS if r in ladder.rows)})", flush=True)
@@ -349,13 +362,16 @@ def command_line(ladder: LadderSettings) -> str:
         "batch_size",
         "adapt_demos",
         "n_eval_episodes",
+        "episode_length",
         "play_orders",
+        "target_episodes",
         "primitive_features",
         "oracle_steps",
         "oracle_batch_size",
     ):
         if getattr(ladder, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(ladder, name)}")
+    args += [f"--policy-override={x}" for x in ladder.extra_policy_overrides]
     return "python -m lerobot_maseil.experiments.ladder " + " ".join(args)
 
 
@@ -422,10 +438,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--rows", default=",".join(ROWS))
     p.add_argument("--out", type=Path, default=d["out"].default)
     p.add_argument("--results", type=Path, default=d["results"].default, help="report path without suffix")
-    ints = ("train_steps", "batch_size", "adapt_demos", "n_eval_episodes", "play_orders", "oracle_steps")
+    ints = (
+        "train_steps",
+        "batch_size",
+        "adapt_demos",
+        "n_eval_episodes",
+        "episode_length",
+        "play_orders",
+        "target_episodes",
+        "oracle_steps",
+    )
     for name in (*ints, "oracle_batch_size", "threads"):
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--primitive-features", default=d["primitive_features"].default)
+    p.add_argument("--policy-override", action="append", default=[], help="extra lerobot-train argument of MASEIL")
     p.add_argument("--report-only", action="store_true", help="rebuild the report from the finished stages")
     a = p.parse_args(argv)
     ladder = LadderSettings(
@@ -437,6 +463,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         out=a.out,
         results=a.results,
         primitive_features=a.primitive_features,
+        extra_policy_overrides=tuple(a.policy_override),
         **{k: getattr(a, k) for k in (*ints, "oracle_batch_size", "threads")},
     )
     report = write_report(ladder) if a.report_only else run_ladder(ladder)

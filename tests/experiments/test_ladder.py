@@ -74,3 +74,61 @@ def test_the_report_pools_every_finished_seed_on_disk(tmp_path):
     report = write_report(ladder)
     assert json.loads((tmp_path / "ladder.json").read_text()) == json.loads(json.dumps(report))
     assert (tmp_path / "ladder.md").read_text() == text
+
+
+def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resumes(tmp_path, monkeypatch):
+    """Every row on tiny settings through lerobot-train / lerobot-maseil-adapt / lerobot-eval, then a second run
+    that finds every stage finished."""
+    from lerobot_maseil.experiments import ladder as ladder_module
+
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
+    args = [
+        "--sources=scripted",
+        "--targets=MBLS",
+        "--seeds=0",
+        "--state-features=kinematic",
+        f"--out={tmp_path / 'runs'}",
+        f"--results={tmp_path / 'ladder'}",
+        "--play-orders=2",
+        "--target-episodes=2",
+        "--adapt-demos=2",
+        "--train-steps=2",
+        "--batch-size=2",
+        "--oracle-steps=2",
+        "--oracle-batch-size=4",
+        "--n-eval-episodes=2",
+        "--episode-length=12",
+        "--policy-override=--policy.chunk_size=40",
+        "--policy-override=--policy.max_run_length=20",
+    ]
+    report = ladder_module.main(args)
+    cells = report["table"]["scripted"]
+    assert set(cells) == set(ladder_module.ROWS)
+    for row, by_features in cells.items():
+        assert set(by_features) == {"kinematic"} and by_features["kinematic"]["MBLS"]["seeds"] == [0], row
+    assert cells["expert"]["kinematic"]["MBLS"]["mean"] == 4.0  # the harness check, 2 noise-free rollouts
+    root = tmp_path / "runs" / "scripted" / "seed0" / "maseil_kinematic" / "scripted" / "MBLS"
+    for stage in (
+        "oracle_skill_bc/eval",
+        "eval_fixed",
+        "eval_maseil_aligned",
+        "eval_maseil_true_segments_env_progress",
+    ):
+        result = json.loads((root / stage / "result.json").read_text())
+        assert len(result["scores"]) == 2, stage
+        assert "--env.state_features=kinematic" in result["args"], stage
+    told = json.loads((root / "oracle_skill_bc" / "eval" / "result.json").read_text())["args"]
+    assert "--env.goal=current_subtask" in told  # only the DIAGNOSTIC rows are told the subtask
+    assert "--env.goal=current_subtask" not in json.loads((root / "eval_fixed" / "result.json").read_text())["args"]
+    assert json.loads((root / "adapt_aligned" / "result.json").read_text())["head_conditioning"] == "aligned"
+    truth = json.loads((root / "adapt_true_segments" / "result.json").read_text())
+    assert truth["changepoints_column"] == "subtask_boundary" and truth["head_conditioning"] == "segment"
+    markdown_text = (tmp_path / "ladder.md").read_text()
+    for title in ladder_module.ROW_TITLES.values():
+        assert f"| {title} | kinematic |" in markdown_text
+    assert "--play-orders 2" in markdown_text and "--policy-override=--policy.chunk_size=40" in markdown_text
+
+    log = root / "oracle_skill_bc" / "train" / "train.log"
+    before = log.stat().st_mtime_ns
+    again = ladder_module.main(args)
+    assert log.stat().st_mtime_ns == before and again["table"] == report["table"]
