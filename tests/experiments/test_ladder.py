@@ -76,6 +76,7 @@ def test_the_report_pools_every_finished_seed_on_disk(tmp_path):
     assert (tmp_path / "ladder.md").read_text() == text
 
 
+@pytest.mark.slow
 def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resumes(tmp_path, monkeypatch):
     """Every row on tiny settings through lerobot-train / lerobot-maseil-adapt / lerobot-eval, then a second run
     that finds every stage finished."""
