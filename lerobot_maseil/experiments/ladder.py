@@ -324,7 +324,9 @@ def markdown(ladder: LadderSettings, table: dict) -> str:
         "# The ladder (issue 14): where the kitchen score is lost",
         "",
         "Held-out target order, its demos only for adaptation, lerobot-eval, "
-        f"{ladder.n_eval_episodes} episodes per cell; mean score of 4 (seed-to-seed std) over the seeds listed. "
+        f"{ladder.n_eval_episodes} episodes per cell and seed; each cell: mean score of 4 (seed-to-seed std, number of "
+        "training seeds), the seeds column: every seed found. The table is rebuilt from every finished stage under "
+        "the run folder, so runs of some rows or seeds into it fill it. "
         "Rows marked DIAGNOSTIC use ground-truth labels (never the method). `joints`: observation.state is the "
         "robot's joint positions; `kinematic`: plus the end effector's pose and its vectors to the handle sites "
         "(MuJoCo forward kinematics of the observed joints, no labels).",
@@ -342,7 +344,8 @@ def markdown(ladder: LadderSettings, table: dict) -> str:
                     continue
                 means = [cells[t]["mean"] for t in ladder.targets if t in cells]
                 text = [
-                    f"{cells[t]['mean']:.2f} ({cells[t]['std']:.2f})" if t in cells else "-" for t in ladder.targets
+                    f"{cells[t]['mean']:.2f} ({cells[t]['std']:.2f}, {len(cells[t]['seeds'])})" if t in cells else "-"
+                    for t in ladder.targets
                 ]
                 seeds = sorted({seed for t in cells for seed in cells[t]["seeds"]})
                 mean = f"{np.mean(means):.2f}" if len(means) == len(ladder.targets) else "-"

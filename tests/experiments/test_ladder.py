@@ -67,9 +67,9 @@ def test_the_report_pools_every_finished_seed_on_disk(tmp_path):
 
     text = markdown(ladder, table)
     row = next(line for line in text.splitlines() if line.startswith(f"| {ROW_TITLES['maseil_fixed']} | joints"))
-    assert row == f"| {ROW_TITLES['maseil_fixed']} | joints | 2.00 (0.50) | 0.00 (0.00) | 1.00 | [0, 1] |"
+    assert row == f"| {ROW_TITLES['maseil_fixed']} | joints | 2.00 (0.50, 2) | 0.00 (0.00, 1) | 1.00 | [0, 1] |"
     oracle = next(line for line in text.splitlines() if line.startswith(f"| {ROW_TITLES['oracle_skill_bc']}"))
-    assert oracle.endswith("| kinematic | 3.50 (0.00) | - | - | [0] |")  # no mean over a missing target
+    assert oracle.endswith("| kinematic | 3.50 (0.00, 1) | - | - | [0] |")  # no mean over a missing target
 
     report = write_report(ladder)
     assert json.loads((tmp_path / "ladder.json").read_text()) == json.loads(json.dumps(report))
