@@ -187,7 +187,7 @@ def main() -> None:
     args.work.mkdir(parents=True, exist_ok=True)
     root = training_data(args.work)
     config_workers = config_value("num_workers")
-    workers = sorted({0, config_workers})
+    workers = sorted({0, 2, config_workers})  # none, and the two workers LeRobot users often pick
     report: dict = {
         "command": "python benchmarks/bench_train.py" + (" --full" if args.full else "") + f" --steps {args.steps}",
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",

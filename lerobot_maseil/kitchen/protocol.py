@@ -223,10 +223,12 @@ PROTOCOL_TRAIN_FLAGS = ("--output_dir", "--steps", "--batch_size", "--seed", "--
 
 
 def lerobot_train_command(args: Sequence[str], run_dir: Path, steps: int, batch_size: int, seed: int) -> list[str]:
-    """The lerobot-train command line. Its defaults (one save at the end, ten log lines, one loader worker)
+    """The lerobot-train command line. Its defaults (one save at the end, ten log lines, no loader worker)
     come before `args` so that an override such as --save_freq=500 wins (the last occurrence of a flag does);
     the flags the protocol owns come after."""
-    defaults = [f"--save_freq={steps}", f"--log_freq={max(1, steps // 10)}", "--num_workers=1"]
+    # No loader worker: with the plugin's one-slice window reads (fast_windows) a batch loads in ~15 ms, and a
+    # worker process only takes a core from the update (make bench-train: 0.17 s a step with none, 0.75 with 2).
+    defaults = [f"--save_freq={steps}", f"--log_freq={max(1, steps // 10)}", "--num_workers=0"]
     owned = [f"--output_dir={run_dir}", f"--steps={steps}", f"--batch_size={batch_size}", f"--seed={seed}"]
     return [str(BIN / "lerobot-train"), *defaults, *args, *owned]
 
