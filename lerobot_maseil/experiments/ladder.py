@@ -170,6 +170,20 @@ class LadderSettings:
         )
 
 
+# The integer settings of the command line (and of the command a report prints).
+INT_SETTINGS = (
+    "train_steps",
+    "batch_size",
+    "adapt_demos",
+    "n_eval_episodes",
+    "episode_length",
+    "play_orders",
+    "target_episodes",
+    "oracle_steps",
+    "oracle_batch_size",
+)
+
+
 # --- rows ---------------------------------------------------------------------------------------------------
 def row_expert(s: ProtocolSettings, target: str, root: Path) -> dict:
     """The scripted expert, noise-free, `n_eval_episodes` rollouts of the target from v1's default start."""
@@ -360,18 +374,7 @@ def command_line(ladder: LadderSettings) -> str:
     for name in ("sources", "targets", "seeds", "state_features", "rows"):
         if getattr(ladder, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {','.join(str(v) for v in getattr(ladder, name))}")
-    for name in (
-        "train_steps",
-        "batch_size",
-        "adapt_demos",
-        "n_eval_episodes",
-        "episode_length",
-        "play_orders",
-        "target_episodes",
-        "primitive_features",
-        "oracle_steps",
-        "oracle_batch_size",
-    ):
+    for name in (*INT_SETTINGS, "primitive_features"):
         if getattr(ladder, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(ladder, name)}")
     args += [f"--policy-override={x}" for x in ladder.extra_policy_overrides]
@@ -441,17 +444,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--rows", default=",".join(ROWS))
     p.add_argument("--out", type=Path, default=d["out"].default)
     p.add_argument("--results", type=Path, default=d["results"].default, help="report path without suffix")
-    ints = (
-        "train_steps",
-        "batch_size",
-        "adapt_demos",
-        "n_eval_episodes",
-        "episode_length",
-        "play_orders",
-        "target_episodes",
-        "oracle_steps",
-    )
-    for name in (*ints, "oracle_batch_size", "threads"):
+    for name in (*INT_SETTINGS, "threads"):
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--primitive-features", default=d["primitive_features"].default)
     p.add_argument("--policy-override", action="append", default=[], help="extra lerobot-train argument of MASEIL")
@@ -467,7 +460,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         results=a.results,
         primitive_features=a.primitive_features,
         extra_policy_overrides=tuple(a.policy_override),
-        **{k: getattr(a, k) for k in (*ints, "oracle_batch_size", "threads")},
+        **{k: getattr(a, k) for k in (*INT_SETTINGS, "threads")},
     )
     report = write_report(ladder) if a.report_only else run_ladder(ladder)
     print(markdown(ladder, report["table"]))
