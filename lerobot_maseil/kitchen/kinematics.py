@@ -50,7 +50,9 @@ KINEMATIC_DIM = len(KINEMATIC_NAMES)  # 39
 
 @lru_cache(maxsize=1)
 def _kitchen_model():
-    """FrankaKitchen-v1's MuJoCo model (its qpos is exactly the 30-dim kitchen state) and the site ids."""
+    """FrankaKitchen-v1's MuJoCo model (its qpos is exactly the 30-dim kitchen state), one scratch MjData for the
+    kinematics (allocating one costs ~0.6 ms, twice the kinematics itself, and the env computes these features
+    every step; calls in one process run one after another), and the site ids."""
     import gymnasium_robotics
     import mujoco
 
@@ -61,7 +63,7 @@ def _kitchen_model():
     if model.nq != STATE_DIM:
         raise RuntimeError(f"kitchen model: expected {STATE_DIM} qpos entries, got {model.nq} (gymnasium-robotics?)")
     site = lambda name: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)  # noqa: E731
-    return model, site(END_EFFECTOR_SITE), np.array([site(name) for name in HANDLE_SITES])
+    return model, mujoco.MjData(model), site(END_EFFECTOR_SITE), np.array([site(name) for name in HANDLE_SITES])
 
 
 def kinematic_features(states: np.ndarray) -> np.ndarray:
@@ -71,8 +73,7 @@ def kinematic_features(states: np.ndarray) -> np.ndarray:
     states = np.asarray(states, dtype=np.float64)
     if states.shape[-1] != STATE_DIM:
         raise ValueError(f"states: expected last dimension {STATE_DIM} (robot 9 + objects 21), got {states.shape}")
-    model, ee, handles = _kitchen_model()
-    data = mujoco.MjData(model)
+    model, data, ee, handles = _kitchen_model()
     flat = states.reshape(-1, STATE_DIM)
     out = np.empty((len(flat), KINEMATIC_DIM), dtype=np.float32)
     for i, qpos in enumerate(flat):  # one kinematics pass per state (~10 us): MuJoCo has no batched call
