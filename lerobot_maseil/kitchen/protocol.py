@@ -46,6 +46,20 @@ SWITCHING = ("fixed", "closed_loop")
 DEFAULT_TRAIN_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "train_maseil_kitchen.json"
 
 
+# The integer settings that must be >= 1 (each also a command-line option, beside --seed).
+POSITIVE_SETTINGS = (
+    "play_orders",
+    "target_episodes",
+    "train_steps",
+    "batch_size",
+    "adapt_demos",
+    "n_eval_episodes",
+    "eval_batch_size",
+    "episode_length",
+    "threads",
+)
+
+
 @dataclass
 class ProtocolSettings:
     """Everything that decides a protocol run; stored in the report so that it can be re-run."""
@@ -100,18 +114,7 @@ class ProtocolSettings:
                 raise ValueError(
                     f"policy_overrides: {flag} is set by the protocol (see its options), not by an override"
                 )
-        positive = (
-            "play_orders",
-            "target_episodes",
-            "train_steps",
-            "batch_size",
-            "adapt_demos",
-            "n_eval_episodes",
-            "eval_batch_size",
-            "episode_length",
-            "threads",
-        )
-        for name in positive:
+        for name in POSITIVE_SETTINGS:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if not 1 <= self.adapt_demos <= 10:
@@ -577,18 +580,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--targets", default="MBLS", help="comma-separated named orders, e.g. MBLS,MKSH,MKTL")
     p.add_argument("--out", type=Path, default=d["out"].default)
     p.add_argument("--demos", type=Path, default=None, help="human demos directory")
-    ints = (
-        "play_orders",
-        "target_episodes",
-        "train_steps",
-        "batch_size",
-        "adapt_demos",
-        "n_eval_episodes",
-        "eval_batch_size",
-        "episode_length",
-        "seed",
-        "threads",
-    )
+    ints = (*POSITIVE_SETTINGS, "seed")
     for name in ints:
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--action-noise", type=float, default=d["action_noise"].default)
