@@ -91,6 +91,153 @@ int maseil_lattice_log_predictive(const double *psi, const double *residual, dou
     return 0;
 }
 
+/* The adjoint of maseil_lattice_log_predictive: given grad_ll (B, T, runs) (d loss / d ll, entries with
+ * r > b or r >= levels ignored), writes grad_psi (B, T, n_phi) and grad_residual (B, T, n_y). The constant
+ * log_norm carries no gradient here (the caller adds its share). Per sequence it first re-runs the forward
+ * recursion keeping every level (levels x T x (2 D + 2) doubles, ~16 MB at T = 250, R = 100: it stays in L3,
+ * where storing the whole batch's levels in the forward would stream ~8x that through memory), then runs
+ * the recursion's adjoint from the top level down, as moca.py's _Lattice.backward does:
+ *
+ *   forward at level r, point b (a = b - r), inputs f_in = f(a+1, b), g_in = g(a, b-1), vf_in, vg_in:
+ *     delta = f_in[:n_phi] . psi_a,  gain_f = delta / vg_in,  gain_g = delta / vf_in
+ *     f = f_in - gain_f g_in,  g = g_in - gain_g f_in,  F = vf_in - gain_f delta,  G = vg_in - gain_g delta
+ *     ll[b, r] = log_norm - n_y/2 log F - |f[n_phi:]|^2 / (2 F)
+ *
+ * The adjoints of level r live in one buffer per quantity, at the point b that holds them: level r - 1's
+ * adjoint of f(a+1, b) is written over level r's at b, and that of g(a, b-1) one point down, which the
+ * upward sweep over b has already read. Returns 0, or -1 when the level buffer cannot be allocated. */
+int maseil_lattice_backward(const double *psi, const double *residual, const double *grad_ll, double *grad_psi,
+                            double *grad_residual, int64_t batch, int64_t steps, int64_t n_phi, int64_t n_y,
+                            int64_t levels, int64_t runs)
+{
+    const int64_t dim = n_phi + n_y, level_size = steps * (2 * dim + 2);
+    /* levels' states, then the four adjoint buffers (f, g: T x D; F, G: T) */
+    double *work = malloc(sizeof(double) * (size_t)(levels * level_size + steps * (2 * dim + 2)));
+    if (work == NULL)
+        return -1;
+    double *adj_f = work + levels * level_size, *adj_g = adj_f + steps * dim;
+    double *adj_vf = adj_g + steps * dim, *adj_vg = adj_vf + steps;
+    const double half_n_y = 0.5 * (double)n_y;
+
+    for (int64_t s = 0; s < batch; ++s) {
+        const double *psi_s = psi + s * steps * n_phi, *residual_s = residual + s * steps * n_y;
+        const double *grad_ll_s = grad_ll + s * steps * runs;
+        double *grad_psi_s = grad_psi + s * steps * n_phi, *grad_residual_s = grad_residual + s * steps * n_y;
+
+        /* Forward, every level kept: level r's f, g at [r][b], F, G after them. */
+        for (int64_t b = 0; b < steps; ++b) {
+            double *f = work + b * dim, *g = work + steps * dim + b * dim;
+            double var = 1.0;
+            for (int64_t p = 0; p < n_phi; ++p) {
+                f[p] = g[p] = psi_s[b * n_phi + p];
+                var += f[p] * f[p];
+            }
+            for (int64_t k = 0; k < n_y; ++k)
+                f[n_phi + k] = g[n_phi + k] = residual_s[b * n_y + k];
+            work[2 * steps * dim + b] = work[2 * steps * dim + steps + b] = var;
+        }
+        for (int64_t r = 1; r < levels; ++r) {
+            const double *below = work + (r - 1) * level_size;
+            const double *f_below = below, *g_below = below + steps * dim;
+            const double *vf_below = below + 2 * steps * dim, *vg_below = vf_below + steps;
+            double *level = work + r * level_size;
+            double *f_level = level, *g_level = level + steps * dim;
+            double *vf_level = level + 2 * steps * dim, *vg_level = vf_level + steps;
+            for (int64_t b = r; b < steps; ++b) {
+                const double *f_in = f_below + b * dim, *g_in = g_below + (b - 1) * dim;
+                const double *psi_a = psi_s + (b - r) * n_phi;
+                double *f = f_level + b * dim, *g = g_level + b * dim;
+                double delta = 0.0;
+#pragma omp simd reduction(+ : delta)
+                for (int64_t p = 0; p < n_phi; ++p)
+                    delta += f_in[p] * psi_a[p];
+                const double vf_in = vf_below[b], vg_in = vg_below[b - 1];
+                const double gain_f = delta / vg_in, gain_g = delta / vf_in;
+#pragma omp simd
+                for (int64_t d = 0; d < dim; ++d) {
+                    f[d] = f_in[d] - gain_f * g_in[d];
+                    g[d] = g_in[d] - gain_g * f_in[d];
+                }
+                vf_level[b] = vf_in - gain_f * delta;
+                vg_level[b] = vg_in - gain_g * delta;
+            }
+        }
+
+        /* Adjoint, top level down. The readout of level r adds to f's residual part and to F. */
+        for (int64_t i = 0; i < steps * (2 * dim + 2); ++i)
+            adj_f[i] = 0.0;
+        for (int64_t r = levels - 1; r >= 0; --r) {
+            const double *level = work + r * level_size;
+            const double *f_level = level, *vf_level = level + 2 * steps * dim;
+            for (int64_t b = r; b < steps; ++b) {
+                const double *f = f_level + b * dim;
+                double sq = 0.0;
+                for (int64_t k = n_phi; k < dim; ++k)
+                    sq += f[k] * f[k];
+                const double var = vf_level[b], upstream = grad_ll_s[b * runs + r];
+                const double adj_sq = -0.5 * upstream / var;
+                adj_vf[b] += upstream * (-half_n_y + 0.5 * sq / var) / var;
+                double *a_f = adj_f + b * dim;
+                for (int64_t k = n_phi; k < dim; ++k)
+                    a_f[k] += 2.0 * adj_sq * f[k];
+            }
+            if (r == 0)
+                break;
+            const double *below = work + (r - 1) * level_size;
+            const double *f_below = below, *g_below = below + steps * dim;
+            const double *vf_below = below + 2 * steps * dim, *vg_below = vf_below + steps;
+            for (int64_t b = r; b < steps; ++b) {
+                const double *f_in = f_below + b * dim, *g_in = g_below + (b - 1) * dim;
+                const double *psi_a = psi_s + (b - r) * n_phi;
+                double *a_f = adj_f + b * dim, *a_g = adj_g + b * dim, *a_g_in = adj_g + (b - 1) * dim;
+                double delta = 0.0;
+#pragma omp simd reduction(+ : delta)
+                for (int64_t p = 0; p < n_phi; ++p)
+                    delta += f_in[p] * psi_a[p];
+                const double vf_in = vf_below[b], vg_in = vg_below[b - 1];
+                const double gain_f = delta / vg_in, gain_g = delta / vf_in;
+                const double a_vf = adj_vf[b], a_vg = adj_vg[b];
+                double a_gain_f = -a_vf * delta, a_gain_g = -a_vg * delta;
+#pragma omp simd reduction(+ : a_gain_f, a_gain_g)
+                for (int64_t d = 0; d < dim; ++d) {
+                    a_gain_f -= a_f[d] * g_in[d];
+                    a_gain_g -= a_g[d] * f_in[d];
+                }
+                const double a_delta = a_gain_f / vg_in + a_gain_g / vf_in - a_vf * gain_f - a_vg * gain_g;
+                /* level r - 1's adjoints: g(a, b-1) one point down (read at b - 1 already), f(a+1, b) in place */
+#pragma omp simd
+                for (int64_t d = 0; d < dim; ++d) {
+                    const double af = a_f[d], ag = a_g[d];
+                    a_g_in[d] = ag - gain_f * af;
+                    a_f[d] = af - gain_g * ag;
+                }
+#pragma omp simd
+                for (int64_t p = 0; p < n_phi; ++p) {
+                    a_f[p] += a_delta * psi_a[p];
+                    grad_psi_s[(b - r) * n_phi + p] += a_delta * f_in[p];
+                }
+                adj_vg[b - 1] = a_vg - a_gain_f * gain_f / vg_in;
+                adj_vf[b] = a_vf - a_gain_g * gain_g / vf_in;
+            }
+            /* level r - 1's g at T - 1 and f, F at r - 1 feed nothing above it; g, G at T - 1 get no adjoint */
+            for (int64_t d = 0; d < dim; ++d)
+                adj_g[(steps - 1) * dim + d] = 0.0;
+            adj_vg[steps - 1] = 0.0;
+        }
+        /* Level 0: f = g = (psi_b, residual_b), F = G = 1 + |psi_b|^2. */
+        for (int64_t b = 0; b < steps; ++b) {
+            const double *a_f = adj_f + b * dim, *a_g = adj_g + b * dim;
+            const double a_var = adj_vf[b] + adj_vg[b];
+            for (int64_t p = 0; p < n_phi; ++p)
+                grad_psi_s[b * n_phi + p] += a_f[p] + a_g[p] + 2.0 * psi_s[b * n_phi + p] * a_var;
+            for (int64_t k = 0; k < n_y; ++k)
+                grad_residual_s[b * n_y + k] = a_f[n_phi + k] + a_g[n_phi + k];
+        }
+    }
+    free(work);
+    return 0;
+}
+
 static inline double logaddexp(double a, double b)
 {
     return fmax(a, b) + log1p(exp(-fabs(a - b)));

@@ -1,9 +1,7 @@
 """MOCA's compiled kernels (`_moca_native.c`): built on first use with the system C compiler, loaded by ctypes.
 
-The lattice run-length predictive and the smoother run compiled when no gradient is asked for
-(segmentation, test-time adaptation, evaluation, the E-step's cuts during training); the run-length filter
-always does on CPU, with a compiled adjoint for training. The training loss's lattice keeps the torch form
-and its hand-written backward. Where no compiler works, or LEROBOT_MASEIL_NATIVE=0, `available()` is False
+The lattice run-length predictive and the run-length filter always run compiled on CPU, each with a
+compiled adjoint for training; the smoother (no gradient) too. Where no compiler works, or LEROBOT_MASEIL_NATIVE=0, `available()` is False
 and the torch forms run instead, with the same result (tests hold the two to 1e-10 in float64).
 
 The shared object goes to a per-user cache (LEROBOT_MASEIL_CACHE, else $XDG_CACHE_HOME/lerobot_maseil, else
@@ -115,6 +113,9 @@ def _library() -> ctypes.CDLL | None:
     lattice = lib.maseil_lattice_log_predictive
     lattice.restype = ctypes.c_int
     lattice.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 6 + [ctypes.c_double, ctypes.POINTER(ctypes.c_double)]
+    lattice_adjoint = lib.maseil_lattice_backward
+    lattice_adjoint.restype = ctypes.c_int
+    lattice_adjoint.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_int64] * 6
     filter_ = lib.maseil_run_length_filter
     filter_.restype = None
     filter_.argtypes = [ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_double] * 2
@@ -201,37 +202,80 @@ def _loaded() -> ctypes.CDLL:
     return lib
 
 
-def lattice_log_predictive(psi: Tensor, residual: Tensor, levels: int, runs: int, log_norm: float) -> Tensor | None:
-    """ll[b, t, r] for r < levels (0 where r > t or r >= levels), (B, T, runs) float64; None if a variance < 0.5.
+def lattice_log_predictive(psi: Tensor, residual: Tensor, levels: int, runs: int) -> Tensor | None:
+    """ll[b, t, r] less its constant log_norm, for r < levels (0 where r > t or r >= levels), (B, T, runs) in
+    psi's dtype, differentiable with respect to psi and residual (the compiled adjoint); None if a variance < 0.5.
 
-    psi: (B, T, n_phi), residual: (B, T, n_y), CPU.
+    psi: (B, T, n_phi), residual: (B, T, n_y), CPU. The caller adds log_norm (a function of the noise
+    variance, which it differentiates) where ll is defined.
     """
-    lib = _loaded()
-    psi, residual = _float64(psi), _float64(residual)
-    batch, steps, n_phi = psi.shape
-    n_y = residual.shape[-1]
-    ll = psi.new_zeros(batch, steps, runs)
+    ll, min_var = _Lattice.apply(psi, residual, levels, runs)
+    return None if float(min_var) < 0.5 else ll
 
-    def run(lo: int, hi: int) -> float:
-        min_var = ctypes.c_double()
-        status = lib.maseil_lattice_log_predictive(
-            _address(psi, lo * steps * n_phi),
-            _address(residual, lo * steps * n_y),
-            _address(ll, lo * steps * runs),
-            hi - lo,
-            steps,
-            n_phi,
-            n_y,
-            levels,
-            runs,
-            log_norm,
-            ctypes.byref(min_var),
-        )
-        if status != 0:
-            raise MemoryError("compiled lattice: no memory for one sequence's (T, n_phi + n_y) state")
-        return min_var.value
 
-    return None if min(_over_batch(batch, run), default=1.0) < 0.5 else ll
+class _Lattice(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, psi, residual, levels, runs):
+        lib = _loaded()
+        psi64, residual64 = _float64(psi), _float64(residual)
+        batch, steps, n_phi = psi64.shape
+        n_y = residual64.shape[-1]
+        ll = psi64.new_zeros(batch, steps, runs)
+
+        def run(lo: int, hi: int) -> float:
+            min_var = ctypes.c_double()
+            status = lib.maseil_lattice_log_predictive(
+                _address(psi64, lo * steps * n_phi),
+                _address(residual64, lo * steps * n_y),
+                _address(ll, lo * steps * runs),
+                hi - lo,
+                steps,
+                n_phi,
+                n_y,
+                levels,
+                runs,
+                0.0,
+                ctypes.byref(min_var),
+            )
+            if status != 0:
+                raise MemoryError("compiled lattice: no memory for one sequence's (T, n_phi + n_y) state")
+            return min_var.value
+
+        min_var = torch.tensor(min(_over_batch(batch, run), default=1.0), dtype=torch.float64)
+        ctx.mark_non_differentiable(min_var)
+        ctx.save_for_backward(psi64, residual64)
+        ctx.levels, ctx.dtypes = levels, (psi.dtype, residual.dtype)
+        return ll.to(psi.dtype), min_var
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_ll, _grad_min_var):
+        lib = _loaded()
+        psi, residual = ctx.saved_tensors
+        batch, steps, n_phi = psi.shape
+        n_y, runs = residual.shape[-1], grad_ll.shape[-1]
+        grad_ll = _float64(grad_ll)
+        grad_psi, grad_residual = torch.zeros_like(psi), torch.empty_like(residual)
+
+        def run(lo: int, hi: int) -> None:
+            status = lib.maseil_lattice_backward(
+                _address(psi, lo * steps * n_phi),
+                _address(residual, lo * steps * n_y),
+                _address(grad_ll, lo * steps * runs),
+                _address(grad_psi, lo * steps * n_phi),
+                _address(grad_residual, lo * steps * n_y),
+                hi - lo,
+                steps,
+                n_phi,
+                n_y,
+                ctx.levels,
+                runs,
+            )
+            if status != 0:
+                raise MemoryError("compiled lattice adjoint: no memory for one sequence's levels")
+
+        _over_batch(batch, run)
+        return grad_psi.to(ctx.dtypes[0]), grad_residual.to(ctx.dtypes[1]), None, None
 
 
 def run_length_filter(

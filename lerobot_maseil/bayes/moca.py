@@ -228,9 +228,13 @@ def _lattice_log_predictive(
     residual = (y - phi @ prior.mean) * prior.noise_var.rsqrt()  # whitened prior residuals, (B, T, n_y)
     levels = min(max_run_length, steps)
     log_norm = -0.5 * (alpaca.LOG_2PI + prior.noise_var.log()).sum()
-    if _native.serves(psi, residual):
-        ll = _native.lattice_log_predictive(psi, residual, levels, max_run_length, float(log_norm))
-        return None if ll is None else ll.to(phi.dtype)  # computed in float64: no float32 rule
+    reachable = torch.arange(levels, device=phi.device)[:, None, None] <= torch.arange(steps, device=phi.device)
+    if _native.serves(psi, residual, differentiable=True):
+        ll = _native.lattice_log_predictive(psi, residual, levels, max_run_length)  # float64 inside: no float32 rule
+        if ll is None:
+            return None
+        defined = F.pad(reachable.permute(1, 2, 0), (0, max_run_length - levels)).to(ll.dtype)  # (1, T, R)
+        return ll + log_norm * defined
     prior_var = 1 + psi.detach().square().sum(-1)  # F(b, b) = G(b, b), (B, T); its gradient is _Lattice's job
     if phi.dtype == torch.float32 and bool(prior_var.max() > _LATTICE_FLOAT32_MAX_PRIOR_VAR):
         return None
@@ -241,7 +245,6 @@ def _lattice_log_predictive(
     if bool(variance.detach().min() < 0.5):
         return None  # F >= 1 exactly: precision ran out (float32), retry in float64
     ll = torch.addcdiv(torch.add(log_norm, variance.log(), alpha=-0.5 * n_y), sq_innovation, variance, value=-0.5)
-    reachable = torch.arange(levels, device=phi.device)[:, None, None] <= torch.arange(steps, device=phi.device)
     ll = torch.where(reachable, ll, torch.zeros((), dtype=ll.dtype)).permute(1, 2, 0).contiguous()  # (B, T, L)
     return ll if levels == max_run_length else F.pad(ll, (0, max_run_length - levels))
 

@@ -168,7 +168,46 @@ def test_compiled_filter_adjoint_gives_torch_autograds_gradients(batch, steps, r
         assert torch.allclose(got.double(), want.double(), rtol=tol, atol=tol)
 
 
-def test_training_gradients_combine_the_torch_lattice_and_the_compiled_filter():
+@settings(max_examples=30, deadline=None)
+@given(
+    batch=st.integers(1, 4),
+    steps=st.integers(1, 25),
+    runs=st.integers(2, 30),
+    n_phi=st.integers(1, 5),
+    n_y=st.integers(1, 3),
+    padded=st.booleans(),
+    dtype=st.sampled_from([torch.float32, torch.float64]),
+    seed=st.integers(0, 2**16),
+)
+def test_compiled_lattice_adjoint_gives_the_torch_lattices_gradients(batch, steps, runs, n_phi, n_y, padded, dtype, seed):
+    """A weighted sum of every ll[b, t, r]: d/d phi, d/d y and d/d every prior parameter (K0, P0's factors,
+    the noise variances), compiled adjoint against the torch lattice's hand-written backward."""
+    g = torch.Generator().manual_seed(seed)
+    module = alpaca.AlpacaPrior(n_phi, n_y, mean_init_std=0.5, generator=g).to(dtype)
+    phi = torch.randn(batch, steps, n_phi, generator=g, dtype=torch.float64).to(dtype).requires_grad_(True)
+    y = torch.randn(batch, steps, n_y, generator=g, dtype=torch.float64).to(dtype).requires_grad_(True)
+    weights = torch.randn(batch, steps, runs, generator=g, dtype=torch.float64)
+    mask = None
+    if padded:
+        mask = torch.arange(steps)[None, :] < torch.randint(1, steps + 1, (batch,), generator=g)[:, None]
+    inputs = (phi, y, *module.parameters())
+
+    def gradients():
+        ll = moca.run_length_log_predictive(module(), phi, y, runs, method="lattice", mask=mask)
+        return torch.autograd.grad((ll.double() * weights).sum(), inputs)
+
+    compiled = gradients()
+    with _native.torch_only():
+        reference = gradients()
+    for got, want in zip(compiled, reference, strict=True):
+        assert got.dtype == dtype
+        if dtype == torch.float64:
+            assert torch.allclose(got, want, rtol=1e-10, atol=1e-10)
+        else:  # float32 torch lattice against float64 inside the kernel: float32's own error, relative to scale
+            assert torch.allclose(got.double(), want.double(), rtol=1e-3, atol=1e-3 * float(want.abs().max() + 1))
+
+
+def test_training_gradients_combine_the_compiled_lattice_and_filter():
     module = alpaca.AlpacaPrior(3, 2).double()
     phi = torch.randn(2, 12, 3, dtype=torch.float64, requires_grad=True)
     y = torch.randn(2, 12, 2, dtype=torch.float64)
@@ -234,7 +273,7 @@ def test_build_leaves_only_the_library_and_a_corrupt_one_is_rebuilt(fresh_build)
 def _kernels_only(queue):
     # The kernels alone: torch's own LAPACK calls (the prior's Cholesky) can hang in a forked child by themselves.
     psi, residual = torch.ones(4, 10, 3, dtype=torch.float64), torch.ones(4, 10, 2, dtype=torch.float64)
-    ll = _native.lattice_log_predictive(psi, residual, 5, 5, -1.0)
+    ll = _native.lattice_log_predictive(psi, residual, 5, 5)
     hazard = torch.full((4, 1), -2.0, dtype=torch.float64)
     nll, _, _ = _native.run_length_filter(ll, hazard, hazard, None, -1e30, 80.0)
     queue.put(float(nll.sum()))
