@@ -5,8 +5,9 @@
 On the human demos of three orders (MKSH, MKTL, KBLH), with `configs/train_maseil_kitchen.json`:
 - data path: one LeRobotDataset sample (the policy's 250-step windows of three keys), LeRobot's own reads
   against the plugin's one-slice reads (lerobot_maseil.fast_windows), interleaved A B A B.
-- model step: forward + backward + gradient clipping + AdamW on one preprocessed batch of the config's size,
-  in process, after warm-up (what the update costs with no data path at all).
+- model step: forward + backward + gradient clipping + AdamW on 8 different preprocessed batches of the
+  config's size, in process, after warm-up (what the update costs with no data path at all); its mean is
+  what lerobot-train's logged per-step means compare with.
 - lerobot-train: the real command for `--steps` steps, per (reads, num_workers): its own logged per-step
   times (`updt_s` + `data_s`, averaged over the log windows after the first).
 - `--full`: the config's 20,000 steps once, as a user runs it; its wall time is `full_training_minutes`.
@@ -90,8 +91,10 @@ def data_path_ms(root: Path, rounds: int = 3, samples: int = 30) -> dict:
     return {mode: float(np.median(t)) for mode, t in times.items()}
 
 
-def model_step_s(root: Path, warmup: int = 3, steps: int = 15) -> dict:
-    """Median seconds of forward + backward + clip + AdamW on one preprocessed batch, in process."""
+def model_step_s(root: Path, n_batches: int = 8, rounds: int = 2) -> dict:
+    """Seconds of forward + backward + clip + AdamW on preprocessed batches, in process: `n_batches` different
+    batches (windows differ in how many segments they hold, and so in cost) `rounds` times, after one warm-up
+    round. The mean is what compares with lerobot-train's logged per-step means."""
     import torch
     from lerobot.policies.factory import make_policy, make_pre_post_processors
 
@@ -101,20 +104,27 @@ def model_step_s(root: Path, warmup: int = 3, steps: int = 15) -> dict:
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=meta)
     preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    loader = torch.utils.data.DataLoader(dataset, batch_size=config_value("batch_size"), shuffle=True)
-    batch = preprocessor(next(iter(loader)))
+    loader = iter(torch.utils.data.DataLoader(dataset, batch_size=config_value("batch_size"), shuffle=True))
+    batches = [preprocessor(next(loader)) for _ in range(n_batches)]
     optimizer = cfg.get_optimizer_preset().build(policy.parameters())
     times = []
-    for k in range(warmup + steps):
-        start = time.perf_counter()
-        loss, _ = policy.forward(batch)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm)
-        optimizer.step()
-        optimizer.zero_grad()
-        if k >= warmup:
-            times.append(time.perf_counter() - start)
-    return {"median_s": float(np.median(times)), "min_s": float(np.min(times)), "threads": torch.get_num_threads()}
+    for k in range(rounds + 1):
+        for batch in batches:
+            start = time.perf_counter()
+            loss, _ = policy.forward(batch)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm)
+            optimizer.step()
+            optimizer.zero_grad()
+            if k > 0:
+                times.append(time.perf_counter() - start)
+    return {
+        "mean_s": float(np.mean(times)),
+        "median_s": float(np.median(times)),
+        "min_s": float(np.min(times)),
+        "batches": n_batches,
+        "threads": torch.get_num_threads(),
+    }
 
 
 def lerobot_train(root: Path, work: Path, steps: int, num_workers: int, fast: bool, log_freq: int = 10) -> dict:
@@ -167,7 +177,8 @@ def markdown(report: dict) -> str:
     full = report["full_training_minutes"]
     lines += [
         "",
-        f"Model step alone (forward + backward + clip + AdamW, {m['threads']} threads): {m['median_s']:.3f} s median.",
+        f"Model step alone (forward + backward + clip + AdamW, {m['threads']} threads, {m['batches']} different "
+        f"batches): {m['mean_s']:.3f} s mean, {m['median_s']:.3f} s median.",
         f"**lerobot_train_over_model_step** (config's num_workers={report['config_num_workers']}, plugin's reads): "
         f"{report['lerobot_train_over_model_step']:.2f} (goal <= 1.3).",
         f"**full_training_minutes** (20,000 steps): {'not run (--full)' if full is None else f'{full:.1f}'}; "
@@ -205,7 +216,7 @@ def main() -> None:
             runs[f"{'fast_windows' if fast else 'lerobot'}_w{w}"] = lerobot_train(root, args.work, args.steps, w, fast)
     report["lerobot_train"] = runs
     user = runs[f"fast_windows_w{config_workers}"]
-    report["lerobot_train_over_model_step"] = user["step_s"] / report["model_step"]["median_s"]
+    report["lerobot_train_over_model_step"] = user["step_s"] / report["model_step"]["mean_s"]
     report["projected_full_training_minutes"] = 20_000 * user["step_s"] / 60
     report["full_training_minutes"] = None
     if args.full:
