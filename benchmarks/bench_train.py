@@ -39,6 +39,7 @@ from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "train_maseil_kitchen.json"
 ORDERS = ("MKSH", "MKTL", "KBLH")
+BASELINES = ("bc", "act", "diffusion")  # kitchen/benchmark.py's SYSTEMS
 BIN = Path(sys.executable).parent
 
 
@@ -127,12 +128,21 @@ def model_step_s(root: Path, n_batches: int = 8, rounds: int = 2) -> dict:
     }
 
 
-def lerobot_train(root: Path, work: Path, steps: int, num_workers: int, fast: bool, log_freq: int = 10) -> dict:
-    """The real lerobot-train on the config for `steps` steps: its logged per-step update and data times."""
+def lerobot_train(
+    root: Path,
+    work: Path,
+    steps: int,
+    num_workers: int,
+    fast: bool,
+    log_freq: int = 10,
+    policy_args: tuple[str, ...] = (f"--config_path={CONFIG}",),
+) -> dict:
+    """The real lerobot-train for `steps` steps (the MASEIL config unless `policy_args` says otherwise): its
+    logged per-step update and data times."""
     out = Path(tempfile.mkdtemp(dir=work)) / "run"
     args = [
         str(BIN / "lerobot-train"),
-        f"--config_path={CONFIG}",
+        *policy_args,
         f"--dataset.root={root}",
         "--dataset.repo_id=local/bench_train",
         f"--output_dir={out}",
@@ -155,6 +165,31 @@ def lerobot_train(root: Path, work: Path, steps: int, num_workers: int, fast: bo
     return {"update_s": update, "data_s": data, "step_s": update + data, "command_wall_s": wall}
 
 
+def baselines(root: Path, work: Path, steps: int, num_workers: int) -> dict:
+    """The kitchen benchmark's baselines (goal_bc, ACT, diffusion, at its settings and batch sizes) through the
+    same lerobot-train on the same data: s/step and what the benchmark's pre-training steps cost in minutes."""
+    from lerobot_maseil.kitchen.benchmark import SYSTEMS
+
+    rows = {}
+    for name in BASELINES:
+        system = SYSTEMS[name]
+        args = (
+            *system.train_args,
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            "--wandb.enable=false",
+            f"--batch_size={system.batch_size}",
+        )
+        run = lerobot_train(root, work, steps, num_workers, True, policy_args=args)
+        run.update(
+            batch_size=system.batch_size,
+            benchmark_pretrain_steps=system.pretrain_steps,
+            benchmark_pretrain_minutes=system.pretrain_steps * run["step_s"] / 60,
+        )
+        rows[name] = run
+    return rows
+
+
 def markdown(report: dict) -> str:
     lines = [
         "# Training speed of the kitchen config (issue 18)",
@@ -172,6 +207,24 @@ def markdown(report: dict) -> str:
         lines.append(
             f"| lerobot-train s/step, num_workers={w} (update + data) | {a['step_s']:.3f} ({a['update_s']:.3f} + "
             f"{a['data_s']:.3f}) | {b['step_s']:.3f} ({b['update_s']:.3f} + {b['data_s']:.3f}) |"
+        )
+    lines += [
+        "",
+        f"Baselines through the same lerobot-train (num_workers={report['config_num_workers']}), at the kitchen "
+        "benchmark's settings, against MASEIL's config:",
+        "",
+        "| system | batch | s/step (update + data) | benchmark pre-training steps | their minutes |",
+        "|---|---|---|---|---|",
+    ]
+    user = report["lerobot_train"][f"fast_windows_w{report['config_num_workers']}"]
+    lines.append(
+        f"| maseil (config) | {report['batch_size']} | {user['step_s']:.3f} ({user['update_s']:.3f} + "
+        f"{user['data_s']:.3f}) | 20000 (the config) | {20_000 * user['step_s'] / 60:.0f} |"
+    )
+    for name, row in report.get("baselines", {}).items():
+        lines.append(
+            f"| {name} | {row['batch_size']} | {row['step_s']:.3f} ({row['update_s']:.3f} + {row['data_s']:.3f}) | "
+            f"{row['benchmark_pretrain_steps']} | {row['benchmark_pretrain_minutes']:.1f} |"
         )
     m = report["model_step"]
     full = report["full_training_minutes"]
@@ -215,6 +268,7 @@ def main() -> None:
         for fast in (False, True):
             runs[f"{'fast_windows' if fast else 'lerobot'}_w{w}"] = lerobot_train(root, args.work, args.steps, w, fast)
     report["lerobot_train"] = runs
+    report["baselines"] = baselines(root, args.work, args.steps, config_workers)
     user = runs[f"fast_windows_w{config_workers}"]
     report["lerobot_train_over_model_step"] = user["step_s"] / report["model_step"]["mean_s"]
     report["projected_full_training_minutes"] = 20_000 * user["step_s"] / 60

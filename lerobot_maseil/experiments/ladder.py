@@ -121,6 +121,9 @@ class LadderSettings:
     # The oracle skill-conditioned MLP.
     oracle_steps: int = 5000
     oracle_batch_size: int = 64
+    # Loader workers of the oracle's lerobot-train: its MLP update (~14 ms at batch 64) is a quarter of
+    # LeRobot's 64 single-frame reads, so on 229 orders two workers about halve its wall (0: none).
+    oracle_num_workers: int = 0
     threads: int = 1
     extra_policy_overrides: tuple[str, ...] = field(default_factory=tuple)
 
@@ -147,6 +150,8 @@ class LadderSettings:
         for name in (*positive, "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if self.oracle_num_workers < 0:
+            raise ValueError(f"oracle_num_workers: expected >= 0, got {self.oracle_num_workers}")
         self.out = Path(self.out).resolve()
         self.results = Path(self.results)
 
@@ -181,6 +186,7 @@ INT_SETTINGS = (
     "target_episodes",
     "oracle_steps",
     "oracle_batch_size",
+    "oracle_num_workers",
 )
 
 
@@ -237,6 +243,8 @@ def row_oracle_skill_bc(s: ProtocolSettings, target: str, root: Path, ladder: La
         f"--dataset.root={labelled['train']}",
         "--wandb.enable=false",
     ]
+    if ladder.oracle_num_workers:  # only then: the stages of runs without workers keep their inputs
+        args.append(f"--num_workers={ladder.oracle_num_workers}")
     steps, batch = ladder.oracle_steps, ladder.oracle_batch_size
     train = run_stage(
         oracle / "train",

@@ -27,6 +27,7 @@ from lerobot_maseil.kitchen.protocol import score_summary
         ({"rows": ("oracle",)}, "rows"),
         ({"state_features": ()}, "state_features"),
         ({"oracle_steps": 0}, "oracle_steps"),
+        ({"oracle_num_workers": -1}, "oracle_num_workers"),
         ({"targets": ("XYZW",)}, "XYZW"),
     ],
 )
