@@ -9,7 +9,8 @@ On the human demos of three orders (MKSH, MKTL, KBLH), with `configs/train_masei
   config's size, in process, after warm-up (what the update costs with no data path at all); its mean is
   what lerobot-train's logged per-step means compare with.
 - lerobot-train: the real command for `--steps` steps, per (reads, num_workers): its own logged per-step
-  times (`updt_s` + `data_s`, averaged over the log windows after the first).
+  times (`updt_s` + `data_s`, averaged over the log windows after the first). The headline ratio alternates
+  the model step and lerobot-train as a user runs it, `--pairs` times (A B A B), and takes the median pair.
 - `--full`: the config's 20,000 steps once, as a user runs it; its wall time is `full_training_minutes`.
   Without it that key is null and `projected_full_training_minutes` says what the measured per-step wall
   would give (a projection, named as one).
@@ -232,7 +233,9 @@ def markdown(report: dict) -> str:
         "",
         f"Model step alone (forward + backward + clip + AdamW, {m['threads']} threads, {m['batches']} different "
         f"batches): {m['mean_s']:.3f} s mean, {m['median_s']:.3f} s median.",
-        f"**lerobot_train_over_model_step** (config's num_workers={report['config_num_workers']}, plugin's reads): "
+        f"**lerobot_train_over_model_step** (config's num_workers={report['config_num_workers']}, plugin's reads; "
+        f"median of {len(report['pairs'])} A B pairs: "
+        f"{', '.join(f'{p["ratio"]:.2f}' for p in report['pairs'])}): "
         f"{report['lerobot_train_over_model_step']:.2f} (goal <= 1.3).",
         f"**full_training_minutes** (20,000 steps): {'not run (--full)' if full is None else f'{full:.1f}'}; "
         f"projected from the measured step: {report['projected_full_training_minutes']:.0f} min (goal <= 30).",
@@ -247,13 +250,18 @@ def main() -> None:
     parser.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_train")
     parser.add_argument("--steps", type=int, default=60, help="lerobot-train steps per measured run")
     parser.add_argument("--full", action="store_true", help="also train the config's 20,000 steps once")
+    parser.add_argument("--pairs", type=int, default=3, help="(model step, lerobot-train) pairs of the headline ratio")
     args = parser.parse_args()
+    if args.pairs < 1 or args.steps < 20:
+        parser.error("--pairs needs >= 1, and --steps >= 20 (the first of lerobot-train's log windows is dropped)")
     args.work.mkdir(parents=True, exist_ok=True)
     root = training_data(args.work)
     config_workers = config_value("num_workers")
     workers = sorted({0, 2, config_workers})  # none, and the two workers LeRobot users often pick
     report: dict = {
-        "command": "python benchmarks/bench_train.py" + (" --full" if args.full else "") + f" --steps {args.steps}",
+        "command": "python benchmarks/bench_train.py"
+        + (" --full" if args.full else "")
+        + f" --steps {args.steps} --pairs {args.pairs}",
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "frames": json.loads((root / "meta" / "info.json").read_text())["total_frames"],
         "batch_size": config_value("batch_size"),
@@ -262,15 +270,28 @@ def main() -> None:
         "num_workers": workers,
     }
     report["data_path_ms"] = data_path_ms(root)
-    report["model_step"] = model_step_s(root)
+    # The headline ratio, A B A B: the model step in process, then lerobot-train as a user runs it, `pairs`
+    # times; each pair's ratio, and their median (one pair alone read 1.16 or 1.77 on this VM, minutes apart).
+    pairs = []
+    for _ in range(args.pairs):
+        model = model_step_s(root)
+        train = lerobot_train(root, args.work, args.steps, config_workers, True)
+        pairs.append({"model_step": model, "lerobot_train": train, "ratio": train["step_s"] / model["mean_s"]})
+    middle = sorted(pairs, key=lambda p: p["ratio"])[(len(pairs) - 1) // 2]
+    report["pairs"] = pairs
+    report["model_step"] = middle["model_step"]
     runs = {}
     for w in workers:  # A B per num_workers, side by side
         for fast in (False, True):
-            runs[f"{'fast_windows' if fast else 'lerobot'}_w{w}"] = lerobot_train(root, args.work, args.steps, w, fast)
+            name = f"{'fast_windows' if fast else 'lerobot'}_w{w}"
+            if fast and w == config_workers:
+                runs[name] = middle["lerobot_train"]  # measured in the pairs
+            else:
+                runs[name] = lerobot_train(root, args.work, args.steps, w, fast)
     report["lerobot_train"] = runs
     report["baselines"] = baselines(root, args.work, args.steps, config_workers)
     user = runs[f"fast_windows_w{config_workers}"]
-    report["lerobot_train_over_model_step"] = user["step_s"] / report["model_step"]["mean_s"]
+    report["lerobot_train_over_model_step"] = float(np.median([p["ratio"] for p in pairs]))
     report["projected_full_training_minutes"] = 20_000 * user["step_s"] / 60
     report["full_training_minutes"] = None
     if args.full:
