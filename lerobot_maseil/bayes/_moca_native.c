@@ -15,6 +15,46 @@
 #include <stdint.h>
 #include <stdlib.h>
 
+/* Level 0 of one sequence, stored at each point b: f(b, b) = g(b, b) = y_b = (psi_b, residual_b) in
+ * f + b D and g + b D, F = G = 1 + |psi_b|^2 in var_f[b], var_g[b]. */
+static void lattice_level0(const double *psi_s, const double *residual_s, double *f, double *g, double *var_f,
+                           double *var_g, int64_t steps, int64_t n_phi, int64_t n_y)
+{
+    const int64_t dim = n_phi + n_y;
+    for (int64_t b = 0; b < steps; ++b) {
+        double var = 1.0;
+        for (int64_t p = 0; p < n_phi; ++p) {
+            f[b * dim + p] = g[b * dim + p] = psi_s[b * n_phi + p];
+            var += psi_s[b * n_phi + p] * psi_s[b * n_phi + p];
+        }
+        for (int64_t k = 0; k < n_y; ++k)
+            f[b * dim + n_phi + k] = g[b * dim + n_phi + k] = residual_s[b * n_y + k];
+        var_f[b] = var_g[b] = var;
+    }
+}
+
+/* One interval of the recursion: f(a, b) into f and g(a, b) into g from f_in = f(a+1, b), g_in = g(a, b-1)
+ * and their variances vf_in, vg_in; F(a, b), G(a, b) into *var_f, *var_g. f may be f_in itself (each
+ * component is read before it is written). */
+static inline void lattice_interval(const double *f_in, const double *g_in, const double *psi_a, double vf_in,
+                                    double vg_in, double *f, double *g, int64_t n_phi, int64_t dim, double *var_f,
+                                    double *var_g)
+{
+    double delta = 0.0; /* <f(a+1, b), g(a, b-1)> = f_psi(a+1, b) . psi_a */
+#pragma omp simd reduction(+ : delta)
+    for (int64_t p = 0; p < n_phi; ++p)
+        delta += f_in[p] * psi_a[p];
+    const double gain_f = delta / vg_in, gain_g = delta / vf_in;
+#pragma omp simd
+    for (int64_t d = 0; d < dim; ++d) {
+        const double f_old = f_in[d], g_old = g_in[d];
+        f[d] = f_old - gain_f * g_old;
+        g[d] = g_old - gain_g * f_old;
+    }
+    *var_f = vf_in - gain_f * delta;
+    *var_g = vg_in - gain_g * delta;
+}
+
 /* The lattice recursion (moca.py's _lattice_levels, whose docstring has the equations), in place over
  * levels: level r's f(a, b) and g(a, b) are stored at their last point b and need level r-1's f at b and g
  * at b - 1, so sweeping b downwards reads every input before it is overwritten.
@@ -40,45 +80,23 @@ int maseil_lattice_log_predictive(const double *psi, const double *residual, dou
         const double *psi_s = psi + s * steps * n_phi, *residual_s = residual + s * steps * n_y;
         double *ll_s = ll + s * steps * runs;
 
-        /* Level 0: f(b, b) = g(b, b) = y_b, F = G = 1 + |psi_b|^2, readout |residual_b|^2. */
+        lattice_level0(psi_s, residual_s, fwd, bwd, var_fwd, var_bwd, steps, n_phi, n_y);
         for (int64_t b = 0; b < steps; ++b) {
-            double *f = fwd + b * dim, *g = bwd + b * dim;
-            double var = 1.0, sq = 0.0;
-            for (int64_t p = 0; p < n_phi; ++p) {
-                f[p] = g[p] = psi_s[b * n_phi + p];
-                var += f[p] * f[p];
-            }
-            for (int64_t k = 0; k < n_y; ++k) {
-                f[n_phi + k] = g[n_phi + k] = residual_s[b * n_y + k];
-                sq += f[n_phi + k] * f[n_phi + k];
-            }
-            var_fwd[b] = var_bwd[b] = var;
-            ll_s[b * runs] = log_norm - half_n_y * log(var) - 0.5 * sq / var;
+            double sq = 0.0;
+            for (int64_t k = n_phi; k < dim; ++k)
+                sq += fwd[b * dim + k] * fwd[b * dim + k];
+            ll_s[b * runs] = log_norm - half_n_y * log(var_fwd[b]) - 0.5 * sq / var_fwd[b];
         }
-
         for (int64_t r = 1; r < levels; ++r) {
             for (int64_t b = steps - 1; b >= r; --b) {
-                double *f = fwd + b * dim;                  /* f(a+1, b), becomes f(a, b) */
-                const double *g_inner = bwd + (b - 1) * dim; /* g(a, b-1) */
-                double *g = bwd + b * dim;                  /* becomes g(a, b) */
-                const double *psi_a = psi_s + (b - r) * n_phi;
-                double delta = 0.0; /* <f(a+1, b), g(a, b-1)> = f_psi(a+1, b) . psi_a */
-#pragma omp simd reduction(+ : delta)
-                for (int64_t p = 0; p < n_phi; ++p)
-                    delta += f[p] * psi_a[p];
-                const double var_f_inner = var_fwd[b], var_g_inner = var_bwd[b - 1];
-                const double gain_f = delta / var_g_inner, gain_g = delta / var_f_inner;
-#pragma omp simd
-                for (int64_t d = 0; d < dim; ++d) {
-                    const double f_old = f[d], g_old = g_inner[d];
-                    f[d] = f_old - gain_f * g_old;
-                    g[d] = g_old - gain_g * f_old;
-                }
+                double *f = fwd + b * dim; /* f(a+1, b), becomes f(a, b); g(a, b-1) gives g(a, b) */
+                double var_f, var_g;
+                lattice_interval(f, bwd + (b - 1) * dim, psi_s + (b - r) * n_phi, var_fwd[b], var_bwd[b - 1], f,
+                                 bwd + b * dim, n_phi, dim, &var_f, &var_g);
                 double sq = 0.0;
 #pragma omp simd reduction(+ : sq)
                 for (int64_t k = n_phi; k < dim; ++k)
                     sq += f[k] * f[k];
-                const double var_f = var_f_inner - gain_f * delta, var_g = var_g_inner - gain_g * delta;
                 var_fwd[b] = var_f;
                 var_bwd[b] = var_g;
                 min_var = fmin(min_var, fmin(var_f, var_g));
@@ -125,17 +143,8 @@ int maseil_lattice_backward(const double *psi, const double *residual, const dou
         double *grad_psi_s = grad_psi + s * steps * n_phi, *grad_residual_s = grad_residual + s * steps * n_y;
 
         /* Forward, every level kept: level r's f, g at [r][b], F, G after them. */
-        for (int64_t b = 0; b < steps; ++b) {
-            double *f = work + b * dim, *g = work + steps * dim + b * dim;
-            double var = 1.0;
-            for (int64_t p = 0; p < n_phi; ++p) {
-                f[p] = g[p] = psi_s[b * n_phi + p];
-                var += f[p] * f[p];
-            }
-            for (int64_t k = 0; k < n_y; ++k)
-                f[n_phi + k] = g[n_phi + k] = residual_s[b * n_y + k];
-            work[2 * steps * dim + b] = work[2 * steps * dim + steps + b] = var;
-        }
+        lattice_level0(psi_s, residual_s, work, work + steps * dim, work + 2 * steps * dim,
+                       work + 2 * steps * dim + steps, steps, n_phi, n_y);
         for (int64_t r = 1; r < levels; ++r) {
             const double *below = work + (r - 1) * level_size;
             const double *f_below = below, *g_below = below + steps * dim;
@@ -143,24 +152,10 @@ int maseil_lattice_backward(const double *psi, const double *residual, const dou
             double *level = work + r * level_size;
             double *f_level = level, *g_level = level + steps * dim;
             double *vf_level = level + 2 * steps * dim, *vg_level = vf_level + steps;
-            for (int64_t b = r; b < steps; ++b) {
-                const double *f_in = f_below + b * dim, *g_in = g_below + (b - 1) * dim;
-                const double *psi_a = psi_s + (b - r) * n_phi;
-                double *f = f_level + b * dim, *g = g_level + b * dim;
-                double delta = 0.0;
-#pragma omp simd reduction(+ : delta)
-                for (int64_t p = 0; p < n_phi; ++p)
-                    delta += f_in[p] * psi_a[p];
-                const double vf_in = vf_below[b], vg_in = vg_below[b - 1];
-                const double gain_f = delta / vg_in, gain_g = delta / vf_in;
-#pragma omp simd
-                for (int64_t d = 0; d < dim; ++d) {
-                    f[d] = f_in[d] - gain_f * g_in[d];
-                    g[d] = g_in[d] - gain_g * f_in[d];
-                }
-                vf_level[b] = vf_in - gain_f * delta;
-                vg_level[b] = vg_in - gain_g * delta;
-            }
+            for (int64_t b = r; b < steps; ++b)
+                lattice_interval(f_below + b * dim, g_below + (b - 1) * dim, psi_s + (b - r) * n_phi, vf_below[b],
+                                 vg_below[b - 1], f_level + b * dim, g_level + b * dim, n_phi, dim, vf_level + b,
+                                 vg_level + b);
         }
 
         /* Adjoint, top level down. The readout of level r adds to f's residual part and to F. */
