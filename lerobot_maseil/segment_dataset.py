@@ -21,8 +21,9 @@ episodes are first dropped with `dataset_tools.delete_episodes` (episodes are re
 keeps the source index). Everything is built in a temporary sibling of OUT and renamed into place.
 
 Also under OUT/segmentation/: `summary.json` (rule, per episode the changepoints, number of segments and
-skills, and where the dataset has `subtask_boundary` the boundary precision / recall / F1 within
-+-tolerance steps, with totals) and `plots/episode_XXXXXX.png` for the first `--plots` episodes (the
+skills, where the dataset has `subtask_boundary` the boundary precision / recall / F1 within
++-tolerance steps, with totals, and where it has `subtask_index` the normalised mutual information of the
+frames' skill ids with their subtasks, `skill_subtask_nmi`) and `plots/episode_XXXXXX.png` for the first `--plots` episodes (the
 run-length belief with detected boundaries in red and true ones in green, `plotting.plot_run_length_belief`).
 
 True boundaries (`lerobot_maseil.ground_truth`): the frames where `subtask_boundary` is True, except frame 0
@@ -48,7 +49,13 @@ from tqdm import tqdm
 from lerobot_maseil.bayes import segmentation
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.dataset_checks import POLICY_COLUMNS, check_features, check_finite
-from lerobot_maseil.ground_truth import DEFAULT_END_MARGIN, SUBTASK_BOUNDARY, true_boundaries
+from lerobot_maseil.ground_truth import (
+    DEFAULT_END_MARGIN,
+    SUBTASK_BOUNDARY,
+    SUBTASK_INDEX,
+    normalized_mutual_information,
+    true_boundaries,
+)
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory, scratch_sibling, write_json_atomic
 from lerobot_maseil.plotting import plot_run_length_belief
 from lerobot_maseil.policy import estep
@@ -354,6 +361,11 @@ def segment_dataset(
             "boundary_score": _score_dict(total),  # pooled over episodes (micro)
             "mean_episode_f1": float(np.mean(f1s)),
         }
+    if SUBTASK_INDEX in frames.columns:  # what the skills mean (labels used only to measure)
+        subtask_column = _column(frames, SUBTASK_INDEX).reshape(-1)
+        subtasks = np.concatenate([subtask_column[rows[e]] for e in selected])
+        skills = np.concatenate([seg.skill_index for seg in segs])
+        summary["skill_subtask_nmi"] = normalized_mutual_information(skills, subtasks)
     summary["episodes"] = per_episode
 
     # The new dataset: built in a temporary sibling, renamed into place at the end.
@@ -459,6 +471,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     if summary["ground_truth"]:
         s = summary["boundary_score"]
         line += f", boundary P/R/F1 (+-{summary['tolerance']}) {s['precision']:.3f}/{s['recall']:.3f}/{s['f1']:.3f}"
+    if "skill_subtask_nmi" in summary:
+        line += f", skill-subtask NMI {summary['skill_subtask_nmi']:.3f}"
     print(line + f", {summary['seconds_per_episode']:.3f} s per episode)")
 
 

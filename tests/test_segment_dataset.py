@@ -103,6 +103,7 @@ def check_new_columns(df: pd.DataFrame) -> None:
 def test_segment_dataset_writes_a_consistent_new_dataset(dataset, checkpoint, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_maseil.ground_truth import normalized_mutual_information
     from lerobot_maseil.segment_dataset import segment_dataset
 
     before = tree_hashes(dataset)
@@ -147,6 +148,9 @@ def test_segment_dataset_writes_a_consistent_new_dataset(dataset, checkpoint, tm
         total = total + score
     assert summary["boundary_score"]["f1"] == pytest.approx(total.f1)
     assert summary["boundary_score"]["true_positives"] == total.true_positives
+    # What the skills mean, from the written skill_index and the labelled subtask_index of the same frames.
+    nmi = normalized_mutual_information(b["skill_index"].to_numpy(), np.stack(a["subtask_index"].to_numpy()))
+    assert summary["skill_subtask_nmi"] == pytest.approx(nmi)
 
     # Refuses to overwrite; replaces with overwrite=True (here with the paper's rule).
     with pytest.raises(FileExistsError, match="overwrite"):

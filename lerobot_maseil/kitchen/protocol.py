@@ -397,6 +397,7 @@ def stage_segment(s: ProtocolSettings, root: Path, data: dict, train: dict) -> d
             "tolerance": summary["tolerance"],
             "episodes": summary["n_episodes"],
             "seconds_per_episode": summary["seconds_per_episode"],
+            "skill_subtask_nmi": summary.get("skill_subtask_nmi"),  # DIAGNOSTIC: what the skills mean
             "plots": run["plots"],
         }
 
@@ -520,14 +521,16 @@ def markdown_report(s: ProtocolSettings, results: dict[str, dict]) -> str:
             )
     lines += [
         "",
-        "| target | segmentation F1 (+-10) | precision | recall | train wall | adaptation | "
+        "| target | segmentation F1 (+-10) | precision | recall | skill-subtask NMI | train wall | adaptation | "
         "select_action median / p99 |",
-        "|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for target, r in results.items():
         g, lat = r["segment"], r["latency"]
+        nmi = g.get("skill_subtask_nmi")  # absent from segment stages finished before it was measured
         lines.append(
             f"| {target} | {g['f1']:.2f} ({g['episodes']} demos) | {g['precision']:.2f} | {g['recall']:.2f} | "
+            f"{'-' if nmi is None else f'{nmi:.2f}'} | "
             f"{r['train']['wall_s'] / 60:.1f} min | {r['adapt']['adaptation_wall_time_s'] * 1e3:.0f} ms | "
             f"{lat['median_ms']:.2f} / {lat['p99_ms']:.2f} ms |"
         )

@@ -179,7 +179,9 @@ def test_compiled_filter_adjoint_gives_torch_autograds_gradients(batch, steps, r
     dtype=st.sampled_from([torch.float32, torch.float64]),
     seed=st.integers(0, 2**16),
 )
-def test_compiled_lattice_adjoint_gives_the_torch_lattices_gradients(batch, steps, runs, n_phi, n_y, padded, dtype, seed):
+def test_compiled_lattice_adjoint_gives_the_torch_lattices_gradients(
+    batch, steps, runs, n_phi, n_y, padded, dtype, seed
+):
     """A weighted sum of every ll[b, t, r]: d/d phi, d/d y and d/d every prior parameter (K0, P0's factors,
     the noise variances), compiled adjoint against the torch lattice's hand-written backward."""
     g = torch.Generator().manual_seed(seed)

@@ -97,6 +97,10 @@ def test_a_tiny_scripted_protocol_runs_every_stage_and_resumes(tmp_path, monkeyp
     assert target["adapt"]["episodes"] == [0, 1] and target["adapt"]["adaptation_wall_time_s"] > 0
     assert target["train"]["steps"] == 2 and target["train"]["wall_s"] > 0
     assert 0.0 <= target["segment"]["f1"] <= 1.0 and target["segment"]["episodes"] == 2
+    summary = json.loads(
+        (out / "scripted" / "MBLS" / "segment" / "dataset" / "segmentation" / "summary.json").read_text()
+    )
+    assert target["segment"]["skill_subtask_nmi"] == summary["skill_subtask_nmi"]  # carried from the segmentation
     assert target["latency"]["median_ms"] > 0
     assert ("microwave", "bottom burner", "light switch", "slide cabinet") not in map(
         tuple, target["data"]["train_orders"]
