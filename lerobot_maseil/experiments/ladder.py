@@ -26,6 +26,10 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          differ), fixed r_max. No labels.
     maseil_fixed         the method: E-step segments, PCOC skills, adapted on the target demos, fixed r_max.
     maseil_closed_loop   the same checkpoint with the closed-loop switching rule.
+    maseil_fixed_demos{1,3,10}, maseil_aligned_demos{1,3,10}
+                         the same checkpoint adapted on the first 1, 3 or 10 target demos (default and aligned
+                         head conditioning), fixed r_max: the score against the number of demos (with 5, the
+                         rows above). Not run unless asked (--rows); skipped where fewer demos exist.
 
 Every row runs once per `state_features` ("joints": robot joint positions; "kinematic": plus the end
 effector's pose and its vectors to the objects' handle sites, kitchen/kinematics.py), since that is the
@@ -42,6 +46,7 @@ stage at the end, so two ladder processes with different --seeds may share one -
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -64,7 +69,24 @@ from lerobot_maseil.kitchen.protocol import (
 )
 from lerobot_maseil.kitchen.tasks import resolve_task_order
 
-ROWS = (
+DEMO_COUNTS = (1, 3, 10)  # the demo-count rows: the same checkpoint adapted on this many target demos
+# Rows that re-adapt the protocol's trained checkpoint: row -> (adaptation, switching rule, extra env arguments).
+# An adaptation is a set of lerobot-maseil-adapt arguments and how many target demos it reads (None: the
+# protocol's adapt_demos), run once per cell and shared by its rows.
+ADAPTATIONS = {
+    "true_segments": (("--changepoints_column=subtask_boundary",), None),  # DIAGNOSTIC: the labels' boundaries
+    "aligned": (("--policy.head_conditioning=aligned",), None),
+    **{f"demos{n}": ((), n) for n in DEMO_COUNTS},
+    **{f"aligned_demos{n}": (("--policy.head_conditioning=aligned",), n) for n in DEMO_COUNTS},
+}
+READAPTED_ROWS = {
+    "maseil_true_segments_env_progress": ("true_segments", "env_progress", ("--env.goal=current_subtask",)),
+    "maseil_true_segments": ("true_segments", "fixed", ()),
+    "maseil_aligned": ("aligned", "fixed", ()),
+    **{f"maseil_fixed_demos{n}": (f"demos{n}", "fixed", ()) for n in DEMO_COUNTS},
+    **{f"maseil_aligned_demos{n}": (f"aligned_demos{n}", "fixed", ()) for n in DEMO_COUNTS},
+}
+DEFAULT_ROWS = (
     "expert",
     "oracle_skill_bc",
     "maseil_true_segments_env_progress",
@@ -73,6 +95,8 @@ ROWS = (
     "maseil_fixed",
     "maseil_closed_loop",
 )
+DEMO_COUNT_ROWS = tuple(r for n in DEMO_COUNTS for r in (f"maseil_fixed_demos{n}", f"maseil_aligned_demos{n}"))
+ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS  # every row there is; a run asks for DEFAULT_ROWS unless told
 DIAGNOSTIC_ROWS = ROWS[:4]
 ROW_TITLES = {
     "expert": "1. scripted expert (DIAGNOSTIC: harness check)",
@@ -83,19 +107,15 @@ ROW_TITLES = {
     "maseil_aligned": "6+. MASEIL, every demo conditions the plan (head_conditioning=aligned), fixed r_max",
     "maseil_fixed": "6. MASEIL: E-step segments, PCOC skills, fixed r_max",
     "maseil_closed_loop": "6'. MASEIL: the same, closed-loop switching",
+    **{
+        f"maseil_fixed_demos{n}": f"6 ({n} demos). MASEIL adapted on {n} target demos, fixed r_max" for n in DEMO_COUNTS
+    },
+    **{
+        f"maseil_aligned_demos{n}": f"6+ ({n} demos). the same, head_conditioning=aligned, fixed r_max"
+        for n in DEMO_COUNTS
+    },
 }
 MASEIL_ROWS = ROWS[2:]
-# Rows that re-adapt the protocol's trained checkpoint: row -> (adaptation, switching rule, extra env arguments).
-# An adaptation is a set of lerobot-maseil-adapt arguments, run once per cell and shared by its rows.
-ADAPTATIONS = {
-    "true_segments": ("--changepoints_column=subtask_boundary",),  # DIAGNOSTIC: the labels' boundaries
-    "aligned": ("--policy.head_conditioning=aligned",),
-}
-READAPTED_ROWS = {
-    "maseil_true_segments_env_progress": ("true_segments", "env_progress", ("--env.goal=current_subtask",)),
-    "maseil_true_segments": ("true_segments", "fixed", ()),
-    "maseil_aligned": ("aligned", "fixed", ()),
-}
 
 
 @dataclass
@@ -106,7 +126,7 @@ class LadderSettings:
     targets: tuple[str, ...] = ("MBLS", "MKSH", "MKTL")
     seeds: tuple[int, ...] = (0, 1, 2)
     state_features: tuple[str, ...] = STATE_FEATURES
-    rows: tuple[str, ...] = ROWS
+    rows: tuple[str, ...] = DEFAULT_ROWS
     out: Path = Path("outputs/ladder")
     results: Path = Path("benchmarks/results/ladder")  # report.json / report.md go to <results>.{json,md}
     # The protocol (MASEIL rows): what the issue's baseline table used.
@@ -296,14 +316,22 @@ def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict, l
     """The READAPTED_ROWS asked for: the protocol's checkpoint adapted again on the same target demos with each
     needed ADAPTATIONS entry, then evaluated with the row's switching rule."""
     checkpoint, demos = method["train"]["checkpoint"], method["data"]["target"]
-    wanted = [row for row in READAPTED_ROWS if row in ladder.rows]
+    available = json.loads((Path(demos) / "meta" / "info.json").read_text())["total_episodes"]
+    wanted = []
+    for row in (row for row in READAPTED_ROWS if row in ladder.rows):
+        n_demos = ADAPTATIONS[READAPTED_ROWS[row][0]][1] or s.adapt_demos
+        if n_demos > available:
+            print(f"[{s.source} {target}] {row}: skipped, {n_demos} demos asked and {available} exist", flush=True)
+        else:
+            wanted.append(row)
     adapted = {}
     for name in dict.fromkeys(READAPTED_ROWS[row][0] for row in wanted):
-        extra = ADAPTATIONS[name]
+        extra, n_demos = ADAPTATIONS[name]
+        n_demos = n_demos or s.adapt_demos
         adapted[name] = run_stage(
             root / f"adapt_{name}",
-            lambda stage, e=extra: run_adapt(stage, checkpoint, demos, s.adapt_demos, s.threads, e),
-            {"checkpoint": checkpoint, "demos": demos, "n_demos": s.adapt_demos, "args": list(extra)},
+            lambda stage, e=extra, n=n_demos: run_adapt(stage, checkpoint, demos, n, s.threads, e),
+            {"checkpoint": checkpoint, "demos": demos, "n_demos": n_demos, "args": list(extra)},
         )
     rows = {}
     for row in wanted:
@@ -449,7 +477,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--targets", default="MBLS,MKSH,MKTL")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--state-features", default=",".join(STATE_FEATURES))
-    p.add_argument("--rows", default=",".join(ROWS))
+    p.add_argument("--rows", default=",".join(DEFAULT_ROWS), help=f"a subset of {','.join(ROWS)}")
     p.add_argument("--out", type=Path, default=d["out"].default)
     p.add_argument("--results", type=Path, default=d["results"].default, help="report path without suffix")
     for name in (*INT_SETTINGS, "threads"):

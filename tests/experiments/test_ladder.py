@@ -105,7 +105,7 @@ def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resume
     ]
     report = ladder_module.main(args)
     cells = report["table"]["scripted"]
-    assert set(cells) == set(ladder_module.ROWS)
+    assert set(cells) == set(ladder_module.DEFAULT_ROWS)
     for row, by_features in cells.items():
         assert set(by_features) == {"kinematic"} and by_features["kinematic"]["MBLS"]["seeds"] == [0], row
     assert cells["expert"]["kinematic"]["MBLS"]["mean"] == 4.0  # the harness check, 2 noise-free rollouts
@@ -126,11 +126,17 @@ def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resume
     truth = json.loads((root / "adapt_true_segments" / "result.json").read_text())
     assert truth["changepoints_column"] == "subtask_boundary" and truth["head_conditioning"] == "segment"
     markdown_text = (tmp_path / "ladder.md").read_text()
-    for title in ladder_module.ROW_TITLES.values():
-        assert f"| {title} | kinematic |" in markdown_text
+    for row in ladder_module.DEFAULT_ROWS:
+        assert f"| {ladder_module.ROW_TITLES[row]} | kinematic |" in markdown_text
     assert "--play-orders 2" in markdown_text and "--policy-override=--policy.chunk_size=40" in markdown_text
 
     log = root / "oracle_skill_bc" / "train" / "train.log"
     before = log.stat().st_mtime_ns
     again = ladder_module.main(args)
     assert log.stat().st_mtime_ns == before and again["table"] == report["table"]
+
+    # The demo-count rows re-adapt the same checkpoint on the first n target demos; more than exist are skipped.
+    counts = ladder_module.main([*args, "--rows=maseil_fixed_demos1,maseil_fixed_demos3"])
+    assert set(counts["table"]["scripted"]) == {"maseil_fixed_demos1"}
+    assert json.loads((root / "adapt_demos1" / "result.json").read_text())["episodes"] == [0]
+    assert not (root / "adapt_demos3").exists() and log.stat().st_mtime_ns == before
