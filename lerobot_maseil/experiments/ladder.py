@@ -317,21 +317,21 @@ def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict, l
     needed ADAPTATIONS entry, then evaluated with the row's switching rule."""
     checkpoint, demos = method["train"]["checkpoint"], method["data"]["target"]
     available = json.loads((Path(demos) / "meta" / "info.json").read_text())["total_episodes"]
+    n_demos = {name: count or s.adapt_demos for name, (_, count) in ADAPTATIONS.items()}  # None: the protocol's
     wanted = []
     for row in (row for row in READAPTED_ROWS if row in ladder.rows):
-        n_demos = ADAPTATIONS[READAPTED_ROWS[row][0]][1] or s.adapt_demos
-        if n_demos > available:
-            print(f"[{s.source} {target}] {row}: skipped, {n_demos} demos asked and {available} exist", flush=True)
+        n = n_demos[READAPTED_ROWS[row][0]]
+        if n > available:
+            print(f"[{s.source} {target}] {row}: skipped, {n} demos asked and {available} exist", flush=True)
         else:
             wanted.append(row)
     adapted = {}
     for name in dict.fromkeys(READAPTED_ROWS[row][0] for row in wanted):
-        extra, n_demos = ADAPTATIONS[name]
-        n_demos = n_demos or s.adapt_demos
+        extra, n = ADAPTATIONS[name][0], n_demos[name]
         adapted[name] = run_stage(
             root / f"adapt_{name}",
-            lambda stage, e=extra, n=n_demos: run_adapt(stage, checkpoint, demos, n, s.threads, e),
-            {"checkpoint": checkpoint, "demos": demos, "n_demos": n_demos, "args": list(extra)},
+            lambda stage, e=extra, k=n: run_adapt(stage, checkpoint, demos, k, s.threads, e),
+            {"checkpoint": checkpoint, "demos": demos, "n_demos": n, "args": list(extra)},
         )
     rows = {}
     for row in wanted:

@@ -28,7 +28,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from tqdm import tqdm
 
 from lerobot_maseil.dataset_checks import check_finite
-from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY
+from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY, SUBTASK_INDEX
 from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
 from lerobot_maseil.kitchen.kinematics import check_state_features, observation_state, state_feature_names
 from lerobot_maseil.kitchen.tasks import (
@@ -45,7 +45,6 @@ from lerobot_maseil.kitchen.tasks import (
 
 KITCHEN_FPS = 12.5  # v1: frame_skip 40 x timestep 0.002 s = 0.08 s per step
 DEMOS_ENV_VAR = "MASEIL_KITCHEN_DEMOS"
-SUBTASK_INDEX = "subtask_index"
 OUTPUT_KIND = "kitchen dataset"  # the marker write_kitchen_dataset leaves in (and asks of) its root
 
 ROBOT_JOINT_NAMES = [f"panda0_joint{i}" for i in range(1, 8)] + ["r_gripper_finger_joint", "l_gripper_finger_joint"]
