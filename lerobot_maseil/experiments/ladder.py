@@ -20,6 +20,14 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          still names each segment's skill), switched the moment the env credits a subtask
                          (`--policy.switching=env_progress` with `--env.goal=current_subtask`).
     maseil_true_segments DIAGNOSTIC: the same plan with the method's fixed r_max switching.
+    labelled_env_progress
+                         DIAGNOSTIC (the issue's row 3): MASEIL's primitive heads and PCOC trained on the
+                         true subtask segments with their true ids (experiments/labelled_training.py, the
+                         protocol's training data and step count), adapted on the target demos' true segments
+                         with their true ids (`--skills_column=subtask_index`), switched on env completion.
+    labelled_fixed       DIAGNOSTIC (row 4): the same plan with the method's fixed r_max switching.
+    labelled_pcoc_fixed  DIAGNOSTIC (row 5): the same checkpoint and true segments, each segment's skill from
+                         PCOC, fixed r_max.
     maseil_aligned       the method's checkpoint adapted with head_conditioning="aligned": every target demo
                          is time-warped onto the first and conditions the plan step it aligns with (the
                          default conditions each step on the first demo alone when the demos' segment counts
@@ -33,9 +41,8 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
 
 Every row runs once per `state_features` ("joints": robot joint positions; "kinematic": plus the end
 effector's pose and its vectors to the objects' handle sites, kitchen/kinematics.py), since that is the
-lead the issue names. The issue's rows 3-5 train MASEIL's heads on true segments with true skill ids; that
-training path is not built yet, so the true-segment rows here change the adaptation and the switching only
-(the primed numbers say so).
+lead the issue names. The primed rows 4' and 5' keep the method's checkpoint and change only the adaptation
+and the switching; rows 3-5 train the heads on the labelled segments too.
 
 The MASEIL rows are kitchen/protocol.py's own stages at out/<source>/seed<k>/maseil_<features> (a protocol
 run with the same settings there is picked up, not repeated); the oracle rows reuse its data stage. Runs
@@ -47,6 +54,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -55,13 +63,15 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_maseil.command_line import run_command
-from lerobot_maseil.experiments.stages import relative_paths, run_adapt, run_stage
+from lerobot_maseil.experiments.stages import relative_paths, run_adapt, run_cli, run_stage
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.kinematics import STATE_FEATURES
 from lerobot_maseil.kitchen.protocol import (
     SOURCES,
     ProtocolSettings,
     evaluate_on_target,
+    last_train_log,
+    lerobot_train_command,
     run_lerobot_train,
     run_target,
     score_summary,
@@ -70,17 +80,26 @@ from lerobot_maseil.kitchen.protocol import (
 from lerobot_maseil.kitchen.tasks import resolve_task_order
 
 DEMO_COUNTS = (1, 3, 10)  # the demo-count rows: the same checkpoint adapted on this many target demos
-# Rows that re-adapt the protocol's trained checkpoint: row -> (adaptation, switching rule, extra env arguments).
-# An adaptation is a set of lerobot-maseil-adapt arguments and how many target demos it reads (None: the
-# protocol's adapt_demos), run once per cell and shared by its rows.
+TRUE_SEGMENTS = "--changepoints_column=subtask_boundary"  # DIAGNOSTIC: cut the demos at the labels' boundaries
+TRUE_SKILLS = "--skills_column=subtask_index"  # DIAGNOSTIC: each segment's skill is its labelled subtask
+# Rows that adapt a trained checkpoint again: row -> (adaptation, switching rule, extra env arguments). An
+# adaptation is a set of lerobot-maseil-adapt arguments, how many target demos it reads (None: the protocol's
+# adapt_demos) and which checkpoint it adapts ("method": the protocol's; "labelled": the heads trained on the
+# labelled segments), run once per cell and shared by its rows.
 ADAPTATIONS = {
-    "true_segments": (("--changepoints_column=subtask_boundary",), None),  # DIAGNOSTIC: the labels' boundaries
-    "aligned": (("--policy.head_conditioning=aligned",), None),
-    **{f"demos{n}": ((), n) for n in DEMO_COUNTS},
-    **{f"aligned_demos{n}": (("--policy.head_conditioning=aligned",), n) for n in DEMO_COUNTS},
+    "true_segments": ((TRUE_SEGMENTS,), None, "method"),
+    "aligned": (("--policy.head_conditioning=aligned",), None, "method"),
+    **{f"demos{n}": ((), n, "method") for n in DEMO_COUNTS},
+    **{f"aligned_demos{n}": (("--policy.head_conditioning=aligned",), n, "method") for n in DEMO_COUNTS},
+    "labelled_true_skills": ((TRUE_SEGMENTS, TRUE_SKILLS), None, "labelled"),
+    "labelled_pcoc": ((TRUE_SEGMENTS,), None, "labelled"),
 }
+ENV_COMPLETION = ("--env.goal=current_subtask",)  # what the env_progress switching reads
 READAPTED_ROWS = {
-    "maseil_true_segments_env_progress": ("true_segments", "env_progress", ("--env.goal=current_subtask",)),
+    "labelled_env_progress": ("labelled_true_skills", "env_progress", ENV_COMPLETION),
+    "labelled_fixed": ("labelled_true_skills", "fixed", ()),
+    "labelled_pcoc_fixed": ("labelled_pcoc", "fixed", ()),
+    "maseil_true_segments_env_progress": ("true_segments", "env_progress", ENV_COMPLETION),
     "maseil_true_segments": ("true_segments", "fixed", ()),
     "maseil_aligned": ("aligned", "fixed", ()),
     **{f"maseil_fixed_demos{n}": (f"demos{n}", "fixed", ()) for n in DEMO_COUNTS},
@@ -89,6 +108,9 @@ READAPTED_ROWS = {
 DEFAULT_ROWS = (
     "expert",
     "oracle_skill_bc",
+    "labelled_env_progress",
+    "labelled_fixed",
+    "labelled_pcoc_fixed",
     "maseil_true_segments_env_progress",
     "maseil_true_segments",
     "maseil_aligned",
@@ -97,10 +119,14 @@ DEFAULT_ROWS = (
 )
 DEMO_COUNT_ROWS = tuple(r for n in DEMO_COUNTS for r in (f"maseil_fixed_demos{n}", f"maseil_aligned_demos{n}"))
 ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS  # every row there is; a run asks for DEFAULT_ROWS unless told
-DIAGNOSTIC_ROWS = ROWS[:4]
+DIAGNOSTIC_ROWS = ROWS[:7]
 ROW_TITLES = {
     "expert": "1. scripted expert (DIAGNOSTIC: harness check)",
     "oracle_skill_bc": "2. skill-conditioned MLP told the true subtask, switched on env completion (DIAGNOSTIC)",
+    "labelled_env_progress": "3. MASEIL's heads trained on true segments and ids, plan of the demos' true "
+    "segments and ids, switched on env completion (DIAGNOSTIC)",
+    "labelled_fixed": "4. the same, fixed r_max (DIAGNOSTIC)",
+    "labelled_pcoc_fixed": "5. the same, skill ids from PCOC on the true segments, fixed r_max (DIAGNOSTIC)",
     "maseil_true_segments_env_progress": "4'. MASEIL adapted on the demos' true segments, switched on env "
     "completion (DIAGNOSTIC)",
     "maseil_true_segments": "5'. MASEIL adapted on the demos' true segments, fixed r_max (DIAGNOSTIC)",
@@ -115,7 +141,10 @@ ROW_TITLES = {
         for n in DEMO_COUNTS
     },
 }
-MASEIL_ROWS = ROWS[2:]
+# Rows that need the protocol's own MASEIL run (its checkpoint, or its evaluations).
+METHOD_ROWS = ("maseil_fixed", "maseil_closed_loop") + tuple(
+    row for row, (name, _, _) in READAPTED_ROWS.items() if ADAPTATIONS[name][2] == "method"
+)
 
 
 @dataclass
@@ -297,7 +326,8 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
     if "oracle_skill_bc" in ladder.rows:
         print(f"{tag} oracle skill-conditioned MLP", flush=True)
         rows["oracle_skill_bc"] = row_oracle_skill_bc(s, target, root, ladder)
-    if set(MASEIL_ROWS) & set(ladder.rows):
+    method = None
+    if set(METHOD_ROWS) & set(ladder.rows):
         print(f"{tag} MASEIL (the protocol's stages)", flush=True)
         method = run_target(s, target)
         for switching, result in method["eval"].items():
@@ -306,18 +336,49 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
                 "train_wall_s": method["train"]["wall_s"],
                 "boundary_f1": method["segment"]["f1"],
             }
-        if set(READAPTED_ROWS) & set(ladder.rows):
-            print(f"{tag} MASEIL re-adapted ({', '.join(r for r in READAPTED_ROWS if r in ladder.rows)})", flush=True)
-            rows.update(rows_readapted(s, target, root, method, ladder))
+    if set(READAPTED_ROWS) & set(ladder.rows):
+        print(f"{tag} adapted again ({', '.join(r for r in READAPTED_ROWS if r in ladder.rows)})", flush=True)
+        rows.update(rows_readapted(s, target, root, method, ladder))
     return rows
 
 
-def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict, ladder: LadderSettings) -> dict:
-    """The READAPTED_ROWS asked for: the protocol's checkpoint adapted again on the same target demos with each
-    needed ADAPTATIONS entry, then evaluated with the row's switching rule."""
-    checkpoint, demos = method["train"]["checkpoint"], method["data"]["target"]
+def stage_labelled_train(s: ProtocolSettings, target: str, root: Path) -> dict:
+    """DIAGNOSTIC: MASEIL's M-step trained on the labelled segments of the protocol's training data, with the
+    protocol's lerobot-train arguments and step count (experiments/labelled_training.py)."""
+    data = stage_data(s, target, root)
+    args = [f"--config_path={s.train_config}", f"--dataset.root={data['train']}", *s.policy_overrides]
+
+    def compute(stage: Path) -> dict:
+        run_dir = stage / "run"
+        command = lerobot_train_command(args, run_dir, s.train_steps, s.batch_size, s.seed)
+        module = [sys.executable, "-m", "lerobot_maseil.experiments.labelled_training"]
+        wall = run_cli([*module, *command[1:]], stage / "train.log", s.threads)
+        return {
+            "checkpoint": str(run_dir / "checkpoints" / "last" / "pretrained_model"),
+            "steps": s.train_steps,
+            "wall_s": wall,
+            "last_log": last_train_log(stage / "train.log"),
+        }
+
+    inputs = {"args": args, "steps": s.train_steps, "batch_size": s.batch_size, "seed": s.seed}
+    return run_stage(root / "labelled" / "train", compute, inputs)
+
+
+def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict | None, ladder: LadderSettings) -> dict:
+    """The READAPTED_ROWS asked for: a trained checkpoint (the protocol's, or the labelled M-step's) adapted
+    again on the same target demos with each needed ADAPTATIONS entry, then evaluated with the row's switching
+    rule."""
+    demos = stage_data(s, target, root)["target"]
+    checkpoints = {}
+
+    def checkpoint_of(kind: str) -> str:
+        if kind not in checkpoints:
+            trained = method["train"] if kind == "method" else stage_labelled_train(s, target, root)
+            checkpoints[kind] = trained["checkpoint"]
+        return checkpoints[kind]
+
     available = json.loads((Path(demos) / "meta" / "info.json").read_text())["total_episodes"]
-    n_demos = {name: count or s.adapt_demos for name, (_, count) in ADAPTATIONS.items()}  # None: the protocol's
+    n_demos = {name: count or s.adapt_demos for name, (_, count, _) in ADAPTATIONS.items()}  # None: the protocol's
     wanted = []
     for row in (row for row in READAPTED_ROWS if row in ladder.rows):
         n = n_demos[READAPTED_ROWS[row][0]]
@@ -328,9 +389,10 @@ def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict, l
     adapted = {}
     for name in dict.fromkeys(READAPTED_ROWS[row][0] for row in wanted):
         extra, n = ADAPTATIONS[name][0], n_demos[name]
+        checkpoint = checkpoint_of(ADAPTATIONS[name][2])
         adapted[name] = run_stage(
             root / f"adapt_{name}",
-            lambda stage, e=extra, k=n: run_adapt(stage, checkpoint, demos, k, s.threads, e),
+            lambda stage, c=checkpoint, e=extra, k=n: run_adapt(stage, c, demos, k, s.threads, e),
             {"checkpoint": checkpoint, "demos": demos, "n_demos": n, "args": list(extra)},
         )
     rows = {}

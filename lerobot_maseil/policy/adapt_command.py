@@ -157,13 +157,16 @@ def adapt_checkpoint(
     overwrite: bool = False,
     repo_id: str | None = None,
     changepoints_column: str | None = None,
+    skills_column: str | None = None,
     **overrides,
 ) -> AdaptResult:
     """Load, adapt on `episodes` of `dataset_root`, write the adapted checkpoint to `output_dir` (atomically).
 
     changepoints_column: cut the demos at this boolean column's true boundaries (`true_boundaries`, as the
     segmentation F1 scores them) instead of the segmenter: a diagnostic of what segmentation costs, e.g.
-    the kitchen's ground-truth `subtask_boundary`; the few-shot method itself never reads labels."""
+    the kitchen's ground-truth `subtask_boundary`; the few-shot method itself never reads labels.
+    skills_column: take each segment's skill from this integer column (its value at the segment's first step,
+    e.g. the kitchen's `subtask_index`) instead of PCOC: the same kind of diagnostic."""
     read_config(policy_path)  # what the inputs are, before where the output goes
     require_dataset(dataset_root)
     out = claim_output_dir(
@@ -178,7 +181,8 @@ def adapt_checkpoint(
     policy, preprocessor, postprocessor = load_checkpoint(policy_path, **overrides)
     meta = dataset_metadata(dataset_root, repo_id)  # read once: features, and the episodes' tasks
     check_features(meta.features, policy.config, f"--dataset.root={dataset_root}")
-    raw = read_episodes(dataset_root, episodes, repo_id, [changepoints_column] if changepoints_column else [])
+    extra = [c for c in (changepoints_column, skills_column) if c]
+    raw = read_episodes(dataset_root, episodes, repo_id, extra)
     shortest = max(2, policy.config.min_segment_length)
     short = {e: len(d[ACTION]) for e, d in zip(episodes, raw) if len(d[ACTION]) < shortest}
     if short:
@@ -190,6 +194,7 @@ def adapt_checkpoint(
             flags = torch.zeros(len(d[ACTION]), dtype=torch.bool)
             flags[true_boundaries(d.pop(changepoints_column))] = True
             changepoints.append(flags)
+    skills = [torch.as_tensor(d.pop(skills_column)).long() for d in raw] if skills_column else None
     demos = [preprocessor(dict(d)) for d in raw]  # normalised as at training time, on the policy's device
     out_of_range = inputs_out_of_range(demos, feature_names(meta.features))
     if out_of_range:
@@ -205,7 +210,7 @@ def adapt_checkpoint(
 
     policy.config.adaptation_tasks = episode_tasks(meta, episodes)  # saved in config.json
     start = time.perf_counter()
-    plan = adapt(policy, observations, actions, changepoints)
+    plan = adapt(policy, observations, actions, changepoints, skills)
     if plan.skills.is_cuda:
         torch.cuda.synchronize()
     wall_time = time.perf_counter() - start
@@ -224,6 +229,7 @@ def adapt_checkpoint(
         "tasks": policy.config.adaptation_tasks,
         "segmentation": {k: getattr(policy.config, k) for k in SEGMENTATION_OVERRIDES},
         "changepoints_column": changepoints_column,
+        "skills_column": skills_column,
         "plan_skills": plan.skills.tolist(),
         "plan_r_max": plan.r_max.tolist(),
         "inputs_out_of_range": out_of_range,
@@ -273,6 +279,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="diagnostic: cut the demos at this boolean column (e.g. subtask_boundary) instead of "
         "the segmenter, to measure what segmentation costs",
     )
+    parser.add_argument(
+        "--skills_column",
+        default=None,
+        help="diagnostic: each segment's skill from this integer column (e.g. subtask_index) instead of PCOC",
+    )
     args = parser.parse_args(argv)
     overrides = {k: getattr(args, k) for k in CONFIG_OVERRIDES}
     result = adapt_checkpoint(
@@ -283,6 +294,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         overwrite=args.overwrite,
         repo_id=args.repo_id,
         changepoints_column=args.changepoints_column,
+        skills_column=args.skills_column,
         **overrides,
     )
     print(f"plan: skills {result.plan.skills.tolist()}, r_max {result.plan.r_max.tolist()}")

@@ -58,17 +58,18 @@ def _aligned_plan_step(model: Maseil, state: Tensor, env_state: Tensor, mask: Te
     return torch.where(match >= 0, step_of_reference, torch.full_like(match, -1))
 
 
-def _given_changepoints(changepoints: Tensor | list[Tensor], mask: Tensor) -> Tensor:
-    """Pad 1-10 per-demo changepoint flags (T_i,) bool into (B, T) like `_demo_batch`, checking their lengths."""
-    flags = [changepoints] if isinstance(changepoints, Tensor) else list(changepoints)
+def _given_per_step(name: str, values: Tensor | list[Tensor], mask: Tensor, dtype: torch.dtype) -> Tensor:
+    """Pad 1-10 per-demo per-step values (T_i,) of `dtype` into (B, T) like `_demo_batch`, checking lengths."""
+    per_demo = [values] if isinstance(values, Tensor) else list(values)
     lengths = mask.sum(-1).tolist()
-    if len(flags) != len(lengths):
-        raise ValueError(f"changepoints: expected one (T,) bool tensor per demo ({len(lengths)}), got {len(flags)}")
-    out = torch.zeros_like(mask)
-    for i, (f, n) in enumerate(zip(flags, lengths, strict=True)):
-        if f.dtype != torch.bool or f.shape != (n,):
+    kind = str(dtype).removeprefix("torch.")
+    if len(per_demo) != len(lengths):
+        raise ValueError(f"{name}: expected one (T,) {kind} tensor per demo ({len(lengths)}), got {len(per_demo)}")
+    out = torch.zeros(mask.shape, dtype=dtype, device=mask.device)
+    for i, (f, n) in enumerate(zip(per_demo, lengths, strict=True)):
+        if f.dtype != dtype or f.shape != (n,):
             raise ValueError(
-                f"changepoints[{i}]: expected a ({n},) bool tensor (demo {i}'s length), got {tuple(f.shape)} {f.dtype}"
+                f"{name}[{i}]: expected a ({n},) {kind} tensor (demo {i}'s length), got {tuple(f.shape)} {f.dtype}"
             )
         out[i, :n] = f.to(mask.device)
     return out
@@ -80,6 +81,7 @@ def adapt(
     observations: Demo | list[Demo],
     actions: Tensor | list[Tensor],
     changepoints: Tensor | list[Tensor] | None = None,
+    skills: Tensor | list[Tensor] | None = None,
 ) -> SkillPlan:
     """Few-shot adaptation to 1-10 demos, in the policy's normalised space (the preprocessor's output).
 
@@ -99,6 +101,9 @@ def adapt(
     changepoints: (T,) bool per demo (True where a segment starts) to cut the demos with instead of the
     segmenter; a diagnostic (e.g. the kitchen's ground-truth subtask boundaries, to measure what segmentation
     costs), not the few-shot method, which never sees labels.
+    skills: (T,) long per demo in [0, n_skills): each segment takes the skill of its first step instead of
+    PCOC's MAP class; the same kind of diagnostic (the kitchen's labelled subtask ids, for heads trained on
+    them by experiments/labelled_training.py).
     """
     model, cfg = policy.model, policy.config
     policy.eval()
@@ -107,9 +112,15 @@ def adapt(
     if changepoints is None:
         changepoints = estep.e_step(model, state, env_state, action, mask).changepoints
     else:
-        changepoints = _given_changepoints(changepoints, mask)
+        changepoints = _given_per_step("changepoints", changepoints, mask, torch.bool)
     segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
-    skills = model.skill_log_posterior(hier).argmax(-1)  # MAP skill of each segment, (S,)
+    if skills is None:
+        skills = model.skill_log_posterior(hier).argmax(-1)  # MAP skill of each segment, (S,)
+    else:
+        per_step = _given_per_step("skills", skills, mask, torch.long)  # (B, T)
+        if bool(((per_step < 0) | (per_step >= cfg.n_skills))[mask].any()):
+            raise ValueError(f"skills: expected ids in [0, n_skills={cfg.n_skills})")
+        skills = per_step[segments.window, segments.start]  # (S,)
     if cfg.max_plan_step_length:
         # Pieces of bounded length, each of its whole segment's skill: segments and pieces are both ordered
         # by (demo, start), so a piece's segment is the last one starting at or before it.

@@ -125,6 +125,13 @@ def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resume
     assert json.loads((root / "adapt_aligned" / "result.json").read_text())["head_conditioning"] == "aligned"
     truth = json.loads((root / "adapt_true_segments" / "result.json").read_text())
     assert truth["changepoints_column"] == "subtask_boundary" and truth["head_conditioning"] == "segment"
+    labelled = json.loads((root / "adapt_labelled_true_skills" / "result.json").read_text())
+    assert labelled["policy_path"] == str(
+        root / "labelled" / "train" / "run" / "checkpoints" / "last" / "pretrained_model"
+    )
+    assert labelled["skills_column"] == "subtask_index" and labelled["changepoints_column"] == "subtask_boundary"
+    assert json.loads((root / "adapt_labelled_pcoc" / "result.json").read_text())["skills_column"] is None
+    assert json.loads((root / "labelled" / "train" / "result.json").read_text())["last_log"]["step"] == 2
     markdown_text = (tmp_path / "ladder.md").read_text()
     for row in ladder_module.DEFAULT_ROWS:
         assert f"| {ladder_module.ROW_TITLES[row]} | kinematic |" in markdown_text

@@ -514,6 +514,24 @@ def test_given_changepoints_replace_the_segmenter():
         adapt(policy, obs, acts, [cuts])
 
 
+def test_given_skills_replace_pcoc():
+    """The labelled-skill diagnostic: each segment takes the given id of its first step, and its head is that
+    skill's prior conditioned on the segment; ids out of range or of the wrong length are refused."""
+    policy = make_policy(head_conditioning="segment")
+    obs, action = make_demo(1, 24)
+    cuts = torch.zeros(24, dtype=torch.bool)
+    cuts[[8, 16]] = True
+    ids = torch.tensor([2] * 8 + [0] * 8 + [2] * 8)
+    plan = adapt(policy, obs, action, cuts, ids)
+    assert plan.skills.tolist() == [2, 0, 2] and plan.r_max.tolist() == [8, 8, 8]
+    stats = conditioned(policy, 0, [(obs, action, 8, 16)])
+    torch.testing.assert_close(plan.natural_mean[1], stats.natural_mean, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match=r"skills: expected ids in \[0, n_skills=3\)"):
+        adapt(policy, obs, action, cuts, torch.full((24,), 3))
+    with pytest.raises(ValueError, match=r"skills\[0\]: expected a \(24,\) int64"):
+        adapt(policy, obs, action, cuts, ids[:20])
+
+
 def test_long_segments_become_pieces_that_keep_their_segments_skill():
     """max_plan_step_length: each segment of the reference segmentation is split into near-equal pieces; a
     piece's skill is its whole segment's MAP skill, its r_max its length, its head conditioned on it alone."""
