@@ -131,6 +131,13 @@ def configure_rule(
         params |= {"threshold": config.changepoint_threshold, "min_segment_length": config.min_segment_length}
     elif config.segmentation_rule == "map_drop":
         params |= {"zeta": config.map_drop_zeta}
+    elif config.segmentation_rule == "effect":
+        params |= {
+            "step_change": config.effect_step_change,
+            "min_motion": config.effect_min_motion,
+            "max_pause": config.effect_max_pause,
+            "min_segment_length": config.min_segment_length,
+        }
     else:
         params |= {"k_segments": config.k_segments, "min_segment_length": config.min_segment_length}
     return params

@@ -216,6 +216,61 @@ def split_long_segments(changepoints: Tensor, max_length: int, mask: Tensor | No
     return (changepoints & mask) | new_piece
 
 
+def effect_changepoints(
+    values: Tensor,
+    step_change: float,
+    min_motion: int,
+    max_pause: int,
+    min_length: int,
+    mask: Tensor | None = None,
+) -> Tensor:
+    """Changepoints (B, T) bool where a motion of `values` (B, T, D) ends: a segment is "reach, then move one
+    thing", cut the step after that thing stops.
+
+    A step moves dimension d when d changes most to the next step, by at least `step_change`. A motion is a run
+    of steps that move one dimension, pauses of at most `max_pause` steps included; it ends when another
+    dimension moves or the pause grows longer. A motion of at least `min_motion` moving steps cuts the
+    sequence the step after its last moving step (shorter ones, such as a door nudged in passing, do not),
+    unless the cut is within `min_length` steps of the previous one or of the sequence's end. One scan over
+    time, vectorised over the batch.
+    """
+    if values.ndim != 3:
+        raise ValueError(f"values: expected (B, T, D), got {tuple(values.shape)}")
+    for name, value in (("min_motion", min_motion), ("max_pause", max_pause), ("min_length", min_length)):
+        if not isinstance(value, int) or value < (0 if name == "max_pause" else 1):
+            raise ValueError(f"{name}: expected an integer >= {0 if name == 'max_pause' else 1}, got {value!r}")
+    batch, steps = values.shape[:2]
+    mask = check_prefix_mask("mask", mask, (batch, steps))
+    if mask is None:
+        mask = torch.ones(batch, steps, dtype=torch.bool, device=values.device)
+    none = torch.full((batch,), -1, dtype=torch.long, device=values.device)
+    moved = none[:, None].expand(batch, steps).clone()  # dimension each step moves, -1: none, (B, T)
+    if steps > 1:
+        size, dim = (values[:, 1:] - values[:, :-1]).abs().max(-1)  # (B, T - 1) each
+        moved[:, :-1] = torch.where((size >= step_change) & mask[:, 1:], dim, none[:, None])
+    lengths = mask.sum(-1)  # (B,)
+    cuts = torch.zeros_like(mask)
+    current, count, pause, last = none.clone(), torch.zeros_like(none), torch.zeros_like(none), none.clone()
+    last_cut = torch.zeros_like(none)
+    for t in range(steps + 1):  # t = steps: the motions still running at the end end there
+        d = moved[:, t] if t < steps else none
+        other = (d >= 0) & (d != current)
+        ends = (current >= 0) & (other | ((d != current) & (pause >= max_pause)) | (t == steps))
+        at = last + 1  # the step after the motion's last moving step, (B,)
+        cut = ends & (count >= min_motion) & (at - last_cut >= min_length) & (lengths - at >= min_length)
+        rows = torch.nonzero(cut)[:, 0]
+        cuts[rows, at[rows]] = True
+        last_cut = torch.where(cut, at, last_cut)
+        current, count = torch.where(ends, none, current), torch.where(ends, 0, count)
+        starts = (d >= 0) & (d != current)
+        going_on = (d >= 0) & (d == current)
+        current = torch.where(starts, d, current)
+        count = torch.where(starts | going_on, count + 1, count)
+        pause = torch.where(starts | going_on, 0, pause + 1)
+        last = torch.where(starts | going_on, torch.full_like(last, t), last)
+    return cuts & mask
+
+
 def changepoint_steps(changepoints: Tensor) -> list[list[int]]:
     """Bool (B, T) -> the changepoint steps of each sequence."""
     return [torch.nonzero(row)[:, 0].tolist() for row in changepoints]

@@ -34,6 +34,10 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          differ), fixed r_max. No labels.
     maseil_fixed         the method: E-step segments, PCOC skills, adapted on the target demos, fixed r_max.
     maseil_closed_loop   the same checkpoint with the closed-loop switching rule.
+    maseil_effect        the same checkpoint adapted again with the "effect" switching rule (each plan step ends
+                         once the object dimension its demo segment moved last reaches its demo end value;
+                         time-out 2 x r_max). No labels. The labelled_effect and maseil_true_segments_effect
+                         rows (DIAGNOSTIC) do the same on true segments.
     maseil_fixed_demos{1,3,10}, maseil_aligned_demos{1,3,10}
                          the same checkpoint adapted on the first 1, 3 or 10 target demos (default and aligned
                          head conditioning), fixed r_max: the score against the number of demos (with 5, the
@@ -94,13 +98,29 @@ ADAPTATIONS = {
     "labelled_true_skills": ((TRUE_SEGMENTS, TRUE_SKILLS), None, "labelled"),
     "labelled_pcoc": ((TRUE_SEGMENTS,), None, "labelled"),
 }
+# The "effect" switching rule reads what adaptation records (each step's object dimension), so its rows adapt
+# again with it; a step whose object is slow gets up to twice its demo length.
+EFFECT = ("--policy.switching=effect", "--policy.switch_timeout=2.0")
+EFFECT_SEGMENTS = "--policy.segmentation_rule=effect"  # cut where the moving object dimension stops
+ADAPTATIONS |= {
+    "labelled_true_skills_effect": ((TRUE_SEGMENTS, TRUE_SKILLS, *EFFECT), None, "labelled"),
+    "true_segments_effect": ((TRUE_SEGMENTS, *EFFECT), None, "method"),
+    "effect": (EFFECT, None, "method"),
+    "labelled_effect_segments": ((EFFECT_SEGMENTS, *EFFECT), None, "labelled"),
+    "effect_segments": ((EFFECT_SEGMENTS, *EFFECT), None, "method"),
+}
 ENV_COMPLETION = ("--env.goal=current_subtask",)  # what the env_progress switching reads
 READAPTED_ROWS = {
     "labelled_env_progress": ("labelled_true_skills", "env_progress", ENV_COMPLETION),
+    "labelled_effect": ("labelled_true_skills_effect", "effect", ()),
+    "labelled_effect_segments": ("labelled_effect_segments", "effect", ()),
     "labelled_fixed": ("labelled_true_skills", "fixed", ()),
     "labelled_pcoc_fixed": ("labelled_pcoc", "fixed", ()),
     "maseil_true_segments_env_progress": ("true_segments", "env_progress", ENV_COMPLETION),
+    "maseil_true_segments_effect": ("true_segments_effect", "effect", ()),
     "maseil_true_segments": ("true_segments", "fixed", ()),
+    "maseil_effect": ("effect", "effect", ()),
+    "maseil_effect_segments": ("effect_segments", "effect", ()),
     "maseil_aligned": ("aligned", "fixed", ()),
     **{f"maseil_fixed_demos{n}": (f"demos{n}", "fixed", ()) for n in DEMO_COUNTS},
     **{f"maseil_aligned_demos{n}": (f"aligned_demos{n}", "fixed", ()) for n in DEMO_COUNTS},
@@ -109,30 +129,42 @@ DEFAULT_ROWS = (
     "expert",
     "oracle_skill_bc",
     "labelled_env_progress",
+    "labelled_effect",
+    "labelled_effect_segments",
     "labelled_fixed",
     "labelled_pcoc_fixed",
     "maseil_true_segments_env_progress",
+    "maseil_true_segments_effect",
     "maseil_true_segments",
     "maseil_aligned",
     "maseil_fixed",
     "maseil_closed_loop",
+    "maseil_effect",
+    "maseil_effect_segments",
 )
 DEMO_COUNT_ROWS = tuple(r for n in DEMO_COUNTS for r in (f"maseil_fixed_demos{n}", f"maseil_aligned_demos{n}"))
 ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS  # every row there is; a run asks for DEFAULT_ROWS unless told
-DIAGNOSTIC_ROWS = ROWS[:7]
+DIAGNOSTIC_ROWS = ROWS[:10]
 ROW_TITLES = {
     "expert": "1. scripted expert (DIAGNOSTIC: harness check)",
     "oracle_skill_bc": "2. skill-conditioned MLP told the true subtask, switched on env completion (DIAGNOSTIC)",
     "labelled_env_progress": "3. MASEIL's heads trained on true segments and ids, plan of the demos' true "
     "segments and ids, switched on env completion (DIAGNOSTIC)",
+    "labelled_effect": "3e. the same, switched by the effect rule (no labels in the switching; DIAGNOSTIC)",
+    "labelled_effect_segments": "3s. the same heads (DIAGNOSTIC), adapted on the effect rule's segments with "
+    "PCOC's ids, effect switching: no label at test time",
     "labelled_fixed": "4. the same, fixed r_max (DIAGNOSTIC)",
     "labelled_pcoc_fixed": "5. the same, skill ids from PCOC on the true segments, fixed r_max (DIAGNOSTIC)",
     "maseil_true_segments_env_progress": "4'. MASEIL adapted on the demos' true segments, switched on env "
     "completion (DIAGNOSTIC)",
+    "maseil_true_segments_effect": "4e'. MASEIL adapted on the demos' true segments, effect switching (DIAGNOSTIC)",
     "maseil_true_segments": "5'. MASEIL adapted on the demos' true segments, fixed r_max (DIAGNOSTIC)",
     "maseil_aligned": "6+. MASEIL, every demo conditions the plan (head_conditioning=aligned), fixed r_max",
     "maseil_fixed": "6. MASEIL: E-step segments, PCOC skills, fixed r_max",
     "maseil_closed_loop": "6'. MASEIL: the same, closed-loop switching",
+    "maseil_effect": "6e. MASEIL: the same, effect switching (a skill ends when its object reaches its demo end value)",
+    "maseil_effect_segments": "6s. MASEIL adapted on the effect rule's segments (cut where the moving object "
+    "stops), effect switching",
     **{
         f"maseil_fixed_demos{n}": f"6 ({n} demos). MASEIL adapted on {n} target demos, fixed r_max" for n in DEMO_COUNTS
     },

@@ -45,6 +45,9 @@ OUT_OF_RANGE_STD = 10.0
 # conditioned, how skills switch, and the device.
 SEGMENTATION_OVERRIDES = (
     "segmentation_rule",
+    "effect_step_change",
+    "effect_min_motion",
+    "effect_max_pause",
     "k_segments",
     "changepoint_threshold",
     "min_segment_length",
@@ -56,6 +59,8 @@ CONFIG_OVERRIDES = (
     "switch_timeout",
     "switch_min_fraction",
     "switch_features",
+    "effect_tolerance",
+    "effect_min_change",
     "head_conditioning",
     "max_plan_step_length",
     "device",
@@ -266,9 +271,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--policy.switch_timeout", dest="switch_timeout", type=float, default=None)
     parser.add_argument("--policy.switch_min_fraction", dest="switch_min_fraction", type=float, default=None)
     parser.add_argument("--policy.switch_features", dest="switch_features", default=None)
+    parser.add_argument("--policy.effect_tolerance", dest="effect_tolerance", type=float, default=None)
+    parser.add_argument("--policy.effect_min_change", dest="effect_min_change", type=float, default=None)
     parser.add_argument("--policy.head_conditioning", dest="head_conditioning", default=None)
     parser.add_argument("--policy.max_plan_step_length", dest="max_plan_step_length", type=int, default=None)
     parser.add_argument("--policy.segmentation_rule", dest="segmentation_rule", default=None)
+    parser.add_argument("--policy.effect_step_change", dest="effect_step_change", type=float, default=None)
+    parser.add_argument("--policy.effect_min_motion", dest="effect_min_motion", type=int, default=None)
+    parser.add_argument("--policy.effect_max_pause", dest="effect_max_pause", type=int, default=None)
     parser.add_argument("--policy.k_segments", dest="k_segments", type=int, default=None)
     parser.add_argument("--policy.changepoint_threshold", dest="changepoint_threshold", type=float, default=None)
     parser.add_argument("--policy.min_segment_length", dest="min_segment_length", type=int, default=None)

@@ -75,6 +75,27 @@ def _given_per_step(name: str, values: Tensor | list[Tensor], mask: Tensor, dtyp
     return out
 
 
+def _late_change(hier, n_robot: int, n_state: int) -> Tensor:
+    """Change of every object dimension over the last quarter (at least one step) of each segment, (S, ds + n_obj),
+    0 at the robot's dimensions: what each segment was doing to the objects when it ended."""
+    values = hier.values[..., :n_state]  # (S, L, ds + n_obj)
+    last = (hier.lengths - 1).clamp(min=0)  # (S,)
+    before = (last - (hier.lengths // 4).clamp(min=1)).clamp(min=0)  # (S,)
+    rows = torch.arange(values.shape[0], device=values.device)
+    change = values[rows, last] - values[rows, before]
+    change[:, :n_robot] = 0
+    return change
+
+
+def _effect(change: Tensor, min_change: float) -> Tensor:
+    """+1 / -1 at the dimension of largest |change| of each plan step (K, D), 0 elsewhere and where none reaches
+    `min_change`: the "effect" switching rule's dimension and direction."""
+    size, where = change.abs().max(-1)  # (K,) each
+    effect = torch.zeros_like(change)
+    effect[torch.arange(change.shape[0], device=change.device), where] = change.gather(1, where[:, None])[:, 0].sign()
+    return torch.where((size >= min_change)[:, None], effect, torch.zeros_like(effect))
+
+
 @torch.no_grad()
 def adapt(
     policy: MaseilPolicy,
@@ -133,6 +154,7 @@ def adapt(
     n_segments = skills.shape[0]
     last = (segments.lengths - 1).clamp(min=0)
     end_state = hier.values[torch.arange(n_segments), last, : cfg.switch_state_dim]  # (S, ds + n_obj)
+    late_change = _late_change(hier, state.shape[-1], cfg.switch_state_dim)  # (S, ds + n_obj)
 
     # Segments are ordered by demo, then by time: position of each within its demo.
     per_demo = torch.bincount(segments.window, minlength=n_demos)  # (B,)
@@ -146,9 +168,11 @@ def adapt(
         plan_skills = torch.where(first_votes == votes.max(-1).values, by_demo[0], votes.argmax(-1))
         r_max = segments.lengths.view(n_demos, n_steps).to(end_state.dtype).mean(0).round().long()
         plan_end = end_state.view(n_demos, n_steps, -1).mean(0)
+        plan_change = late_change.view(n_demos, n_steps, -1).mean(0)
         step_of_segment = position
     else:
         plan_skills, r_max, plan_end = skills[:n_steps], segments.lengths[:n_steps], end_state[:n_steps]
+        plan_change = late_change[:n_steps]
         step_of_segment = torch.where(segments.window == 0, position, torch.full_like(position, -1))
 
     # Which demo steps condition the head of each plan step, (K, n_points).
@@ -172,7 +196,8 @@ def adapt(
         point_mask = uses[:, point_segment]
     heads = model.primitive_prior().head(plan_skills)  # the prior of each step's skill, (K, ...)
     stats = alpaca.batch_posterior(heads, phi.expand(n_steps, *phi.shape), y.expand(n_steps, *y.shape), point_mask)
-    fields = (plan_skills, stats.cov, stats.natural_mean, heads.noise_var, r_max, plan_end)
+    effect = _effect(plan_change, cfg.effect_min_change)
+    fields = (plan_skills, stats.cov, stats.natural_mean, heads.noise_var, r_max, plan_end, effect)
     plan = SkillPlan(*(x.detach().clone().contiguous() for x in fields))  # own storage each: safetensors-safe
     policy.set_plan(plan)
     return plan

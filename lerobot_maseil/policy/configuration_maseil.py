@@ -9,8 +9,8 @@ from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
-SEGMENTATION_RULES = ("smoothed", "filtered", "map_drop", "k_segments")
-SWITCHING_RULES = ("fixed", "closed_loop", "env_progress")
+SEGMENTATION_RULES = ("smoothed", "filtered", "map_drop", "k_segments", "effect")
+SWITCHING_RULES = ("fixed", "closed_loop", "effect", "env_progress")
 HEAD_CONDITIONING_RULES = ("segment", "skill", "aligned")
 SWITCH_FEATURES = ("robot+objects", "robot")
 MAX_ADAPT_DEMOS = 10
@@ -75,7 +75,14 @@ class MaseilConfig(PreTrainedConfig):
             rule on the online filtered p(changepoint at t | steps up to t): what a segmenter that cannot look
             ahead gets), "map_drop" (the paper's
             rule: the MAP run length falls below `map_drop_zeta`), "k_segments" (exact MAP split into
-            `k_segments` segments; windows too short for that get fewer).
+            `k_segments` segments; windows too short for that get fewer), "effect" (not the run-length model:
+            a cut where the object dimension that moves stops, see `effect_step_change`; segments are then
+            "reach and move one thing").
+        effect_step_change: The "effect" rule: a step moves an object dimension when it changes by at least this
+            much (normalised) to the next step; the dimension that changes most is the one that moves.
+        effect_min_motion: The "effect" rule: a motion (a run of steps moving one dimension) cuts only when it
+            has at least this many moving steps; cuts are at least `min_segment_length` apart.
+        effect_max_pause: The "effect" rule: pauses of up to this many steps inside a motion do not end it.
         changepoint_threshold: Threshold of the "smoothed" and "filtered" rules (0.97: measured, see the field's comment).
         min_segment_length: Minimum segment length of the "smoothed", "filtered" and "k_segments" rules (15: measured).
         map_drop_zeta: zeta of the "map_drop" rule.
@@ -98,7 +105,14 @@ class MaseilConfig(PreTrainedConfig):
             state of the skill's demo segment, with `switch_timeout` x r_max_k steps as a time-out) or, a
             DIAGNOSTIC that uses ground truth, "env_progress" (switch when the goal part of
             observation.environment_state changes: with the kitchen env's `--env.goal=current_subtask` that is
-            the moment the env credits a subtask; the issue-14 ladder's "true switching" rows, never the method).
+            the moment the env credits a subtask; the issue-14 ladder's "true switching" rows, never the method)
+            or "effect" (a skill is done when what it was changing does what it did in the demo: at adaptation
+            each plan step records the object dimension that moved most over the last quarter of its demo
+            segment, with the direction it moved in and its value at the segment's end; at test time the step
+            ends once that dimension has reached its end value (within `effect_tolerance`, in the direction of
+            motion, so an overshoot counts), after `switch_min_fraction` x r_max steps, with `switch_timeout`
+            x r_max steps as a time-out; a step whose objects were still at its end (a reach) runs its fixed
+            r_max).
         switch_threshold: Root-mean-square distance per dimension, in normalised robot + object state, below
             which the closed-loop rule considers the skill done.
         switch_timeout: Time-out of the closed-loop rule as a multiple of r_max (> 0).
@@ -110,6 +124,10 @@ class MaseilConfig(PreTrainedConfig):
             deviation of 3e-4 or 0 turn sensor noise into normalised distances of ~0.7 per step, which swamp the
             robot + object distance; the robot state alone goes from ~1.4 at a segment's start to ~0.3 one step
             before its end, medians over 80 labelled subtask segments).
+        effect_tolerance: How far short of its demo end value (normalised units, along the direction of motion)
+            the "effect" rule's object dimension may be when it calls the skill done.
+        effect_min_change: Smallest normalised change of an object dimension over the last quarter of a demo
+            segment that makes it the segment's effect (below it the segment moved no object at its end).
         adaptation_tasks: The dataset `task` strings of the demos the plan was adapted on (written by
             `lerobot-maseil-adapt`; empty for a trained checkpoint or a plan set in Python). An environment whose
             task is another one is refused at its first action: the plan would run another task's skills and
@@ -175,6 +193,11 @@ class MaseilConfig(PreTrainedConfig):
     min_segment_length: int = 15
     map_drop_zeta: int = 5
     k_segments: int = 4
+    # The effect rule, in normalised object units: a subtask moves its object by 0.5-1.5, sensor noise of the
+    # human demos is ~0.006 per step.
+    effect_step_change: float = 0.02
+    effect_min_motion: int = 8
+    effect_max_pause: int = 5
 
     # Test time: switching between the skills of the adapted plan.
     head_conditioning: str = "segment"
@@ -184,6 +207,10 @@ class MaseilConfig(PreTrainedConfig):
     switch_timeout: float = 1.0
     switch_min_fraction: float = 0.0
     switch_features: str = "robot+objects"
+    # Normalised object units (std + normalization_eps): a kitchen subtask moves its object 0.5-1.5 over a
+    # segment's last quarter, static objects move 0 (scripted) or ~0.006 (the human demos' sensor noise).
+    effect_tolerance: float = 0.1
+    effect_min_change: float = 0.05
     adaptation_tasks: list[str] = field(default_factory=list)
     allow_task_mismatch: bool = False
 
@@ -262,6 +289,18 @@ class MaseilConfig(PreTrainedConfig):
         for name in ("switch_threshold", "switch_timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
+        if not self.effect_step_change > 0:
+            raise ValueError(f"effect_step_change: expected > 0, got {self.effect_step_change}")
+        if not isinstance(self.effect_min_motion, int) or self.effect_min_motion < 1:
+            raise ValueError(f"effect_min_motion: expected an integer >= 1, got {self.effect_min_motion!r}")
+        if not isinstance(self.effect_max_pause, int) or self.effect_max_pause < 0:
+            raise ValueError(f"effect_max_pause: expected an integer >= 0, got {self.effect_max_pause!r}")
+        if self.segmentation_rule == "effect" and self.n_object_dims == 0:
+            raise ValueError("segmentation_rule='effect' needs object state: n_object_dims > 0")
+        if not self.effect_tolerance >= 0:
+            raise ValueError(f"effect_tolerance: expected >= 0, got {self.effect_tolerance}")
+        if not self.effect_min_change > 0:
+            raise ValueError(f"effect_min_change: expected > 0, got {self.effect_min_change}")
         if not 0.0 <= self.switch_min_fraction <= self.switch_timeout:
             raise ValueError(
                 f"switch_min_fraction: expected 0 <= switch_min_fraction <= switch_timeout = {self.switch_timeout}, "

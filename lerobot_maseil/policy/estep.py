@@ -8,6 +8,9 @@ The segmentation rules (maths.md, "Segmentation") are `MaseilConfig.segmentation
     filtered    the same peak rule on the online filtered p(r_t = 0 | y_{1:t})
     map_drop    the paper's rule: the MAP run length falls below zeta
     k_segments  the exact MAP split into K segments (a sequence too short for K gets as many as fit)
+    effect      not the run-length model's: a cut where the object dimension that moves stops (segmentation.
+                effect_changepoints on the object part of the environment state), so that a segment is "reach
+                and move one thing"; the filter still runs, for the E-step's loss
 
 The rule never passes a gradient: the cut is a hard E-step decision.
 """
@@ -41,7 +44,8 @@ def e_step(model, state: Tensor, env_state: Tensor, action: Tensor, mask: Tensor
     smoothed = None
     if smooth or model.config.segmentation_rule == "smoothed":
         smoothed = _smooth(ll, filtered, segmenter.hazard_logit, mask)
-    changepoints = cut(model.config, ll, filtered, mask, smoothed)
+    objects = env_state[..., : model.config.n_object_dims]
+    changepoints = cut(model.config, ll, filtered, mask, smoothed, objects=objects)
     return EStep(ll, filtered, changepoints, smoothed)
 
 
@@ -53,10 +57,23 @@ def cut(
     mask: Tensor,
     smoothed: moca.SmootherOutput | None = None,
     hazard_logit: Tensor | None = None,
+    objects: Tensor | None = None,
 ) -> Tensor:
     """Changepoints (B, T) bool by `config.segmentation_rule` from the run-length predictive ll (B, T, R) and
-    its filter; the smoothed rule takes `smoothed`, or computes it from `hazard_logit`."""
+    its filter; the smoothed rule takes `smoothed`, or computes it from `hazard_logit`; the effect rule reads
+    `objects` (B, T, n_object_dims), the normalised object state."""
     rule = config.segmentation_rule
+    if rule == "effect":
+        if objects is None or objects.shape[-1] == 0:
+            raise ValueError("segmentation_rule='effect' needs object state (n_object_dims > 0)")
+        return segmentation.effect_changepoints(
+            objects.detach(),
+            config.effect_step_change,
+            config.effect_min_motion,
+            config.effect_max_pause,
+            config.min_segment_length,
+            mask,
+        )
     if rule == "map_drop":
         return segmentation.map_drop_changepoints(filtered.log_posterior.detach(), config.map_drop_zeta, mask)
     if rule == "k_segments":

@@ -357,6 +357,15 @@ class MaseilPolicy(PreTrainedPolicy):
         elif self.config.switching == "env_progress":  # DIAGNOSTIC: the env's goal names the current subtask
             goal = batch[OBS_ENV_STATE][..., self.config.n_object_dims :]
             done = (goal != self._last_goal).any(-1)
+        elif self.config.switching == "effect":
+            cfg = self.config
+            x = torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE][..., : cfg.n_object_dims]], -1)
+            effect = plan.effect[skill]  # +1 / -1 at the step's object dimension, (B, ds + n_obj)
+            past_end = (effect * (x - plan.end_state[skill])).sum(-1)  # how far past its end value it is, (B,)
+            earliest = torch.ceil(cfg.switch_min_fraction * r_max.to(x.dtype))
+            timeout = torch.ceil(cfg.switch_timeout * r_max.to(x.dtype))
+            reached = ((past_end >= -cfg.effect_tolerance) & (steps >= earliest)) | (steps >= timeout)
+            done = torch.where(effect.abs().sum(-1) > 0, reached, steps >= r_max)  # no effect: fixed r_max
         else:
             cfg = self.config
             x = torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE][..., : cfg.n_object_dims]], -1)

@@ -18,6 +18,9 @@ class SkillPlan:
     noise_var: Tensor  # Sigma_eps of each step's skill, (K, n_y)
     r_max: Tensor  # steps each skill runs for (its demo segment's length), (K,) long
     end_state: Tensor  # normalised robot + object state at the end of each step's demo segment, (K, ds + n_obj)
+    # The "effect" switching rule's dimension of each step: +1 / -1 at the object dimension that rose / fell
+    # most over the last quarter of its demo segment, 0 elsewhere (all 0: no object moved then), (K, ds + n_obj)
+    effect: Tensor
 
 
 PLAN_FIELDS = tuple(SkillPlan.__dataclass_fields__)
@@ -39,11 +42,15 @@ class PlanBuffers(nn.Module):
             "noise_var": torch.zeros(0, n_y),
             "r_max": torch.zeros(0, dtype=torch.long),
             "end_state": torch.zeros(0, n_state),
+            "effect": torch.zeros(0, n_state),
         }
         for name in PLAN_FIELDS:
             self.register_buffer(name, empty[name])
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        end = state_dict.get(prefix + "end_state")
+        if end is not None and prefix + "effect" not in state_dict:  # adapted before the effect rule existed
+            state_dict[prefix + "effect"] = torch.zeros_like(end)  # no effect: the rule falls back to fixed r_max
         for name in PLAN_FIELDS:
             stored = state_dict.get(prefix + name)
             if stored is not None:

@@ -185,3 +185,70 @@ def test_alignment_to_reference_is_the_identity_on_itself_and_halves_a_slowed_co
         align_to_reference(ref, sequences, torch.tensor([0, 40]))
     with pytest.raises(ValueError, match="sequences"):
         align_to_reference(ref, torch.zeros(2, 5, 4), torch.tensor([5, 5]))
+
+
+# --- the effect rule: cut where the moving object dimension stops ----------------------------------------------
+def _ramp(steps: int, start: int, n: int, size: float = 0.1) -> torch.Tensor:
+    """A value that rises by `size` per step from step `start` for `n` steps: steps start..start+n-1 move it."""
+    t = torch.arange(steps, dtype=torch.float32)
+    return (t - start).clamp(0, n) * size
+
+
+def _effect_reference(values, step_change, min_motion, max_pause, min_length, length):
+    """The effect rule written out step by step for one sequence of `length` real steps."""
+    moved = []
+    for t in range(length):
+        if t + 1 < length:
+            change = (values[t + 1] - values[t]).abs()
+            moved.append(int(change.argmax()) if float(change.max()) >= step_change else -1)
+        else:
+            moved.append(-1)
+    cuts, last_cut = [], 0
+    current, count, pause, last = -1, 0, 0, -1
+    for t in range(length + 1):
+        d = moved[t] if t < length else -1
+        if current >= 0 and ((d >= 0 and d != current) or (d != current and pause >= max_pause) or t == length):
+            at = last + 1
+            if count >= min_motion and at - last_cut >= min_length and length - at >= min_length:
+                cuts.append(at)
+                last_cut = at
+            current, count = -1, 0
+        if d >= 0:
+            if d != current:
+                current, count = d, 0
+            count, pause, last = count + 1, 0, t
+        else:
+            pause += 1
+    return cuts
+
+
+def test_the_effect_rule_cuts_after_each_long_motion_and_not_after_a_nudge():
+    steps = 60
+    values = torch.stack([_ramp(steps, 5, 15), _ramp(steps, 25, 3), _ramp(steps, 30, 15)], -1)[None]
+    cuts = segmentation.effect_changepoints(values, 0.05, 8, 5, 5)
+    assert segmentation.changepoint_steps(cuts) == [[20, 45]]  # the 3-step nudge of dimension 1 cuts nothing
+    assert segmentation.changepoint_steps(segmentation.effect_changepoints(values, 0.05, 8, 5, 16)) == [[20]]
+    # a pause of 2 steps inside dimension 0's motion: one motion with max_pause 5, two (8 and 5 steps) with 1
+    paused = values.clone()
+    paused[0, :, 0] = _ramp(steps, 5, 8) + _ramp(steps, 15, 7)
+    assert segmentation.changepoint_steps(segmentation.effect_changepoints(paused, 0.05, 8, 5, 5)) == [[22, 45]]
+    assert segmentation.changepoint_steps(segmentation.effect_changepoints(paused, 0.05, 8, 1, 5)) == [[13, 45]]
+    with pytest.raises(ValueError, match="min_motion"):
+        segmentation.effect_changepoints(values, 0.05, 0, 5, 5)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.data())
+def test_the_effect_rule_matches_its_step_by_step_form_with_padding(data):
+    batch, steps, dims = data.draw(st.integers(1, 3)), data.draw(st.integers(2, 40)), data.draw(st.integers(1, 4))
+    g = torch.Generator().manual_seed(data.draw(st.integers(0, 10_000)))
+    moves = (torch.rand(batch, steps, dims, generator=g) < 0.3).float() * torch.rand(batch, steps, dims, generator=g)
+    values = moves.cumsum(1)  # sparse motions of random sizes
+    lengths = [data.draw(st.integers(1, steps)) for _ in range(batch)]
+    mask = torch.arange(steps)[None] < torch.tensor(lengths)[:, None]
+    values = torch.where(mask[..., None], values, torch.full_like(values, 7.0))  # padding must not matter
+    change, motion, pause, length = 0.2, data.draw(st.integers(1, 4)), data.draw(st.integers(0, 3)), 3
+    cuts = segmentation.effect_changepoints(values, change, motion, pause, length, mask)
+    for b in range(batch):
+        expected = _effect_reference(values[b], change, motion, pause, length, lengths[b])
+        assert segmentation.changepoint_steps(cuts[b : b + 1]) == [expected]

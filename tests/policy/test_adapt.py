@@ -189,6 +189,23 @@ def test_plan_is_saved_reloaded_and_moved_with_the_policy(tmp_path):
         trained.select_action({OBS_STATE: torch.zeros(1, DS), OBS_ENV_STATE: torch.zeros(1, DE)})
 
 
+def test_a_plan_adapted_before_the_effect_rule_loads_with_no_effect(tmp_path):
+    """Checkpoints adapted before `effect` existed hold no such buffer: they load, with every step effect-free
+    (so the effect rule runs them on fixed r_max)."""
+    from safetensors.torch import load_file, save_file
+
+    policy = make_policy()
+    obs, action = make_demo(1, 24)
+    plan = adapt(policy, obs, action)
+    policy.save_pretrained(tmp_path)
+    weights = load_file(tmp_path / "model.safetensors")
+    del weights["plan_buffers.effect"]
+    save_file(weights, tmp_path / "model.safetensors", metadata={"format": "pt"})
+    reloaded = MaseilPolicy.from_pretrained(tmp_path)
+    torch.testing.assert_close(reloaded.plan.effect, torch.zeros_like(plan.effect))
+    torch.testing.assert_close(reloaded.plan.end_state, plan.end_state)
+
+
 def hand_made_plan(policy: MaseilPolicy) -> SkillPlan:
     g = torch.Generator().manual_seed(7)
     n_phi, k = policy.config.n_phi, 3
@@ -200,7 +217,15 @@ def hand_made_plan(policy: MaseilPolicy) -> SkillPlan:
         noise_var=torch.rand(k, DA, generator=g) + 0.1,
         r_max=torch.tensor([4, 3, 5]),
         end_state=torch.stack([torch.full((DS + N_OBJ,), v) for v in (1.0, 2.0, 3.0)]),
+        effect=_effect_rows({0: (DS + 2, 1.0), 2: (DS + 5, -1.0)}),  # step 1 moved no object at its end
     )
+
+
+def _effect_rows(rows: dict[int, tuple[int, float]], k: int = 3) -> torch.Tensor:
+    effect = torch.zeros(k, DS + N_OBJ)
+    for step, (dim, sign) in rows.items():
+        effect[step, dim] = sign
+    return effect
 
 
 def expected_action(policy: MaseilPolicy, plan: SkillPlan, batch: dict, steps: list[int]) -> torch.Tensor:
@@ -297,6 +322,47 @@ def test_closed_loop_on_robot_state_only_ignores_the_objects(features):
     torch.testing.assert_close(policy.select_action(batch), expected_action(policy, plan, batch, [expected]))
 
 
+def test_effect_switching_ends_a_skill_when_its_object_reaches_its_demo_end_value():
+    """The "effect" rule: step 0 ends once object dim 2 has risen to its end value 1.0 (within the tolerance;
+    an overshoot counts), step 1 moved no object and runs its fixed r_max = 3, step 2 (dim 5 falling to 3.0)
+    is the last and runs on. Env 1's object never rises: step 0 times out after 2 x r_max = 8 steps."""
+    policy = make_policy(switching="effect", switch_timeout=2.0, effect_tolerance=0.1)
+    plan = hand_made_plan(policy)  # r_max 4, 3, 5
+    policy.set_plan(plan)
+    g = torch.Generator().manual_seed(6)
+    rising = [0.0, 0.5, 0.85, 0.95, 1.4, 0.0, 0.0, 0.0, 0.0, 0.0]  # env 0's dim 2: reaches 0.9+ at step 3
+    expected_0 = [0, 0, 0, 1, 1, 1, 2, 2, 2, 2]
+    expected_1 = [0] * 8 + [1, 1]
+    for t in range(len(rising)):
+        batch = observation([0.0, 0.0], g)
+        batch[OBS_ENV_STATE][0, 2] = rising[t]
+        batch[OBS_ENV_STATE][1, 2] = -1.0
+        torch.testing.assert_close(
+            policy.select_action(batch), expected_action(policy, plan, batch, [expected_0[t], expected_1[t]])
+        )
+
+
+def test_adaptation_records_the_object_dimension_each_segment_moved_last():
+    """effect: +1 / -1 at the object dimension that changed most over the last quarter of the segment, none
+    where no object moved then (a robot-only change never counts)."""
+    policy = make_policy(head_conditioning="segment", effect_min_change=0.05)
+    obs, action = make_demo(1, 24)
+    env = obs[OBS_ENV_STATE].clone()
+    env[:, :N_OBJ] = 0.0
+    env[4:8, 3] = torch.linspace(0.0, 1.0, 4)  # rises at the end of segment 0 (steps 0..7; last quarter 5..7)
+    env[8:, 3] = 1.0
+    env[8:10, 6] = -torch.linspace(0.0, 1.0, 2)  # falls early in segment 1 (steps 8..15), then sits still
+    env[10:, 6] = -1.0
+    env[20:24, 1] = -torch.linspace(0.0, 0.4, 4)  # falls at the end of segment 2 (16..23)
+    state = obs[OBS_STATE].clone()
+    state[14:16, 0] = 5.0  # the robot moves at segment 1's end: not an effect
+    cuts = torch.zeros(24, dtype=torch.bool)
+    cuts[[8, 16]] = True
+    plan = adapt(policy, {OBS_STATE: state, OBS_ENV_STATE: env}, action, cuts)
+    expected = _effect_rows({0: (DS + 3, 1.0), 2: (DS + 1, -1.0)})
+    torch.testing.assert_close(plan.effect, expected)
+
+
 def test_env_progress_switches_the_step_after_the_goal_changes_and_never_on_time():
     """The DIAGNOSTIC rule of the ladder: a change of the goal part is the env crediting a subtask."""
     policy = make_policy(switching="env_progress")
@@ -327,6 +393,8 @@ def test_switching_config_is_validated():
         ("switch_features", "goal"),
         ("switch_min_fraction", -0.1),
         ("switch_min_fraction", 1.5),
+        ("effect_tolerance", -0.1),
+        ("effect_min_change", 0.0),
     ):
         with pytest.raises(ValueError, match=field):
             make_policy(**{field: value})
