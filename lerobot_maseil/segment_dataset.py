@@ -134,6 +134,7 @@ def configure_rule(
     elif config.segmentation_rule == "effect":
         params |= {
             "step_change": config.effect_step_change,
+            "noise_scale": config.effect_noise_scale,
             "min_motion": config.effect_min_motion,
             "max_pause": config.effect_max_pause,
             "min_segment_length": config.min_segment_length,

@@ -223,11 +223,15 @@ def effect_changepoints(
     max_pause: int,
     min_length: int,
     mask: Tensor | None = None,
+    noise_scale: float = 0.0,
 ) -> Tensor:
     """Changepoints (B, T) bool where a motion of `values` (B, T, D) ends: a segment is "reach, then move one
     thing", cut the step after that thing stops.
 
-    A step moves dimension d when d changes most to the next step, by at least `step_change`. A motion is a run
+    Each dimension's step change is measured against its threshold s_d = max(step_change, noise_scale x the
+    median |step change| of d over the sequence's real steps): a dimension that jitters all the time (the
+    median is its noise, since any one object moves in a small part of a demo) needs a larger change to count
+    as moving. A step moves the dimension of largest change / s_d when that ratio is at least 1. A motion is a run
     of steps that move one dimension, pauses of at most `max_pause` steps included; it ends when another
     dimension moves or the pause grows longer. A motion of at least `min_motion` moving steps cuts the
     sequence the step after its last moving step (shorter ones, such as a door nudged in passing, do not),
@@ -246,8 +250,12 @@ def effect_changepoints(
     none = torch.full((batch,), -1, dtype=torch.long, device=values.device)
     moved = none[:, None].expand(batch, steps).clone()  # dimension each step moves, -1: none, (B, T)
     if steps > 1:
-        size, dim = (values[:, 1:] - values[:, :-1]).abs().max(-1)  # (B, T - 1) each
-        moved[:, :-1] = torch.where((size >= step_change) & mask[:, 1:], dim, none[:, None])
+        change = (values[:, 1:] - values[:, :-1]).abs()  # (B, T - 1, D)
+        real = mask[:, 1:]  # the next step is real too
+        noise = torch.where(real[..., None], change, torch.nan).nanmedian(1).values.nan_to_num(0.0)  # (B, D)
+        threshold = (noise_scale * noise).clamp(min=step_change)  # (B, D)
+        size, dim = (change / threshold[:, None]).max(-1)  # (B, T - 1) each
+        moved[:, :-1] = torch.where((size >= 1.0) & real, dim, none[:, None])
     lengths = mask.sum(-1)  # (B,)
     cuts = torch.zeros_like(mask)
     current, count, pause, last = none.clone(), torch.zeros_like(none), torch.zeros_like(none), none.clone()

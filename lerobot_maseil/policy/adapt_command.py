@@ -46,6 +46,7 @@ OUT_OF_RANGE_STD = 10.0
 SEGMENTATION_OVERRIDES = (
     "segmentation_rule",
     "effect_step_change",
+    "effect_noise_scale",
     "effect_min_motion",
     "effect_max_pause",
     "k_segments",
@@ -277,6 +278,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--policy.max_plan_step_length", dest="max_plan_step_length", type=int, default=None)
     parser.add_argument("--policy.segmentation_rule", dest="segmentation_rule", default=None)
     parser.add_argument("--policy.effect_step_change", dest="effect_step_change", type=float, default=None)
+    parser.add_argument("--policy.effect_noise_scale", dest="effect_noise_scale", type=float, default=None)
     parser.add_argument("--policy.effect_min_motion", dest="effect_min_motion", type=int, default=None)
     parser.add_argument("--policy.effect_max_pause", dest="effect_max_pause", type=int, default=None)
     parser.add_argument("--policy.k_segments", dest="k_segments", type=int, default=None)

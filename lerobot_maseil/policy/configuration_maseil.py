@@ -80,6 +80,9 @@ class MaseilConfig(PreTrainedConfig):
             "reach and move one thing").
         effect_step_change: The "effect" rule: a step moves an object dimension when it changes by at least this
             much (normalised) to the next step; the dimension that changes most is the one that moves.
+        effect_noise_scale: The "effect" rule: a dimension's step change must also reach this multiple of its
+            median |step change| over the sequence (its noise level), so that a jittering dimension (the kettle
+            of the human demos: ~0.2 normalised per step) does not outvote the object that moves.
         effect_min_motion: The "effect" rule: a motion (a run of steps moving one dimension) cuts only when it
             has at least this many moving steps; cuts are at least `min_segment_length` apart.
         effect_max_pause: The "effect" rule: pauses of up to this many steps inside a motion do not end it.
@@ -196,6 +199,7 @@ class MaseilConfig(PreTrainedConfig):
     # The effect rule, in normalised object units: a subtask moves its object by 0.5-1.5, sensor noise of the
     # human demos is ~0.006 per step.
     effect_step_change: float = 0.02
+    effect_noise_scale: float = 5.0
     effect_min_motion: int = 8
     effect_max_pause: int = 5
 
@@ -291,6 +295,8 @@ class MaseilConfig(PreTrainedConfig):
                 raise ValueError(f"{name}: expected > 0, got {getattr(self, name)}")
         if not self.effect_step_change > 0:
             raise ValueError(f"effect_step_change: expected > 0, got {self.effect_step_change}")
+        if not self.effect_noise_scale >= 0:
+            raise ValueError(f"effect_noise_scale: expected >= 0, got {self.effect_noise_scale}")
         if not isinstance(self.effect_min_motion, int) or self.effect_min_motion < 1:
             raise ValueError(f"effect_min_motion: expected an integer >= 1, got {self.effect_min_motion!r}")
         if not isinstance(self.effect_max_pause, int) or self.effect_max_pause < 0:

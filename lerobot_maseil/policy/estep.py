@@ -73,6 +73,7 @@ def cut(
             config.effect_max_pause,
             config.min_segment_length,
             mask,
+            config.effect_noise_scale,
         )
     if rule == "map_drop":
         return segmentation.map_drop_changepoints(filtered.log_posterior.detach(), config.map_drop_zeta, mask)

@@ -237,6 +237,18 @@ def test_the_effect_rule_cuts_after_each_long_motion_and_not_after_a_nudge():
         segmentation.effect_changepoints(values, 0.05, 0, 5, 5)
 
 
+def test_a_dimension_that_jitters_all_the_time_does_not_outvote_the_one_that_moves():
+    """noise_scale: each dimension's change is measured against noise_scale x its median |step change|; a
+    dimension jittering by 0.15 every step (larger than the moving one's 0.1 per step) wins every step
+    without it, and is recognised as noise with it."""
+    steps = 60
+    values = torch.stack([_ramp(steps, 5, 15), _ramp(steps, 30, 15), 0.15 * (torch.arange(steps) % 2)], -1)[None]
+    assert segmentation.changepoint_steps(segmentation.effect_changepoints(values, 0.05, 8, 5, 5)) == [[]]
+    assert segmentation.changepoint_steps(segmentation.effect_changepoints(values, 0.05, 8, 5, 5, None, 3.0)) == [
+        [20, 45]
+    ]
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.data())
 def test_the_effect_rule_matches_its_step_by_step_form_with_padding(data):
