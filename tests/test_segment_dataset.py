@@ -162,7 +162,8 @@ def test_segment_dataset_writes_a_consistent_new_dataset(dataset, checkpoint, tm
     assert tree_hashes(dataset) == before
 
 
-def test_batched_padded_episodes_match_one_at_a_time(dataset, checkpoint):
+@pytest.mark.parametrize("rule", ["smoothed", "effect"])
+def test_batched_padded_episodes_match_one_at_a_time(dataset, checkpoint, rule):
     from lerobot_maseil.policy.checkpoint import load_checkpoint
     from lerobot_maseil.segment_dataset import (
         _column,
@@ -172,7 +173,7 @@ def test_batched_padded_episodes_match_one_at_a_time(dataset, checkpoint):
     )
 
     policy, pre, _ = load_checkpoint(checkpoint)
-    configure_rule(policy.config, "smoothed")
+    configure_rule(policy.config, rule)
     df = _read_frames(dataset)
     episodes = [
         {k: _column(df, k)[(df["episode_index"] == e).to_numpy()] for k in (OBS_STATE, OBS_ENV_STATE, ACTION)}
