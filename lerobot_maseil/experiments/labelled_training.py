@@ -32,9 +32,8 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from torch import Tensor
 
 import lerobot_maseil.plugin  # noqa: F401  (registers maseil with LeRobot, and its one-slice window reads)
-from lerobot_maseil.bayes import alpaca
 from lerobot_maseil.ground_truth import SUBTASK_INDEX
-from lerobot_maseil.policy.modeling_maseil import ACTION_IS_PAD, Maseil
+from lerobot_maseil.policy.modeling_maseil import ACTION_IS_PAD, Maseil, zero_padding
 
 
 class LabelWindows:
@@ -70,16 +69,11 @@ def labelled_loss(model: Maseil, state: Tensor, env_state: Tensor, action: Tenso
         raise ValueError(
             f"labels: expected ids in [0, n_skills={n_skills}), got {int(label.min())}..{int(label.max())}"
         )
-    zero = torch.zeros((), dtype=action.dtype, device=action.device)
-    keep = mask[..., None]
-    state, env_state, action = (torch.where(keep, x, zero) for x in (state, env_state, action))
+    state, env_state, action = zero_padding(mask, state, env_state, action)
     changepoints = torch.zeros_like(mask)
     changepoints[:, 1:] = (label[:, 1:] != label[:, :-1]) & mask[:, 1:]
-    segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
+    segments, log_lik, log_q = model.score_segments(state, env_state, action, changepoints, mask)  # (S, N) each
     skill = label[segments.window, segments.start]  # (S,)
-    seg_stats = alpaca.segment_statistics(seg_phi, seg_action, segments.mask)
-    log_lik = alpaca.score_heads(model.primitive_prior(), seg_stats)  # (S, N)
-    log_q = model.skill_log_posterior(hier)  # (S, N)
     n_steps = mask.sum().clamp(min=1).to(action.dtype)
     reconstruction = -log_lik.gather(1, skill[:, None]).sum() / n_steps
     classification = -log_q.gather(1, skill[:, None]).mean()
@@ -100,6 +94,7 @@ def train(cfg, labels_column: str = SUBTASK_INDEX) -> None:
     from lerobot.optim.factory import make_optimizer_and_scheduler
     from lerobot.policies import make_policy, make_pre_post_processors
     from lerobot.utils.random_utils import set_seed
+    from lerobot.utils.utils import cycle
 
     cfg.validate()
     if cfg.policy.type != "maseil":
@@ -121,14 +116,10 @@ def train(cfg, labels_column: str = SUBTASK_INDEX) -> None:
     )
     clip = cfg.policy.optimizer_grad_clip_norm
     policy.train()
-    step, start, batches = 0, time.perf_counter(), iter(loader)
+    step, start, batches = 0, time.perf_counter(), cycle(loader)  # a new shuffled pass at each epoch
     log_every = max(1, cfg.log_freq)
     while step < cfg.steps:
-        try:
-            raw = next(batches)
-        except StopIteration:
-            batches = iter(loader)
-            continue
+        raw = next(batches)
         label = labels.window(raw["index"], raw[ACTION].shape[1])
         batch = preprocessor(raw)
         mask = ~batch[ACTION_IS_PAD].bool()

@@ -75,14 +75,14 @@ def _given_per_step(name: str, values: Tensor | list[Tensor], mask: Tensor, dtyp
     return out
 
 
-def _late_change(hier, n_robot: int, n_state: int) -> Tensor:
+def _late_change(hier, end_state: Tensor, n_robot: int) -> Tensor:
     """Change of every object dimension over the last quarter (at least one step) of each segment, (S, ds + n_obj),
-    0 at the robot's dimensions: what each segment was doing to the objects when it ended."""
-    values = hier.values[..., :n_state]  # (S, L, ds + n_obj)
+    from its state there to `end_state` (S, ds + n_obj), 0 at the robot's dimensions: what each segment was
+    doing to the objects when it ended."""
     last = (hier.lengths - 1).clamp(min=0)  # (S,)
     before = (last - (hier.lengths // 4).clamp(min=1)).clamp(min=0)  # (S,)
-    rows = torch.arange(values.shape[0], device=values.device)
-    change = values[rows, last] - values[rows, before]
+    rows = torch.arange(end_state.shape[0], device=end_state.device)
+    change = end_state - hier.values[rows, before, : end_state.shape[-1]]
     change[:, :n_robot] = 0
     return change
 
@@ -154,7 +154,7 @@ def adapt(
     n_segments = skills.shape[0]
     last = (segments.lengths - 1).clamp(min=0)
     end_state = hier.values[torch.arange(n_segments), last, : cfg.switch_state_dim]  # (S, ds + n_obj)
-    late_change = _late_change(hier, state.shape[-1], cfg.switch_state_dim)  # (S, ds + n_obj)
+    late_change = _late_change(hier, end_state, state.shape[-1])  # (S, ds + n_obj)
 
     # Segments are ordered by demo, then by time: position of each within its demo.
     per_demo = torch.bincount(segments.window, minlength=n_demos)  # (B,)

@@ -77,6 +77,13 @@ def gather_segments(values: Tensor, changepoints: Tensor, mask: Tensor) -> Segme
     return Segments(out, seg_mask, seg_mask.sum(-1), window, t[starts])
 
 
+def zero_padding(mask: Tensor, *values: Tensor) -> tuple[Tensor, ...]:
+    """Each of values (B, T, D) with its padded steps (mask (B, T) False) set to 0 at once, so that nothing they
+    hold (not even NaN) reaches a real step."""
+    keep = mask[..., None]
+    return tuple(torch.where(keep, x, torch.zeros((), dtype=x.dtype, device=x.device)) for x in values)
+
+
 class Maseil(nn.Module):
     """The networks of MASEIL: E-step MOCA, multi-head ALPaCA primitive, LSTM + PCOC hierarchy."""
 
@@ -177,12 +184,18 @@ class Maseil(nn.Module):
         stats = self.pcoc()
         return pcoc.class_log_posterior(stats, self.pcoc.noise_var, self.embed(segments))
 
+    def score_segments(
+        self, state: Tensor, env_state: Tensor, action: Tensor, changepoints: Tensor, mask: Tensor
+    ) -> tuple[Segments, Tensor, Tensor]:
+        """The M-step's view of windows cut at changepoints (B, T): (the segments, log pi_a(segment_j | z) (S, N)
+        with every segment scored under every head in one call, log q(z | h_j) (S, N))."""
+        segments, seg_phi, seg_action, hier = self.gather(state, env_state, action, changepoints, mask)
+        seg_stats = alpaca.segment_statistics(seg_phi, seg_action, segments.mask)
+        return segments, alpaca.score_heads(self.primitive_prior(), seg_stats), self.skill_log_posterior(hier)
+
     def forward(self, state: Tensor, env_state: Tensor, action: Tensor, mask: Tensor) -> tuple[Tensor, dict]:
         """Loss of a batch of windows: state (B, T, ds), env_state (B, T, de), action (B, T, da), mask (B, T)."""
-        zero = torch.zeros((), dtype=action.dtype, device=action.device)
-        keep = mask[..., None]
-        # Padded steps are zeroed at once, so nothing they hold (not even NaN) reaches a real step.
-        state, env_state, action = (torch.where(keep, x, zero) for x in (state, env_state, action))
+        state, env_state, action = zero_padding(mask, state, env_state, action)
         n_steps = mask.sum().clamp(min=1).to(action.dtype)
 
         # E-step: MOCA negative log-likelihood, then a hard segmentation without gradients.
@@ -191,10 +204,7 @@ class Maseil(nn.Module):
         changepoints = cuts.changepoints
 
         # M-step: segments gathered once, every segment scored under every head in one call.
-        segments, seg_phi, seg_action, hier = self.gather(state, env_state, action, changepoints, mask)
-        seg_stats = alpaca.segment_statistics(seg_phi, seg_action, segments.mask)
-        log_lik = alpaca.score_heads(self.primitive_prior(), seg_stats)  # log pi_a(segment_j | z), (S, N)
-        log_q = self.skill_log_posterior(hier)  # log q(z | h_j), (S, N)
+        _, log_lik, log_q = self.score_segments(state, env_state, action, changepoints, mask)  # (S, N) each
         q = log_q.exp()
         n_skills = log_q.shape[-1]
         reconstruction = -(q * log_lik).sum()
@@ -357,25 +367,23 @@ class MaseilPolicy(PreTrainedPolicy):
         elif self.config.switching == "env_progress":  # DIAGNOSTIC: the env's goal names the current subtask
             goal = batch[OBS_ENV_STATE][..., self.config.n_object_dims :]
             done = (goal != self._last_goal).any(-1)
-        elif self.config.switching == "effect":
-            cfg = self.config
-            x = torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE][..., : cfg.n_object_dims]], -1)
-            effect = plan.effect[skill]  # +1 / -1 at the step's object dimension, (B, ds + n_obj)
-            past_end = (effect * (x - plan.end_state[skill])).sum(-1)  # how far past its end value it is, (B,)
-            earliest = torch.ceil(cfg.switch_min_fraction * r_max.to(x.dtype))
-            timeout = torch.ceil(cfg.switch_timeout * r_max.to(x.dtype))
-            reached = ((past_end >= -cfg.effect_tolerance) & (steps >= earliest)) | (steps >= timeout)
-            done = torch.where(effect.abs().sum(-1) > 0, reached, steps >= r_max)  # no effect: fixed r_max
-        else:
+        else:  # closed_loop or effect: the state ends the skill, inside [earliest, timeout) steps
             cfg = self.config
             x = torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE][..., : cfg.n_object_dims]], -1)
             end = plan.end_state[skill]  # (B, ds + n_obj)
-            if cfg.switch_features == "robot":
-                x, end = x[..., : batch[OBS_STATE].shape[-1]], end[..., : batch[OBS_STATE].shape[-1]]
-            distance = (x - end).square().mean(-1).sqrt()  # RMS per dimension, (B,)
             earliest = torch.ceil(cfg.switch_min_fraction * r_max.to(x.dtype))
             timeout = torch.ceil(cfg.switch_timeout * r_max.to(x.dtype))
-            done = ((distance < cfg.switch_threshold) & (steps >= earliest)) | (steps >= timeout)
+            if cfg.switching == "effect":
+                effect = plan.effect[skill]  # +1 / -1 at the step's object dimension, (B, ds + n_obj)
+                past_end = (effect * (x - end)).sum(-1)  # how far past its end value it is, (B,)
+                at_end = past_end >= -cfg.effect_tolerance
+            else:
+                if cfg.switch_features == "robot":
+                    x, end = x[..., : batch[OBS_STATE].shape[-1]], end[..., : batch[OBS_STATE].shape[-1]]
+                at_end = (x - end).square().mean(-1).sqrt() < cfg.switch_threshold  # RMS per dimension, (B,)
+            done = (at_end & (steps >= earliest)) | (steps >= timeout)
+            if cfg.switching == "effect":
+                done = torch.where(effect.abs().sum(-1) > 0, done, steps >= r_max)  # no effect: fixed r_max
         done = done & (skill < len(plan.skills) - 1)
         return skill + done.long(), torch.where(done, torch.zeros_like(steps), steps)
 
