@@ -51,6 +51,11 @@ def _score_and_plot(model: moca.Moca, stream: synthetic.Stream, plot_path: Path,
     }
 
 
+def _mean(values) -> float:
+    """Mean of the iterations that ran (a run of fewer than 10 has fewer than 10 to average)."""
+    return sum(values) / len(values)
+
+
 def run(out: Path, iterations: int = 300, seed: int = 0) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     report: dict = {"tolerance_steps": TOLERANCE, "rule": "smoothed p(changepoint) > 0.5, min segment 5"}
@@ -73,8 +78,8 @@ def run(out: Path, iterations: int = 300, seed: int = 0) -> dict:
     report["sinusoids_meta_trained"].update(
         iterations=iterations,
         train_seconds=round(seconds, 1),
-        nll_first_10=round(sum(trained.losses[:10]) / 10, 3),
-        nll_last_10=round(sum(trained.losses[-10:]) / 10, 3),
+        nll_first_10=round(_mean(trained.losses[:10]), 3),
+        nll_last_10=round(_mean(trained.losses[-10:]), 3),
     )
     print(
         f"sinusoids, meta-trained ({iterations} iterations, {seconds:.0f} s): F1 {report['sinusoids_meta_trained']['f1']:.3f}"
