@@ -24,7 +24,9 @@ def test_the_plot_draws_the_belief_its_map_run_length_and_the_boundaries(tmp_pat
         drawn["fig"] = fig
         top, bottom = fig.axes
         drawn["image"] = top.images[0].get_array().copy()
-        drawn["lines"] = [(line.get_xdata(), line.get_ydata(), line.get_color(), line.get_linestyle()) for line in top.lines]
+        drawn["lines"] = [
+            (line.get_xdata(), line.get_ydata(), line.get_color(), line.get_linestyle()) for line in top.lines
+        ]
         drawn["bottom"] = [(line.get_xdata(), line.get_ydata()) for line in bottom.lines]
         drawn["title"] = top.get_title()
         real_save(fig, path, dpi)

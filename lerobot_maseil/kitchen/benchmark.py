@@ -826,6 +826,8 @@ def command_line(b: BenchmarkSettings) -> str:
         if getattr(b, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(b, name)}")
     args += [f"--steps {k}={p},{f}" for k, (p, f) in b.step_overrides.items()]
+    if b.demos_path is not None:
+        args.append(f"--demos {b.demos_path}")
     return " ".join(["python -m lerobot_maseil.kitchen.benchmark", *args])
 
 
@@ -1025,7 +1027,8 @@ def _csv(text: str) -> tuple[str, ...]:
     return tuple(x.strip() for x in text.split(",") if x.strip())
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
+def parse_settings(argv: Sequence[str] | None = None) -> BenchmarkSettings:
+    """The settings of a command line (`command_line` prints one back)."""
     d = BenchmarkSettings.__dataclass_fields__
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="tiny step counts, human MBLS, seed 0, 3 episodes (<= 15 min)")
@@ -1075,7 +1078,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
             )
         overrides[name] = tuple(int(x) for x in parts)
     kwargs["step_overrides"] = overrides
-    return run_benchmark(BenchmarkSettings(**{k: v for k, v in kwargs.items() if k in d}))
+    return BenchmarkSettings(**{k: v for k, v in kwargs.items() if k in d})
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    return run_benchmark(parse_settings(argv))
 
 
 def cli() -> None:

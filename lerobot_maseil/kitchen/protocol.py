@@ -376,6 +376,10 @@ def score_summary(scores: Sequence[float], n_subtasks: int = 4) -> dict:
     """Mean +- std of the ordered scores and, per position k of the order, the share of episodes that got
     its first k + 1 subtasks done (the ordered score credits a prefix, so these rates only fall)."""
     x = np.asarray(scores, dtype=np.float64)
+    if x.size == 0:
+        raise ValueError("scores: no episodes to summarise")
+    if not np.all((x >= 0) & (x <= n_subtasks)):  # NaN fails both
+        raise ValueError(f"scores: {x.tolist()} has values outside 0..{n_subtasks} (an ordered subtask count)")
     return {
         "scores": x.tolist(),
         "mean": float(x.mean()),
@@ -474,9 +478,14 @@ def write_report(s: ProtocolSettings, results: dict[str, dict]) -> dict:
 
 
 def command_line(s: ProtocolSettings) -> str:
-    """The command that reproduces this run (every setting that differs from the defaults)."""
+    """The command that reproduces this run: every setting that differs from the defaults, except where the
+    run folder is (`--out`)."""
     defaults = ProtocolSettings()
     args = [f"--source {s.source}", f"--targets {','.join(s.targets)}"]
+    if s.demos_path is not None:
+        args.append(f"--demos {s.demos_path}")
+    if s.train_config != defaults.train_config:
+        args.append(f"--train-config {s.train_config}")
     for name in (
         "play_orders",
         "target_episodes",
@@ -576,7 +585,8 @@ def run_protocol(s: ProtocolSettings) -> dict:
     return report
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
+def parse_settings(argv: Sequence[str] | None = None) -> ProtocolSettings:
+    """The settings of a command line (`command_line` prints one back)."""
     d = ProtocolSettings.__dataclass_fields__
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--source", choices=SOURCES, default=d["source"].default)
@@ -593,7 +603,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--switching", default=",".join(SWITCHING))
     p.add_argument("--policy-override", action="append", default=[], help="extra lerobot-train argument (repeatable)")
     a = p.parse_args(argv)
-    settings = ProtocolSettings(
+    return ProtocolSettings(
         source=a.source,
         targets=tuple(t.strip() for t in a.targets.split(",") if t.strip()),
         out=a.out,
@@ -606,7 +616,10 @@ def main(argv: Sequence[str] | None = None) -> dict:
         policy_overrides=tuple(a.policy_override),
         **{k: getattr(a, k) for k in ints},
     )
-    return run_protocol(settings)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    return run_protocol(parse_settings(argv))
 
 
 def cli() -> None:
