@@ -6,8 +6,16 @@ import json
 
 import pytest
 
+from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
 from tests.cli import BIN, convert_tiny_kitchen
 from tests.cli import run_cli as run
+from tests.recorded_eval import (
+    KETTLE_DROP_STEPS,
+    assert_the_policy_chose_the_recorded_actions,
+    kettle_drop_start,
+    recorded_episodes,
+    replayed_scores,
+)
 
 
 @pytest.mark.slow
@@ -44,6 +52,9 @@ def test_convert_train_act_and_eval_in_kitchen(tmp_path, demos_path):
     checkpoint = train_dir / "checkpoints" / "000002" / "pretrained_model"
     assert (checkpoint / "model.safetensors").exists()
 
+    # Evaluated on an order that starts with the kettle, dropped onto its goal: each episode scores exactly 1
+    # whatever ACT does; the recording shows ACT chose every action and that the env scored them so.
+    start = kettle_drop_start(tmp_path / "kettle_drop.npz")
     eval_dir = tmp_path / "eval"
     result = run(
         [
@@ -51,11 +62,13 @@ def test_convert_train_act_and_eval_in_kitchen(tmp_path, demos_path):
             f"--policy.path={checkpoint}",
             "--policy.device=cpu",
             "--env.type=franka_kitchen",
-            "--env.task_order=MBLS",
-            "--env.episode_length=15",
-            "--env.init_state=d4rl",
+            "--env.task_order=KBLH",
+            "--env.init_state=dataset",
+            f"--env.init_state_path={start}",
+            f"--env.episode_length={KETTLE_DROP_STEPS}",
             "--eval.n_episodes=2",
             "--eval.batch_size=2",
+            "--eval.recording=true",
             f"--output_dir={eval_dir}",
         ],
         tmp_path,
@@ -63,6 +76,10 @@ def test_convert_train_act_and_eval_in_kitchen(tmp_path, demos_path):
     info = json.loads((eval_dir / "eval_info.json").read_text())
     overall = info["overall"]
     assert overall["n_episodes"] == 2, result.stderr[-2000:]
-    # avg_sum_reward is the mean ordered score (0..4); a 2-step policy in 15 steps scores 0.
-    assert 0.0 <= overall["avg_sum_reward"] <= 4.0 and 0.0 <= overall["pc_success"] <= 100.0
-    assert len(info["per_task"][0]["metrics"]["sum_rewards"]) == 2
+    episodes = recorded_episodes(eval_dir)
+    assert_the_policy_chose_the_recorded_actions(checkpoint, episodes)
+    env = FrankaKitchenEnvConfig(
+        task_order=["KBLH"], episode_length=KETTLE_DROP_STEPS, init_state="dataset", init_state_path=str(start)
+    )
+    assert info["per_task"][0]["metrics"]["sum_rewards"] == replayed_scores(env, episodes) == [1.0, 1.0]
+    assert overall["avg_sum_reward"] == 1.0 and overall["pc_success"] == 0.0  # 1 of 4 subtasks
