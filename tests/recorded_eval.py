@@ -5,6 +5,7 @@ rewards and scores. So the scores eval_info.json reports are exactly those of th
 
 from __future__ import annotations
 
+import ast
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ import pyarrow.parquet as pq
 import torch
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
 
+import lerobot_maseil.baselines  # noqa: F401  (registers goal_bc, whose checkpoints these helpers load too)
 from lerobot_maseil.kitchen.env import D4RL_INIT_STATE, FrankaKitchenEnvConfig
 from lerobot_maseil.kitchen.tasks import SUBTASK_GOALS, SUBTASK_STATE_INDICES
 from lerobot_maseil.policy.checkpoint import load_checkpoint
@@ -82,3 +84,25 @@ def replayed_scores(env: FrankaKitchenEnvConfig, episodes, seed: int = EVAL_SEED
         scores.append(total)
         single.close()
     return scores
+
+
+def _value(text: str):
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text  # a plain string such as closed_loop
+
+
+def assert_scores_are_the_recorded_rollouts(result: dict, env: FrankaKitchenEnvConfig) -> None:
+    """A `run_kitchen_eval` stage result (its lerobot-eval arguments, scores) derived from its recording: the
+    checkpoint with the run's --policy.* settings chose every action, and the actions replayed give the scores."""
+    flags = dict(a.removeprefix("--").split("=", 1) for a in result["args"])
+    overrides = {
+        k.removeprefix("policy."): _value(v)
+        for k, v in flags.items()
+        if k.startswith("policy.") and k not in ("policy.path", "policy.device")
+    }
+    episodes = recorded_episodes(Path(flags["output_dir"]))
+    assert len(episodes) == len(result["scores"])
+    assert_the_policy_chose_the_recorded_actions(Path(flags["policy.path"]), episodes, **overrides)
+    assert result["scores"] == replayed_scores(env, episodes, seed=int(flags["seed"]))

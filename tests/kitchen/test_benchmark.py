@@ -12,6 +12,9 @@ from hypothesis import strategies as st
 
 from lerobot_maseil.kitchen import benchmark
 from lerobot_maseil.kitchen.benchmark import BenchmarkSettings, calibration_metrics
+from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
+from lerobot_maseil.kitchen.protocol import score_summary
+from tests.recorded_eval import assert_scores_are_the_recorded_rollouts
 
 
 def test_calibration_of_an_exact_predictive_is_near_perfect_and_overconfidence_shows():
@@ -95,17 +98,27 @@ def test_a_tiny_benchmark_of_bc_and_maseil_writes_a_consistent_report(tmp_path, 
     report = benchmark.main(args)
     scores = report["scores"]["human"]
     assert set(scores) == {"bc", "maseil (fixed)", "maseil (closed_loop)", "maseil (fixed, pieces 10)"}
-    for row in scores.values():
-        assert row["MBLS"]["n"] == 2 and 0 <= row["MBLS"]["mean"] <= 4 and len(row["MBLS"]["prefix_rates"]) == 4
     bc, maseil = report["cells"]["human/MBLS/bc/seed0"], report["cells"]["human/MBLS/maseil/seed0"]
+    # Every evaluation's scores are its checkpoint's, derived from its recorded rollouts, and each row holds them.
+    env = FrankaKitchenEnvConfig(task_order=["MBLS"], episode_length=12, init_state="d4rl")
+    evaluations = {"bc": bc["eval"]["policy"], **{f"maseil ({k})": e for k, e in maseil["eval"].items()}}
+    assert set(evaluations) == set(scores)
+    for row, result in evaluations.items():
+        assert_scores_are_the_recorded_rollouts(result, env)
+        assert scores[row]["MBLS"]["scores"] == result["scores"] and scores[row]["MBLS"]["n"] == 2
+        assert scores[row]["MBLS"]["prefix_rates"] == score_summary(result["scores"])["prefix_rates"]
     assert bc["adapt"]["kind"] == "finetune" and bc["adapt"]["steps"] == 5
     assert maseil["adapt"]["kind"] == "conjugate" and maseil["adapt"]["adapt_s"] > 0
-    assert "calibration" not in bc["measure"] and bc["measure"]["latency"]["median_ms"] > 0
+    latency = bc["measure"]["latency"]
+    assert "calibration" not in bc["measure"] and 0 < latency["median_ms"] <= latency["p99_ms"]
+    # The calibration is that of the adapted checkpoint on the held-out demos, recomputed here.
     calibration = maseil["measure"]["calibration"]
-    assert (
-        0 <= calibration["coverage_90"] <= 1
-        and calibration["demos"] == report["data"]["target/human/MBLS"]["n_target_demos"] - 2
-    )
+    policy, preprocessor = benchmark.load_policy(out / maseil["adapt"]["checkpoint"])
+    heldout = benchmark.normalised_demos(preprocessor, str(out / report["data"]["target/human/MBLS"]["heldout"]))
+    again = json.loads(json.dumps(benchmark.action_calibration(policy, heldout)))
+    assert again.pop("coverage") == pytest.approx(calibration["coverage"])
+    assert again == pytest.approx({k: v for k, v in calibration.items() if k != "coverage"})
+    assert calibration["demos"] == report["data"]["target/human/MBLS"]["n_target_demos"] - 2
     assert maseil["measure"]["long_demo_adaptation"]["steps"] == benchmark.ADAPT_STREAM_STEPS
     assert set(report["segmentation"]) == {f"MBLS/{rule}" for rule in benchmark.SEGMENTATION_RULES}
     # Diagnosis: the MASEIL cell adapted again at the ground-truth boundaries of the same demos, and scored.

@@ -7,7 +7,9 @@ import json
 import pytest
 
 from lerobot_maseil.kitchen import protocol
+from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
 from lerobot_maseil.kitchen.protocol import ProtocolSettings, score_summary
+from tests.recorded_eval import assert_scores_are_the_recorded_rollouts
 
 
 def test_score_summary_gives_mean_std_and_ordered_prefix_rates():
@@ -92,16 +94,22 @@ def test_a_tiny_scripted_protocol_runs_every_stage_and_resumes(tmp_path, monkeyp
     report = protocol.main(args)
     target = report["targets"]["MBLS"]
     assert set(target["eval"]) == {"fixed", "closed_loop"}
-    for result in target["eval"].values():
-        assert len(result["scores"]) == 2 and 0 <= result["mean"] <= 4
+    # Each rule's scores are those of the adapted checkpoint under that rule, derived from the recorded rollouts.
+    env = FrankaKitchenEnvConfig(task_order=["MBLS"], episode_length=12, init_state="v1_default")
+    for switching, result in target["eval"].items():
+        assert f"--policy.switching={switching}" in result["args"]
+        assert_scores_are_the_recorded_rollouts(result, env)
+        assert result == {**result, **score_summary(result["scores"])}
     assert target["adapt"]["episodes"] == [0, 1] and target["adapt"]["adaptation_wall_time_s"] > 0
     assert target["train"]["steps"] == 2 and target["train"]["wall_s"] > 0
-    assert 0.0 <= target["segment"]["f1"] <= 1.0 and target["segment"]["episodes"] == 2
     summary = json.loads(
         (out / "scripted" / "MBLS" / "segment" / "dataset" / "segmentation" / "summary.json").read_text()
     )
-    assert target["segment"]["skill_subtask_nmi"] == summary["skill_subtask_nmi"]  # carried from the segmentation
-    assert target["latency"]["median_ms"] > 0
+    # Carried from the segmentation's own summary.
+    assert {k: target["segment"][k] for k in summary["boundary_score"]} == summary["boundary_score"]
+    assert target["segment"]["skill_subtask_nmi"] == summary["skill_subtask_nmi"] and target["segment"]["episodes"] == 2
+    latency = target["latency"]
+    assert latency["calls"] == 280 and 0 < latency["median_ms"] <= latency["p99_ms"]  # 300 calls, 20 warm-up
     assert ("microwave", "bottom burner", "light switch", "slide cabinet") not in map(
         tuple, target["data"]["train_orders"]
     )
