@@ -553,8 +553,16 @@ def stage_measure(
 # --- orchestration -------------------------------------------------------------------------------------------
 def run_parallel(b: BenchmarkSettings, tasks: list[Callable[[], object]]) -> list:
     """Run independent stage chains `jobs` at a time; the first failure is raised after the others finish."""
-    if b.jobs == 1:
-        return [task() for task in tasks]
+    if b.jobs == 1:  # in this thread, with the same rule: the other chains still run
+        results, failure = [], None
+        for task in tasks:
+            try:
+                results.append(task())
+            except Exception as e:  # noqa: BLE001  (re-raised below, after the rest)
+                failure = failure or e
+        if failure is not None:
+            raise failure
+        return results
     with ThreadPoolExecutor(max_workers=b.jobs) as pool:
         futures = [pool.submit(task) for task in tasks]
         return [f.result() for f in futures]
