@@ -11,17 +11,24 @@ import numpy as np
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 EPISODE_INDEX, FRAME_INDEX = "episode_index", "frame_index"
-# The columns a MASEIL policy reads, by the config property that gives each one's shape.
+# The columns a MASEIL policy can read, by the config property that gives each one's shape (None: the policy
+# was trained without that column).
 POLICY_COLUMNS = {OBS_STATE: "robot_state_feature", OBS_ENV_STATE: "env_state_feature", ACTION: "action_feature"}
+
+
+def policy_columns(config) -> dict[str, str]:
+    """The columns a policy with `config` reads (a state-only one: no environment state)."""
+    return {k: attribute for k, attribute in POLICY_COLUMNS.items() if getattr(config, attribute) is not None}
 
 
 def check_features(features: Mapping[str, dict], config, source: str) -> None:
     """Raise a ValueError naming each column a policy with `config` reads that the dataset (its `features`
     metadata) lacks or holds in another shape than the policy was trained on."""
-    missing = [k for k in POLICY_COLUMNS if k not in features]
+    columns = policy_columns(config)
+    missing = [k for k in columns if k not in features]
     if missing:
-        raise ValueError(f"{source} lacks features {missing}; the policy reads {list(POLICY_COLUMNS)}")
-    for key, attribute in POLICY_COLUMNS.items():
+        raise ValueError(f"{source} lacks features {missing}; the policy reads {list(columns)}")
+    for key, attribute in columns.items():
         trained = tuple(getattr(config, attribute).shape)
         if tuple(features[key]["shape"]) != trained:
             raise ValueError(

@@ -43,12 +43,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
-from lerobot.utils.constants import ACTION
+from lerobot.utils.constants import ACTION, OBS_STATE
 from tqdm import tqdm
 
 from lerobot_maseil.bayes import segmentation
 from lerobot_maseil.command_line import run_command
-from lerobot_maseil.dataset_checks import POLICY_COLUMNS, check_features, check_finite
+from lerobot_maseil.dataset_checks import check_features, check_finite, policy_columns
 from lerobot_maseil.ground_truth import (
     DEFAULT_END_MARGIN,
     SUBTASK_BOUNDARY,
@@ -61,6 +61,7 @@ from lerobot_maseil.plotting import plot_run_length_belief
 from lerobot_maseil.policy import estep
 from lerobot_maseil.policy.checkpoint import load_checkpoint
 from lerobot_maseil.policy.configuration_maseil import SEGMENTATION_RULES
+from lerobot_maseil.policy.observations import environment_state
 
 SEGMENT_INDEX = "segment_index"
 SEGMENT_BOUNDARY = "segment_boundary"
@@ -72,7 +73,6 @@ NEW_FEATURES: dict[str, dict] = {
     SKILL_INDEX: {"dtype": "int64", "shape": (1,), "names": None},
     CHANGEPOINT_PROB: {"dtype": "float32", "shape": (1,), "names": None},
 }
-REQUIRED_FEATURES = tuple(POLICY_COLUMNS)  # state, environment state, action
 SUMMARY_DIR = "segmentation"
 OUTPUT_KIND = "segmented dataset"  # the marker lerobot-maseil-segment leaves in (and asks of) --output_dir
 DEFAULT_TOLERANCE = 10
@@ -179,8 +179,8 @@ def segment_episodes(
 ) -> list[EpisodeSegmentation]:
     """Segment whole episodes, `batch_size` at a time padded to the longest with a mask.
 
-    episodes: per episode {observation.state (T, ds), observation.environment_state (T, de), action (T, da)}
-    in raw units; they are normalised by `preprocessor` (the checkpoint's), as the policy saw them in training.
+    episodes: per episode {observation.state (T, ds), observation.environment_state (T, de; where the policy
+    reads one), action (T, da)} in raw units; they are normalised by `preprocessor` (the checkpoint's), as the policy saw them in training.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
@@ -205,14 +205,15 @@ def segment_episodes(
         steps = max(n)
         mask = torch.arange(steps)[None, :] < torch.tensor(n)[:, None]  # (B, T): real frames
         batch = {}
-        for key in REQUIRED_FEATURES:
+        for key in policy_columns(config):
             padded = np.zeros((len(chunk), steps, chunk[0][key].shape[-1]), np.float32)
             for i, ep in enumerate(chunk):
                 padded[i, : n[i]] = ep[key]
             batch[key] = torch.from_numpy(padded)
         batch = preprocessor(batch)  # normalised, on the policy's device
         mask = mask.to(device)
-        state, env_state, action = (torch.where(mask[..., None], batch[k], 0.0) for k in REQUIRED_FEATURES)
+        batch = {k: torch.where(mask[..., None], batch[k], 0.0) for k in policy_columns(config)}
+        state, env_state, action = batch[OBS_STATE], environment_state(batch), batch[ACTION]
 
         cuts = estep.e_step(model, state, env_state, action, mask, smooth=True)  # the configured rule's cuts
         filtered, smoothed, changepoints = cuts.filtered, cuts.smoothed, cuts.changepoints
@@ -311,7 +312,7 @@ def segment_dataset(
     rows = {e: np.flatnonzero(episode_of_row == e) for e in selected}
     for e in selected:  # rows of an episode in frame order
         rows[e] = rows[e][np.argsort(frames["frame_index"].to_numpy()[rows[e]], kind="stable")]
-    columns = {key: _column(frames, key) for key in REQUIRED_FEATURES}
+    columns = {key: _column(frames, key) for key in policy_columns(policy.config)}
     read = np.isin(episode_of_row, selected)  # the frames the E-step will see
     check_finite(
         {k: v[read] for k, v in columns.items()},
@@ -319,7 +320,7 @@ def segment_dataset(
         frames["frame_index"].to_numpy()[read],
         f"dataset.root={root}",
     )
-    data = [{key: columns[key][rows[e]] for key in REQUIRED_FEATURES} for e in selected]
+    data = [{key: columns[key][rows[e]] for key in columns} for e in selected]
     has_truth = SUBTASK_BOUNDARY in frames.columns
 
     seg_began = time.perf_counter()

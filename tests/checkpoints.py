@@ -31,11 +31,12 @@ def tiny_checkpoint(dataset_root: Path, out: Path, repo_id: str, stats: dict | N
         min_segment_length=4,
     )
     config = MaseilConfig(
-        input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE)},
+        input_features={k: features[k] for k in (OBS_STATE, OBS_ENV_STATE) if k in features},
         output_features={ACTION: features[ACTION]},
         device="cpu",
         **(sizes | overrides),
     )
+    config.set_dataset_feature_metadata(meta.features)  # as LeRobot's make_policy does
     torch.manual_seed(0)
     MaseilPolicy(config).save_pretrained(out)
     for processor in make_maseil_pre_post_processors(config, meta.stats if stats is None else stats):

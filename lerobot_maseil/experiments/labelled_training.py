@@ -28,12 +28,13 @@ import time
 
 import numpy as np
 import torch
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
 import lerobot_maseil.plugin  # noqa: F401  (registers maseil with LeRobot, and its one-slice window reads)
 from lerobot_maseil.ground_truth import SUBTASK_INDEX
 from lerobot_maseil.policy.modeling_maseil import ACTION_IS_PAD, Maseil, zero_padding
+from lerobot_maseil.policy.observations import environment_state
 
 
 class LabelWindows:
@@ -123,7 +124,7 @@ def train(cfg, labels_column: str = SUBTASK_INDEX) -> None:
         label = labels.window(raw["index"], raw[ACTION].shape[1])
         batch = preprocessor(raw)
         mask = ~batch[ACTION_IS_PAD].bool()
-        loss, info = labelled_loss(policy.model, batch[OBS_STATE], batch[OBS_ENV_STATE], batch[ACTION], mask, label)
+        loss, info = labelled_loss(policy.model, batch[OBS_STATE], environment_state(batch), batch[ACTION], mask, label)
         if not math.isfinite(loss.item()):
             raise RuntimeError(f"labelled M-step: loss {loss.item()} at step {step}")
         optimizer.zero_grad()

@@ -87,8 +87,8 @@ def require_dataset(dataset_root: str | Path) -> Path:
 def read_episodes(
     dataset_root: str | Path, episodes: Sequence[int], repo_id: str | None = None, extra_columns: Sequence[str] = ()
 ) -> list[dict[str, torch.Tensor]]:
-    """The raw (unnormalised) state, environment state and action of each episode, in the given order, and
-    any `extra_columns` (as stored)."""
+    """The raw (unnormalised) state, environment state (where the dataset has one) and action of each
+    episode, in the given order, and any `extra_columns` (as stored)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = require_dataset(dataset_root)
@@ -103,17 +103,16 @@ def read_episodes(
     if missing:
         raise ValueError(f"--episodes: {missing} not in {root} (it has episodes 0..{total - 1})")
     data = LeRobotDataset(repo_id, root=root, episodes=sorted(episodes)).hf_dataset
-    for key in (OBS_STATE, OBS_ENV_STATE, ACTION):
+    for key in (OBS_STATE, ACTION):
         if key not in data.column_names:
-            raise ValueError(
-                f"--dataset.root={root}: no {key!r} column (MASEIL needs state, environment state, action)"
-            )
+            raise ValueError(f"--dataset.root={root}: no {key!r} column (MASEIL needs state and action)")
+    keys = [k for k in (OBS_STATE, OBS_ENV_STATE, ACTION) if k in data.column_names]
     for key in extra_columns:
         if key not in data.column_names:
             raise ValueError(f"--dataset.root={root}: no {key!r} column")
     columns = data.with_format("numpy")
     index = np.asarray(columns["episode_index"])
-    arrays = {key: np.stack(columns[key]).astype(np.float32) for key in (OBS_STATE, OBS_ENV_STATE, ACTION)}
+    arrays = {key: np.stack(columns[key]).astype(np.float32) for key in keys}
     check_finite(arrays, index, np.asarray(columns["frame_index"]), f"--dataset.root={root}")
     arrays |= {key: np.stack(columns[key]).reshape(len(index), -1)[:, 0] for key in extra_columns}
     return [{key: torch.from_numpy(arrays[key][index == e]) for key in arrays} for e in episodes]
@@ -135,7 +134,7 @@ def episode_tasks(meta, episodes: Sequence[int]) -> list[str]:
 def feature_names(features: dict[str, dict]) -> dict[str, list[str]]:
     """Entry names of the observation features of a dataset (its `features` metadata; indices where it has none)."""
     names = {}
-    for key in (OBS_STATE, OBS_ENV_STATE):
+    for key in (k for k in (OBS_STATE, OBS_ENV_STATE) if k in features):
         given, size = features[key].get("names"), int(np.prod(features[key]["shape"]))
         names[key] = list(given) if isinstance(given, list) and len(given) == size else [str(i) for i in range(size)]
     return names
@@ -211,7 +210,7 @@ def adapt_checkpoint(
             f"{out_of_range}",
             stacklevel=2,
         )
-    observations = [{k: d[k] for k in (OBS_STATE, OBS_ENV_STATE)} for d in demos]
+    observations = [{k: d[k] for k in (OBS_STATE, OBS_ENV_STATE) if k in d} for d in demos]
     actions = [d[ACTION] for d in demos]
 
     policy.config.adaptation_tasks = episode_tasks(meta, episodes)  # saved in config.json

@@ -5,12 +5,13 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 import torch
-from lerobot.utils.constants import OBS_ENV_STATE, OBS_STATE
+from lerobot.utils.constants import OBS_STATE
 from torch import Tensor, nn
 
 from lerobot_maseil.bayes import alpaca, segmentation
 from lerobot_maseil.policy import estep
 from lerobot_maseil.policy.configuration_maseil import MAX_ADAPT_DEMOS
+from lerobot_maseil.policy.observations import environment_state
 from lerobot_maseil.policy.plan import SkillPlan
 
 if TYPE_CHECKING:  # for annotations only: modeling_maseil does not import this module
@@ -32,7 +33,7 @@ def _demo_batch(
         )
     lengths = [len(a) for a in actions]
     for i, (obs, a) in enumerate(zip(observations, actions)):
-        if a.ndim != 2 or len(a) < 1 or any(obs[k].shape[0] != len(a) for k in (OBS_STATE, OBS_ENV_STATE)):
+        if a.ndim != 2 or len(a) < 1 or any(v.shape[0] != len(a) for v in (obs[OBS_STATE], environment_state(obs))):
             raise ValueError(
                 f"demo {i}: expected (T, d) tensors of one length T >= 1 for state, environment state and action"
             )
@@ -42,7 +43,7 @@ def _demo_batch(
         return torch.cat([x, x.new_zeros(longest - len(x), *x.shape[1:])])
 
     state = torch.stack([pad(o[OBS_STATE]) for o in observations])
-    env_state = torch.stack([pad(o[OBS_ENV_STATE]) for o in observations])
+    env_state = torch.stack([pad(environment_state(o)) for o in observations])
     action = torch.stack([pad(a) for a in actions])
     mask = torch.arange(longest, device=action.device)[None] < torch.tensor(lengths, device=action.device)[:, None]
     return state, env_state, action, mask

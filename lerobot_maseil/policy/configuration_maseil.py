@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -14,6 +16,7 @@ SWITCHING_RULES = ("fixed", "closed_loop", "effect", "env_progress")
 HEAD_CONDITIONING_RULES = ("segment", "skill", "aligned")
 SWITCH_FEATURES = ("robot+objects", "robot")
 MAX_ADAPT_DEMOS = 10
+GOAL_PREFIX = "goal."  # environment_state entries so named are the goal, not object state (the kitchen's)
 
 
 @PreTrainedConfig.register_subclass("maseil")
@@ -32,8 +35,10 @@ class MaseilConfig(PreTrainedConfig):
     hard (no-gradient) segmentation its gradient with respect to the E-step parameters is exactly zero, so a
     `delta` field would do nothing.
 
-    Inputs: `observation.state` (robot state) and `observation.environment_state` (object state in its
-    first `n_object_dims` entries, then the goal); output: `action`.
+    Inputs: `observation.state` (robot state) and, when the dataset has it, `observation.environment_state`
+    (object state in its first `n_object_dims` entries, then the goal); output: `action`. Every size comes
+    from the dataset's features; a state-only dataset (no environment state) trains, adapts and segments on
+    the robot state alone.
 
     Args:
         n_skills: Number of skills N (heads of the primitive, classes of PCOC).
@@ -50,7 +55,9 @@ class MaseilConfig(PreTrainedConfig):
             conditioned linear head can act differently at the start and the end of a long skill (reach, grasp,
             pull) instead of needing a segment per phase.
         n_object_dims: Number of leading entries of observation.environment_state that are object state
-            (the rest is the goal); 21 for the kitchen datasets.
+            (the rest is the goal). None (default): read off the training dataset's feature names, the
+            entries before the first one named "goal.*" (the kitchen datasets: 21 objects, then the goal); all
+            of them when the names do not say; 0 without an environment state.
         segmenter_hidden_dims: Hidden sizes of the E-step MLP backbone.
         primitive_hidden_dims: Hidden sizes of the primitive MLP backbone (input: `primitive_features`).
         n_phi: Feature size of both ALPaCA backbones.
@@ -146,7 +153,7 @@ class MaseilConfig(PreTrainedConfig):
 
     # Input / output structure.
     n_obs_steps: int = 1
-    chunk_size: int = 250
+    chunk_size: int = 100
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "STATE": NormalizationMode.MEAN_STD,
@@ -165,7 +172,7 @@ class MaseilConfig(PreTrainedConfig):
     segmenter_features: str = "robot+objects"
     primitive_features: str = "all"
     primitive_phase: bool = False
-    n_object_dims: int = 21
+    n_object_dims: int | None = None
 
     # Architecture: backbones (MLP -> n_phi features for ALPaCA last layers).
     segmenter_hidden_dims: list[int] = field(default_factory=lambda: [128, 128, 64])
@@ -249,8 +256,8 @@ class MaseilConfig(PreTrainedConfig):
                 raise ValueError(f"{name}: expected one of {SEGMENTER_FEATURES}, got {getattr(self, name)!r}")
         if self.segmentation_rule not in SEGMENTATION_RULES:
             raise ValueError(f"segmentation_rule: expected one of {SEGMENTATION_RULES}, got {self.segmentation_rule!r}")
-        if self.n_object_dims < 0:
-            raise ValueError(f"n_object_dims: expected >= 0, got {self.n_object_dims}")
+        if self.n_object_dims is not None and self.n_object_dims < 0:
+            raise ValueError(f"n_object_dims: expected >= 0 or None (from the dataset), got {self.n_object_dims}")
         for name in ("segmenter_hidden_dims", "primitive_hidden_dims"):
             dims = getattr(self, name)
             if any(not isinstance(d, int) or d < 1 for d in dims):
@@ -337,20 +344,54 @@ class MaseilConfig(PreTrainedConfig):
     def get_scheduler_preset(self) -> None:
         return None
 
+    def set_dataset_feature_metadata(self, features: Mapping[str, dict]) -> None:
+        """Called by LeRobot's make_policy with the training dataset's features: what `n_object_dims` left to
+        the dataset (None) is read off the environment state's entry names, and image features, which MASEIL
+        does not read, are dropped from the inputs with a note instead of failing the run."""
+        if self.n_object_dims is None and OBS_ENV_STATE in features:
+            names = features[OBS_ENV_STATE].get("names")
+            if isinstance(names, dict):  # LeRobot's {"axes": [...]} form
+                names = next(iter(names.values()), None)
+            if isinstance(names, list) and all(isinstance(n, str) for n in names):
+                goal = [i for i, n in enumerate(names) if n.startswith(GOAL_PREFIX)]
+                self.n_object_dims = goal[0] if goal else len(names)
+        images = list(self.image_features)
+        if images:
+            warnings.warn(
+                f"input_features: MASEIL reads state only; the image features {images} are not read",
+                stacklevel=2,
+            )
+            self.input_features = {k: v for k, v in self.input_features.items() if k not in images}
+
     def validate_features(self) -> None:
         if self.robot_state_feature is None:
             raise ValueError(f"input_features: MASEIL needs {OBS_STATE!r}")
         if self.action_feature is None:
             raise ValueError(f"output_features: MASEIL needs {ACTION!r}")
         if self.image_features:
-            raise ValueError(f"input_features: MASEIL uses state only, got images {list(self.image_features)}")
-        env = self.env_state_feature
-        if env is None:
-            raise ValueError(f"input_features: MASEIL needs {OBS_ENV_STATE!r} (objects and goal)")
-        if self.n_object_dims > env.shape[0]:
             raise ValueError(
-                f"n_object_dims: {self.n_object_dims} exceeds the size of {OBS_ENV_STATE} ({env.shape[0]})"
+                f"input_features: MASEIL uses state only, got images {list(self.image_features)} (lerobot-train "
+                "drops them from a dataset's features with a note)"
             )
+        if self.n_object_dims is None:  # not set and not read off names: all of the environment state
+            self.n_object_dims = self.env_state_dim
+        if self.n_object_dims > self.env_state_dim:
+            raise ValueError(
+                f"n_object_dims: {self.n_object_dims} exceeds the size of {OBS_ENV_STATE} ({self.env_state_dim}"
+                f"{'' if self.env_state_feature else ': the dataset has none'})"
+            )
+        if self.switching == "env_progress" and self.n_object_dims == self.env_state_dim:
+            raise ValueError(
+                f"switching='env_progress' reads the goal part of {OBS_ENV_STATE}, and there is none "
+                f"(n_object_dims = {self.n_object_dims} of {self.env_state_dim} entries)"
+            )
+        if self.segmentation_rule == "effect" and self.n_object_dims == 0:
+            raise ValueError("segmentation_rule='effect' needs object state: n_object_dims > 0")
+
+    @property
+    def env_state_dim(self) -> int:
+        """Size of observation.environment_state; 0 for a dataset without one."""
+        return 0 if self.env_state_feature is None else self.env_state_feature.shape[0]
 
     @property
     def action_dim(self) -> int:
@@ -363,7 +404,7 @@ class MaseilConfig(PreTrainedConfig):
             return robot
         if rule == "robot+objects":
             return robot + self.n_object_dims
-        return robot + self.env_state_feature.shape[0]
+        return robot + self.env_state_dim
 
     @property
     def segmenter_input_dim(self) -> int:

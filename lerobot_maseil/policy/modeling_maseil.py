@@ -34,6 +34,7 @@ from lerobot_maseil.dataset_checks import check_dataset_finite
 from lerobot_maseil.networks import mlp
 from lerobot_maseil.policy import estep
 from lerobot_maseil.policy.configuration_maseil import MaseilConfig
+from lerobot_maseil.policy.observations import environment_state
 from lerobot_maseil.policy.plan import PLAN_FIELDS, PlanBuffers, SkillPlan
 
 ACTION_IS_PAD = f"{ACTION}_is_pad"
@@ -316,7 +317,7 @@ class MaseilPolicy(PreTrainedPolicy):
             raise ValueError(f"{ACTION}: expected windows (B, T, action_dim), got {tuple(action.shape)}")
         pad = batch.get(ACTION_IS_PAD)
         mask = torch.ones(action.shape[:2], dtype=torch.bool, device=action.device) if pad is None else ~pad.bool()
-        return self.model(batch[OBS_STATE], batch[OBS_ENV_STATE], action, mask)
+        return self.model(batch[OBS_STATE], environment_state(batch), action, mask)
 
     # --- test time ----------------------------------------------------------------------------------
     def set_plan(self, plan: SkillPlan | None) -> None:
@@ -365,11 +366,11 @@ class MaseilPolicy(PreTrainedPolicy):
         if self.config.switching == "fixed":
             done = steps >= r_max
         elif self.config.switching == "env_progress":  # DIAGNOSTIC: the env's goal names the current subtask
-            goal = batch[OBS_ENV_STATE][..., self.config.n_object_dims :]
+            goal = environment_state(batch)[..., self.config.n_object_dims :]
             done = (goal != self._last_goal).any(-1)
         else:  # closed_loop or effect: the state ends the skill, inside [earliest, timeout) steps
             cfg = self.config
-            x = torch.cat([batch[OBS_STATE], batch[OBS_ENV_STATE][..., : cfg.n_object_dims]], -1)
+            x = torch.cat([batch[OBS_STATE], environment_state(batch)[..., : cfg.n_object_dims]], -1)
             end = plan.end_state[skill]  # (B, ds + n_obj)
             earliest = torch.ceil(cfg.switch_min_fraction * r_max.to(x.dtype))
             timeout = torch.ceil(cfg.switch_timeout * r_max.to(x.dtype))
@@ -394,7 +395,7 @@ class MaseilPolicy(PreTrainedPolicy):
         (B,) into it: its phase is steps / r_max as in training (position / segment length), held at 1 past
         r_max (the last skill runs on, closed loop may time out later)."""
         phase = (steps / plan.r_max[skill].clamp(min=1)).clamp(max=1.0)  # (B,)
-        phi = self.model.primitive_features(batch[OBS_STATE], batch[OBS_ENV_STATE], phase)  # (B, n_phi)
+        phi = self.model.primitive_features(batch[OBS_STATE], environment_state(batch), phase)  # (B, n_phi)
         stats = alpaca.Stats(plan.cov[skill], plan.natural_mean[skill])  # (B, n_phi, ...)
         return alpaca.predictive(stats, plan.noise_var[skill], phi)
 
@@ -460,5 +461,5 @@ class MaseilPolicy(PreTrainedPolicy):
         skill, steps = self._switch(plan, batch)
         action, _ = self._predictive(plan, batch, skill, steps)
         self._skill, self._steps = skill, steps + 1
-        self._last_goal = batch[OBS_ENV_STATE][..., self.config.n_object_dims :].clone()
+        self._last_goal = environment_state(batch)[..., self.config.n_object_dims :].clone()
         return action

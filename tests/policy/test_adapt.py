@@ -41,6 +41,7 @@ def make_policy(seed: int = 0, **overrides) -> MaseilPolicy:
         changepoint_threshold=0.3,
         segmentation_rule="k_segments",
         k_segments=3,
+        n_object_dims=N_OBJ,  # the kitchen's layout: objects, then the goal
     )
     kwargs.update(overrides)
     torch.manual_seed(seed)

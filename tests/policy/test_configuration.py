@@ -19,16 +19,18 @@ FEATURES = {
         OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (51,)),
     },
     "output_features": {ACTION: PolicyFeature(FeatureType.ACTION, (9,))},
+    "n_object_dims": 21,  # the kitchen's layout: 21 object entries, then the goal
 }
 
 
 def test_defaults_follow_the_paper_and_windows_are_chunk_size_long():
     cfg = MaseilConfig(**FEATURES)
     cfg.validate_features()
-    assert (cfg.n_skills, cfg.n_phi, cfg.max_run_length, cfg.chunk_size) == (7, 32, 100, 250)
+    # chunk_size is no kitchen constant: the kitchen config asks for 250 itself (configs/).
+    assert (cfg.n_skills, cfg.n_phi, cfg.max_run_length, cfg.chunk_size) == (7, 32, 100, 100)
     assert cfg.segmenter_hidden_dims == [128, 128, 64] and cfg.lstm_hidden_dim == 128 and cfg.lstm_n_layers == 2
     assert cfg.hazard == pytest.approx(1 / 60) and cfg.segmenter_features == "robot+objects"
-    assert cfg.action_delta_indices == list(range(250)) == cfg.observation_delta_indices
+    assert cfg.action_delta_indices == list(range(100)) == cfg.observation_delta_indices
     assert cfg.reward_delta_indices is None
     assert cfg.segmenter_input_dim == 9 + 21 and cfg.primitive_input_dim == 60 and cfg.hierarchy_input_dim == 9 + 21 + 9
     assert MaseilConfig(**FEATURES, segmenter_features="robot").segmenter_input_dim == 9
@@ -63,7 +65,7 @@ def test_defaults_follow_the_paper_and_windows_are_chunk_size_long():
 )
 def test_invalid_values_raise_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):
-        MaseilConfig(**FEATURES, **{field: value})
+        MaseilConfig(**{**FEATURES, field: value})
 
 
 def test_k_segments_must_cover_the_window():
@@ -72,17 +74,72 @@ def test_k_segments_must_cover_the_window():
     MaseilConfig(**FEATURES, segmentation_rule="k_segments", k_segments=3, max_run_length=100, chunk_size=250)
 
 
-@pytest.mark.parametrize(
-    ("missing", "field"),
-    [(OBS_STATE, "input_features"), (OBS_ENV_STATE, "input_features"), (ACTION, "output_features")],
-)
+@pytest.mark.parametrize(("missing", "field"), [(OBS_STATE, "input_features"), (ACTION, "output_features")])
 def test_validate_features_names_what_is_missing(missing, field):
     inputs = {k: v for k, v in FEATURES["input_features"].items() if k != missing}
     outputs = {k: v for k, v in FEATURES["output_features"].items() if k != missing}
     with pytest.raises(ValueError, match=field):
         MaseilConfig(input_features=inputs, output_features=outputs).validate_features()
     with pytest.raises(ValueError, match="n_object_dims"):
-        MaseilConfig(**FEATURES, n_object_dims=52).validate_features()
+        MaseilConfig(**{**FEATURES, "n_object_dims": 52}).validate_features()
+
+
+def test_a_state_only_dataset_needs_no_environment_state():
+    robot_only = {OBS_STATE: FEATURES["input_features"][OBS_STATE]}
+    cfg = MaseilConfig(input_features=robot_only, output_features=FEATURES["output_features"])
+    cfg.validate_features()
+    assert cfg.n_object_dims == 0 and cfg.env_state_dim == 0
+    assert cfg.segmenter_input_dim == cfg.primitive_input_dim == 9 and cfg.hierarchy_input_dim == 18
+    for bad, problem in (({"n_object_dims": 3}, "the dataset has none"), ({"segmentation_rule": "effect"}, "effect")):
+        with pytest.raises(ValueError, match=problem):
+            MaseilConfig(
+                input_features=robot_only, output_features=FEATURES["output_features"], **bad
+            ).validate_features()
+    with pytest.raises(ValueError, match="env_progress"):
+        MaseilConfig(**{**FEATURES, "n_object_dims": 51, "switching": "env_progress"}).validate_features()
+
+
+def _dataset_features(env_names):
+    return {
+        OBS_STATE: {"dtype": "float32", "shape": (9,), "names": [f"q{i}" for i in range(9)]},
+        OBS_ENV_STATE: {"dtype": "float32", "shape": (len(env_names),), "names": env_names},
+    }
+
+
+@pytest.mark.parametrize(
+    ("env_names", "objects"),
+    [
+        ([f"object{i}" for i in range(4)] + [f"goal.object{i}" for i in range(4)], 4),  # the kitchen's layout
+        ([f"object{i}" for i in range(6)], 6),  # no goal: every entry is object state
+        (None, 6),  # no names: the same
+    ],
+)
+def test_the_object_part_of_the_environment_state_is_read_off_the_datasets_names(env_names, objects):
+    inputs = {
+        OBS_STATE: FEATURES["input_features"][OBS_STATE],
+        OBS_ENV_STATE: PolicyFeature(FeatureType.ENV, (len(env_names) if env_names else 6,)),
+    }
+    cfg = MaseilConfig(input_features=inputs, output_features=FEATURES["output_features"])
+    features = _dataset_features(env_names or [f"e{i}" for i in range(6)])
+    if env_names is None:
+        features[OBS_ENV_STATE]["names"] = None
+    cfg.set_dataset_feature_metadata(features)
+    cfg.validate_features()
+    assert cfg.n_object_dims == objects
+    given = MaseilConfig(input_features=inputs, output_features=FEATURES["output_features"], n_object_dims=2)
+    given.set_dataset_feature_metadata(features)
+    assert given.n_object_dims == 2  # a value given in the config is kept
+
+
+def test_image_features_are_dropped_with_a_note():
+    inputs = {**FEATURES["input_features"], "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 8, 8))}
+    cfg = MaseilConfig(**{**FEATURES, "input_features": inputs})
+    with pytest.raises(ValueError, match="images"):
+        cfg.validate_features()
+    with pytest.warns(UserWarning, match="observation.images.top"):
+        cfg.set_dataset_feature_metadata(_dataset_features([f"e{i}" for i in range(51)]))
+    cfg.validate_features()
+    assert set(cfg.input_features) == {OBS_STATE, OBS_ENV_STATE}
 
 
 def test_lerobot_finds_config_policy_and_processors():

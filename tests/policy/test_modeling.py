@@ -35,6 +35,7 @@ def make_config(**overrides) -> MaseilConfig:
         embedding_dim=4,
         min_segment_length=3,
         changepoint_threshold=0.3,
+        n_object_dims=21,  # the kitchen's layout: 21 object entries, then the goal
     )
     kwargs.update(overrides)
     return MaseilConfig(**kwargs)
