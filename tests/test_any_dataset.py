@@ -4,6 +4,7 @@ flag) trains, adapts, segments and acts through the same CLIs (issue 20)."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -136,3 +137,32 @@ def test_a_state_only_policy_adapts_and_acts(trained_on_toy):
     assert actions.shape == (120, ACTION_DIM) and np.isfinite(actions).all()
     error = np.abs(actions - demo[ACTION]).mean()
     assert error < 0.5 * np.abs(demo[ACTION]).mean()
+
+
+@pytest.mark.slow
+def test_episodes_shorter_than_the_window_train_on_their_padded_windows(trained_on_toy):
+    tmp, data, _, _ = trained_on_toy
+    out = tmp / "long_windows"
+    result = run(
+        [
+            str(BIN / "lerobot-train"),
+            "--policy.type=maseil",
+            "--dataset.repo_id=local/toy",
+            f"--dataset.root={data}",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            "--policy.chunk_size=200",  # the toy's episodes have 120 steps: every window is padded
+            "--steps=2",
+            "--batch_size=4",
+            "--save_freq=2",
+            "--log_freq=1",
+            "--num_workers=0",
+            "--wandb.enable=false",
+            f"--output_dir={out}",
+        ],
+        tmp,
+    )
+    losses = [float(x) for x in re.findall(r" loss:(-?[\d.]+)", result.stdout + result.stderr)]
+    assert len(losses) == 2 and all(np.isfinite(losses))
+    config = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
+    assert config["chunk_size"] == 200
