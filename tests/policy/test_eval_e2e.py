@@ -53,6 +53,8 @@ def test_train_adapt_and_eval_a_maseil_checkpoint_in_kitchen(tmp_path, demos_pat
         tmp_path,
     )
     trained = train_dir / "checkpoints" / "000002" / "pretrained_model"
+    # No --policy.n_object_dims: read off the kitchen dataset's entry names (21 objects, then goal.*).
+    assert json.loads((trained / "config.json").read_text())["n_object_dims"] == 21
 
     adapted = tmp_path / "adapted"
     result = run(
