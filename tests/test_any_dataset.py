@@ -35,12 +35,9 @@ def test_the_toy_episodes_switch_law_halfway():
     assert np.abs(episodes[1][OBS_STATE][SWITCH:] @ first - episodes[1][ACTION][SWITCH:]).max() > 1.0
 
 
-@pytest.fixture(scope="module")
-def trained_on_toy(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("toy")
-    data = write_toy_dataset(tmp / "toy", episodes=12, steps=120, seed=0)
-    train_dir = tmp / "train"
-    result = run(
+def train_on_toy(tmp, data, out, steps: int, *args: str):
+    """lerobot-train of MASEIL on the toy with no kitchen flag (`args`: more of its arguments)."""
+    return run(
         [
             str(BIN / "lerobot-train"),
             "--policy.type=maseil",
@@ -48,21 +45,29 @@ def trained_on_toy(tmp_path_factory):
             f"--dataset.root={data}",
             "--policy.device=cpu",
             "--policy.push_to_hub=false",
-            "--steps=200",
+            f"--steps={steps}",
             "--batch_size=4",
-            "--save_freq=200",
+            f"--save_freq={steps}",
             "--num_workers=0",
             "--wandb.enable=false",
-            f"--output_dir={train_dir}",
+            f"--output_dir={out}",
+            *args,
         ],
         tmp,
     )
-    return tmp, data, train_dir / "checkpoints" / "last" / "pretrained_model", result
+
+
+@pytest.fixture(scope="module")
+def trained_on_toy(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("toy")
+    data = write_toy_dataset(tmp / "toy", episodes=12, steps=120, seed=0)
+    train_on_toy(tmp, data, tmp / "train", 200)
+    return tmp, data, tmp / "train" / "checkpoints" / "last" / "pretrained_model"
 
 
 @pytest.mark.slow
 def test_a_state_only_dataset_trains_with_sizes_from_its_features(trained_on_toy):
-    _, _, checkpoint, _ = trained_on_toy
+    _, _, checkpoint = trained_on_toy
     config = json.loads((checkpoint / "config.json").read_text())
     assert OBS_ENV_STATE not in config["input_features"] and config["n_object_dims"] == 0
     assert config["input_features"][OBS_STATE]["shape"] == [STATE_DIM]
@@ -71,7 +76,7 @@ def test_a_state_only_dataset_trains_with_sizes_from_its_features(trained_on_toy
 
 @pytest.fixture(scope="module")
 def segmented_toy(trained_on_toy):
-    tmp, data, checkpoint, _ = trained_on_toy
+    tmp, data, checkpoint = trained_on_toy
     out = tmp / "segmented"
     run(
         [
@@ -106,7 +111,7 @@ def test_the_skill_ids_follow_the_two_laws(segmented_toy):
 
 @pytest.mark.slow
 def test_a_state_only_policy_adapts_and_acts(trained_on_toy):
-    tmp, data, checkpoint, _ = trained_on_toy
+    tmp, data, checkpoint = trained_on_toy
     adapted = tmp / "adapted"
     run(
         [
@@ -141,27 +146,10 @@ def test_a_state_only_policy_adapts_and_acts(trained_on_toy):
 
 @pytest.mark.slow
 def test_episodes_shorter_than_the_window_train_on_their_padded_windows(trained_on_toy):
-    tmp, data, _, _ = trained_on_toy
+    tmp, data, _ = trained_on_toy
     out = tmp / "long_windows"
-    result = run(
-        [
-            str(BIN / "lerobot-train"),
-            "--policy.type=maseil",
-            "--dataset.repo_id=local/toy",
-            f"--dataset.root={data}",
-            "--policy.device=cpu",
-            "--policy.push_to_hub=false",
-            "--policy.chunk_size=200",  # the toy's episodes have 120 steps: every window is padded
-            "--steps=2",
-            "--batch_size=4",
-            "--save_freq=2",
-            "--log_freq=1",
-            "--num_workers=0",
-            "--wandb.enable=false",
-            f"--output_dir={out}",
-        ],
-        tmp,
-    )
+    # The toy's episodes have 120 steps: every window of 200 is padded.
+    result = train_on_toy(tmp, data, out, 2, "--policy.chunk_size=200", "--log_freq=1")
     losses = [float(x) for x in re.findall(r" loss:(-?[\d.]+)", result.stdout + result.stderr)]
     assert len(losses) == 2 and all(np.isfinite(losses))
     config = json.loads((out / "checkpoints" / "last" / "pretrained_model" / "config.json").read_text())
