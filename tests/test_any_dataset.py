@@ -98,15 +98,15 @@ def test_the_segmentation_finds_the_switch_of_a_state_only_dataset(segmented_toy
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="known (issues 14, 20): training collapses onto one skill (or spreads the ids at random) although heads "
-    "trained on the true halves score ~100 nats per segment higher: an optimisation failure, not the objective",
-)
 def test_the_skill_ids_follow_the_two_laws(segmented_toy):
+    """With the default skill_posterior="exact" (the paper's PCOC-weighted NELBO puts both laws on one skill):
+    every cut episode's first segment has one skill, its second another, the same in every episode."""
     halves = [e["segment_skills"][:2] for e in segmented_toy["episodes"] if len(e["segment_skills"]) >= 2]
+    assert len(halves) >= 10
     first, second = zip(*halves)
     assert len(set(first)) == 1 and len(set(second)) == 1 and first[0] != second[0]
+    # 0.79 measured (one episode of 12 is not cut, so its second half carries the first law's id); collapse: 0.0
+    assert segmented_toy["skill_subtask_nmi"] >= 0.75
 
 
 @pytest.mark.slow

@@ -43,8 +43,11 @@ class Prior:
         return Prior(self.mean.double(), self.cov.double(), self.noise_var.double())
 
     def head(self, index: int | Tensor) -> Prior:
-        """The prior of one head (or a batch of heads) of a multi-head prior."""
-        return Prior(self.mean[index], self.cov[index], self.noise_var[index])
+        """The prior of one head (or a batch of heads) of a multi-head prior; a covariance shared by the heads
+        (cov (n_phi, n_phi) beside mean (N, n_phi, n_y)) is broadcast to the selected heads."""
+        mean = self.mean[index]
+        cov = self.cov[index] if self.cov.ndim == self.mean.ndim else self.cov.expand(*mean.shape[:-1], -1)
+        return Prior(mean, cov, self.noise_var[index])
 
 
 @dataclass(frozen=True)
@@ -66,7 +69,9 @@ class AlpacaPrior(nn.Module):
     P0 = L L^T + diag(exp(d)) is positive definite by construction; Sigma_eps = floor + exp(log_var) keeps
     the noise away from zero so that a perfect fit cannot drive the likelihood to infinity.
     With `n_heads`, every tensor gets a leading head dimension (multi-head ALPaCA, one prior per skill);
-    `mean_init_std` > 0 draws distinct K0 per head, which breaks the symmetry between skills.
+    `mean_init_std` > 0 draws distinct K0 per head, which breaks the symmetry between skills. With
+    `shared_cov` the heads share one P0 (they differ in K0 and Sigma_eps): scoring S segments under N heads
+    then factorises one (S, n_phi, n_phi) matrix instead of (S, N, n_phi, n_phi), N times less work.
     """
 
     def __init__(
@@ -79,6 +84,7 @@ class AlpacaPrior(nn.Module):
         noise_var: float = 0.1,
         noise_var_floor: float = 1e-4,
         mean_init_std: float = 0.0,
+        shared_cov: bool = False,
         generator: torch.Generator | None = None,
     ):
         super().__init__()
@@ -97,9 +103,10 @@ class AlpacaPrior(nn.Module):
         mean = torch.randn(*heads, n_phi, n_y, generator=generator) * mean_init_std
         self.mean = nn.Parameter(mean)  # K0
         # A small non-zero factor: at L = 0 the gradient of L L^T vanishes and L would never move.
-        eye = torch.eye(n_phi).expand(*heads, n_phi, n_phi)
+        cov_heads = () if shared_cov else heads
+        eye = torch.eye(n_phi).expand(*cov_heads, n_phi, n_phi)
         self.cov_factor = nn.Parameter(0.1 * math.sqrt(prior_var) * eye.clone())  # L
-        self.log_cov_diag = nn.Parameter(torch.full((*heads, n_phi), math.log(0.99 * prior_var)))  # d
+        self.log_cov_diag = nn.Parameter(torch.full((*cov_heads, n_phi), math.log(0.99 * prior_var)))  # d
         self.log_noise_var = nn.Parameter(torch.full((*heads, n_y), math.log(noise_var - noise_var_floor)))
 
     def forward(self) -> Prior:
@@ -258,7 +265,7 @@ def log_evidence(prior: Prior, seg: SegmentStats) -> Tensor:
     a_chol, info = torch.linalg.cholesky_ex(eye + chol.transpose(-1, -2) @ seg.gram @ chol)  # L_A
     if bool((info != 0).any()):
         raise ValueError("seg.gram: I + C^T Phi^T Phi C is not positive definite even in float64; rescale the features")
-    explained = torch.linalg.solve_triangular(a_chol, whitened_cross, upper=False).square().sum(-2)  # (..., n_y)
+    explained = _solve_lower(a_chol, whitened_cross).square().sum(-2)  # (..., n_y)
     log_det_ratio = 2 * a_chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # log|Lambda_n| - log|Lambda0|
     n = seg.count
     return -0.5 * (
@@ -267,6 +274,18 @@ def log_evidence(prior: Prior, seg: SegmentStats) -> Tensor:
         + n_y * log_det_ratio
         + ((residual_sq - explained) / prior.noise_var).sum(-1)
     ).to(out_dtype)
+
+
+def _solve_lower(chol: Tensor, rhs: Tensor) -> Tensor:
+    """chol^{-1} rhs for a lower-triangular chol (..., n, n) and rhs (..., n, k). Where chol is shared along rhs's
+    last batch dimension (size 1 there: one A for every head of a shared-covariance prior), that dimension is
+    folded into the columns, one solve of (..., n, H k), instead of the broadcast solve's H copies of chol."""
+    if chol.ndim == rhs.ndim >= 3 and chol.shape[-3] == 1 and rhs.shape[-3] > 1:
+        *batch, heads, n, k = rhs.shape
+        folded = rhs.movedim(-3, -2).reshape(*batch, n, heads * k)  # (..., n, H k)
+        solved = torch.linalg.solve_triangular(chol.squeeze(-3), folded, upper=False)
+        return solved.reshape(*batch, n, heads, k).movedim(-2, -3)
+    return torch.linalg.solve_triangular(chol, rhs, upper=False)
 
 
 def segment_log_evidence(prior: Prior, phi: Tensor, y: Tensor, mask: Tensor | None = None) -> Tensor:

@@ -14,6 +14,7 @@ SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
 SEGMENTATION_RULES = ("smoothed", "filtered", "map_drop", "k_segments", "effect")
 SWITCHING_RULES = ("fixed", "closed_loop", "effect", "env_progress")
 HEAD_CONDITIONING_RULES = ("segment", "skill", "aligned")
+SKILL_POSTERIORS = ("pcoc", "exact")
 SWITCH_FEATURES = ("robot+objects", "robot")
 MAX_ADAPT_DEMOS = 10
 GOAL_PREFIX = "goal."  # environment_state entries so named are the goal, not object state (the kitchen's)
@@ -60,9 +61,17 @@ class MaseilConfig(PreTrainedConfig):
             of them when the names do not say; 0 without an environment state.
         segmenter_hidden_dims: Hidden sizes of the E-step MLP backbone.
         primitive_hidden_dims: Hidden sizes of the primitive MLP backbone (input: `primitive_features`).
-        n_phi: Feature size of both ALPaCA backbones.
+        n_phi: Feature size of the primitive's ALPaCA backbone (and of the E-step's unless `segmenter_n_phi`).
+        segmenter_n_phi: Feature size of the E-step's ALPaCA backbone; None (default): `n_phi`. The E-step's
+            lattice costs O(T R n_phi^2) per window, the primitive's heads O(T n_phi^2): a wide primitive
+            (what the kitchen's held-out orders need, issue 14's ladder row 3) with a narrow segmenter keeps
+            training at the narrow E-step's speed.
         alpaca_prior_var: Initial prior variance scale of the ALPaCA last layers (P0 ~ prior_var I).
         alpaca_noise_var: Initial observation noise variance of the ALPaCA models (normalised actions).
+        shared_head_covariance: The skill heads share one prior covariance P0 (they still differ in their prior
+            mean K0 and noise): scoring every segment under every head then costs one n_phi x n_phi Cholesky per
+            segment instead of one per segment and head (N times less; what makes a wide primitive affordable:
+            n_phi=128 trains at ~1 s/step on this machine with per-head P0).
         head_init_std: Standard deviation of the random initial K0 of each skill head (> 0 breaks the
             symmetry between skills).
         lstm_hidden_dim: Hidden size of the hierarchy LSTM over a segment's (robot state, object state,
@@ -70,6 +79,15 @@ class MaseilConfig(PreTrainedConfig):
         lstm_n_layers: Number of LSTM layers.
         embedding_dim: Size of the PCOC embedding the LSTM state is projected to.
         pcoc_init_std: Standard deviation of the initial PCOC class prototypes.
+        skill_posterior: Which q(z | segment) the M-step's NELBO takes: "exact" (default: the skills' exact
+            posterior p(z | segment) proportional to p(z) pi_a(segment | z), which the closed-form head scores
+            give by enumeration; the NELBO at its minimum over q is then -log sum_z p(z) pi_a(segment | z), and
+            PCOC is trained to match that posterior, KL(p(z | segment) || q(z | h)), and still classifies the
+            demo segments at adaptation) or "pcoc" (the paper's and maths.md's: q from PCOC on the LSTM
+            embedding). With "pcoc" the heads are weighted by a classifier that starts uniform, so they move
+            together and one takes every segment (the toy dataset: skill-law NMI 0.00; "exact": 0.79, the two
+            laws). The kitchen config keeps "pcoc": on 229 scripted orders (seed 0, 5,000 steps) it scored
+            2.5 / 1.3 on MBLS / MKSH against "exact"'s 2.0 / 1.0, although "exact" uses more skills.
         skill_information_weight: Weight w of an extra loss term w (log N - I(z; segment)), I = H(mean_j q_j) -
             mean_j H(q_j) over the segments of a batch (0: the paper's NELBO alone). The NELBO's KL(q || Uniform)
             pulls every q_j to uniform while the reconstruction rewards the best head for every segment: heads
@@ -178,15 +196,18 @@ class MaseilConfig(PreTrainedConfig):
     segmenter_hidden_dims: list[int] = field(default_factory=lambda: [128, 128, 64])
     primitive_hidden_dims: list[int] = field(default_factory=lambda: [128, 128, 64])
     n_phi: int = 32
+    segmenter_n_phi: int | None = None
     alpaca_prior_var: float = 1.0
     alpaca_noise_var: float = 0.1
     head_init_std: float = 0.5
+    shared_head_covariance: bool = False
 
     # Architecture: hierarchy (LSTM over a segment -> PCOC embedding).
     lstm_hidden_dim: int = 128
     lstm_n_layers: int = 2
     embedding_dim: int = 16
     pcoc_init_std: float = 1.0
+    skill_posterior: str = "exact"
     skill_information_weight: float = 0.0
 
     # E-step: MOCA run-length filter.
@@ -242,6 +263,8 @@ class MaseilConfig(PreTrainedConfig):
             "min_segment_length": self.min_segment_length,
             "k_segments": self.k_segments,
         }
+        if self.segmenter_n_phi is not None:
+            positive_ints["segmenter_n_phi"] = self.segmenter_n_phi
         for name, value in positive_ints.items():
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name}: expected an integer >= 1, got {value!r}")
@@ -329,6 +352,8 @@ class MaseilConfig(PreTrainedConfig):
                 raise ValueError(
                     f"{name}: expected > 0 (it breaks the symmetry between skills), got {getattr(self, name)}"
                 )
+        if self.skill_posterior not in SKILL_POSTERIORS:
+            raise ValueError(f"skill_posterior: expected one of {SKILL_POSTERIORS}, got {self.skill_posterior!r}")
         if not self.skill_information_weight >= 0:
             raise ValueError(f"skill_information_weight: expected >= 0, got {self.skill_information_weight}")
         if self.optimizer_weight_decay < 0 or self.optimizer_grad_clip_norm < 0:

@@ -6,7 +6,8 @@ Training (`forward`) is Algorithm 1 of maths.md on one window per sample:
              the window is then segmented without gradients (smoother + the configured rule).
     M-step   segments gathered into a padded (S, L, ...) batch; every segment scored under every skill
              head in one `score_heads` call: log pi_a(segment_j | z), (S, N); q(z | h_j) from PCOC on the
-             LSTM embedding of the segment; NELBO_j = -sum_z q log pi_a + KL(q || Uniform(N)); optionally
+             LSTM embedding of the segment (or, with skill_posterior="exact", the exact posterior over skills,
+             with PCOC trained to match it); NELBO_j = -sum_z q log pi_a + KL(q || Uniform(N)); optionally
              minus skill_information_weight x I(z; segment) of the batch, against skill collapse.
 
 Test time: `adapt` (policy/adaptation.py) turns 1-10 demos into a `SkillPlan` (policy/plan.py: segments ->
@@ -93,9 +94,12 @@ class Maseil(nn.Module):
         self.config = config
         n_y = config.action_dim
         # E-step: MOCA with an MLP backbone on the segmenter features and an ALPaCA prior on actions.
+        n_phi_segmenter = config.n_phi if config.segmenter_n_phi is None else config.segmenter_n_phi
         self.segmenter = moca.Moca(
-            mlp(config.segmenter_input_dim, config.segmenter_hidden_dims, config.n_phi),
-            alpaca.AlpacaPrior(config.n_phi, n_y, prior_var=config.alpaca_prior_var, noise_var=config.alpaca_noise_var),
+            mlp(config.segmenter_input_dim, config.segmenter_hidden_dims, n_phi_segmenter),
+            alpaca.AlpacaPrior(
+                n_phi_segmenter, n_y, prior_var=config.alpaca_prior_var, noise_var=config.alpaca_noise_var
+            ),
             config.max_run_length,
             hazard=config.hazard,
             learn_hazard=config.learn_hazard,
@@ -109,6 +113,7 @@ class Maseil(nn.Module):
             prior_var=config.alpaca_prior_var,
             noise_var=config.alpaca_noise_var,
             mean_init_std=config.head_init_std,
+            shared_cov=config.shared_head_covariance,
         )
         # Hierarchy: LSTM over a segment's (robot state, object state, action) -> PCOC embedding.
         self.lstm = nn.LSTM(config.hierarchy_input_dim, config.lstm_hidden_dim, config.lstm_n_layers, batch_first=True)
@@ -208,9 +213,23 @@ class Maseil(nn.Module):
         _, log_lik, log_q = self.score_segments(state, env_state, action, changepoints, mask)  # (S, N) each
         q = log_q.exp()
         n_skills = log_q.shape[-1]
-        reconstruction = -(q * log_lik).sum()
-        kl = (q * (log_q + math.log(n_skills))).sum()
-        loss = e_nll + (reconstruction + kl) / n_steps
+        if self.config.skill_posterior == "exact":
+            # q* = p(z | segment_j), (S, N), minimises the NELBO over q: the NELBO is then
+            # -log sum_z p(z) pi_a(segment_j | z), whose gradient weights each head by its responsibility q*.
+            nelbo = -(torch.logsumexp(log_lik, -1) - math.log(n_skills)).sum()
+            log_target = torch.log_softmax(log_lik.detach(), -1)
+            target = log_target.exp()
+            with torch.no_grad():
+                reconstruction = -(target * log_lik).sum()
+            kl = nelbo.detach() - reconstruction
+            # PCOC learns to predict q* from the LSTM embedding (amortised inference; no gradient to the heads).
+            classifier_kl = (target * (log_target - log_q)).sum()
+            loss = e_nll + (nelbo + classifier_kl) / n_steps
+        else:
+            reconstruction = -(q * log_lik).sum()
+            kl = (q * (log_q + math.log(n_skills))).sum()
+            classifier_kl = kl.new_zeros(())
+            loss = e_nll + (reconstruction + kl) / n_steps
         # I(z; segment) = H(mean_j q_j) - mean_j H(q_j) over the batch's segments, in [0, log N]: high when the
         # segments use many skills (no collapse) and each segment is sure of its own.
         usage = q.mean(0)  # (N,)
@@ -223,6 +242,7 @@ class Maseil(nn.Module):
             "e_nll": e_nll.item(),
             "reconstruction": (reconstruction / n_steps).item(),
             "kl": (kl / n_steps).item(),
+            "classifier_kl": (classifier_kl / n_steps).item(),
             "segments_per_window": log_q.shape[0] / mask.shape[0],
             "skill_usage_entropy": usage_entropy.item(),
             "skill_information": information.item(),

@@ -123,6 +123,29 @@ def test_multi_head_scores_every_segment_under_every_head_in_one_call():
             assert torch.allclose(scores[s, z], expected, atol=1e-10)
 
 
+def test_heads_sharing_one_covariance_score_as_heads_given_copies_of_it():
+    """shared_cov: one P0 (n_phi, n_phi) beside N means; score_heads (which folds the heads into one solve per
+    segment) equals the per-head form on the covariance copied to every head, values and gradients; head(k)
+    broadcasts the shared covariance to the heads selected."""
+    torch.manual_seed(3)
+    module = alpaca.AlpacaPrior(5, 3, 4, mean_init_std=0.5, shared_cov=True).double()
+    with torch.no_grad():
+        module.cov_factor.add_(0.3 * torch.randn(5, 5, dtype=torch.float64))
+    assert module.cov_factor.shape == (5, 5) and module.mean.shape == (4, 5, 3)
+    phi, y = torch.randn(6, 20, 5, dtype=torch.float64), torch.randn(6, 20, 3, dtype=torch.float64)
+    mask = torch.arange(20) < torch.tensor([3, 20, 7, 12, 1, 16])[:, None]
+    seg = alpaca.segment_statistics(phi, y, mask)
+    prior = module()
+    scores = alpaca.score_heads(prior, seg)
+    copies = alpaca.Prior(prior.mean, prior.cov.expand(4, 5, 5), prior.noise_var)
+    torch.testing.assert_close(scores, alpaca.score_heads(copies, seg), rtol=0, atol=1e-10)
+    shared_grad = torch.autograd.grad(scores.sum(), module.cov_factor, retain_graph=True)[0]
+    copied_grad = torch.autograd.grad(alpaca.score_heads(copies, seg).sum(), module.cov_factor)[0]
+    torch.testing.assert_close(shared_grad, copied_grad, rtol=1e-9, atol=1e-9)
+    assert prior.head(torch.tensor([0, 2, 2])).cov.shape == (3, 5, 5) and prior.head(1).cov.shape == (5, 5)
+    torch.testing.assert_close(prior.head(torch.tensor([2])).cov[0], prior.cov)
+
+
 def test_prior_covariance_is_positive_definite_and_noise_respects_floor():
     module = alpaca.AlpacaPrior(6, 3, 2, noise_var_floor=1e-3).double()
     with torch.no_grad():

@@ -13,7 +13,15 @@ from lerobot_maseil.bayes import alpaca, moca, pcoc
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, adapt, gather_segments
 
 B, T, DS, DE, DA = 3, 24, 9, 51, 9
-LOG_KEYS = {"e_nll", "reconstruction", "kl", "segments_per_window", "skill_usage_entropy", "skill_information"}
+LOG_KEYS = {
+    "e_nll",
+    "reconstruction",
+    "kl",
+    "classifier_kl",
+    "segments_per_window",
+    "skill_usage_entropy",
+    "skill_information",
+}
 
 
 def make_config(**overrides) -> MaseilConfig:
@@ -82,31 +90,20 @@ def test_forward_is_finite_logs_its_parts_and_reaches_every_parameter():
         assert any(n.startswith(f"model.{module}") for n, _ in policy.named_parameters()), module
 
 
-@pytest.mark.parametrize(
-    "information_weight, rule",
-    [(0.0, "smoothed"), (0.7, "smoothed"), (0.0, "filtered"), (0.0, "map_drop"), (0.0, "k_segments")],
-)
-def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration(information_weight, rule):
-    """Recompute the M-step from its definition with a Python loop over segments and skills, and the optional
-    w (log N - I(z; segment)) term from the segments' q; under every segmentation rule."""
-    policy = make_policy(
-        skill_information_weight=information_weight, segmentation_rule=rule, k_segments=3, map_drop_zeta=3
-    )
-    batch = make_batch(pad_from={0: 20})
-    loss, info = policy.forward(batch)
+def segment_by_segment(policy: MaseilPolicy, batch: dict) -> tuple[torch.Tensor, int, list[tuple[torch.Tensor, ...]]]:
+    """The M-step's inputs recomputed with a Python loop over windows and segments: (the E-step NLL per step,
+    the number of real steps, (log pi_a(segment | z) (N,), log q(z | h) (N,)) of every segment)."""
     model = policy.model
     mask = ~batch["action_is_pad"]
     ll = model.segmenter.log_predictive(
         model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask
     )
-    from lerobot_maseil.bayes import moca
-
     filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
     changepoints = model.segment(ll, filtered, mask)
     n_steps = int(mask.sum())
     prior, pcoc_stats = model.primitive_prior(), model.pcoc()
-    nelbo = 0.0
-    n_segments, qs = 0, []
+    n_skills = policy.config.n_skills
+    scores = []
     for b in range(B):
         length = int(mask[b].sum())
         cuts = [0] + [t for t in range(1, length) if changepoints[b, t]] + [length]
@@ -114,16 +111,44 @@ def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration(information_weight, rule)
             x = torch.cat([batch[OBS_STATE][b, s:e], batch[OBS_ENV_STATE][b, s:e]], -1)
             a = batch[ACTION][b, s:e]
             phi = model.primitive_backbone(x)
-            log_lik = torch.stack([alpaca.segment_log_evidence(prior.head(z), phi, a) for z in range(3)])
+            log_lik = torch.stack([alpaca.segment_log_evidence(prior.head(z), phi, a) for z in range(n_skills)])
             _, (h, _) = model.lstm(
                 torch.cat([batch[OBS_STATE][b, s:e], batch[OBS_ENV_STATE][b, s:e, :21], a], -1)[None]
             )
             log_q = pcoc.class_log_posterior(pcoc_stats, model.pcoc.noise_var, model.projection(h[-1, 0]))
-            q = log_q.exp()
-            nelbo = nelbo - (q * log_lik).sum() + (q * (log_q - math.log(1 / 3))).sum()
-            n_segments += 1
-            qs.append(q)
-    e_nll = filtered.nll.sum() / n_steps
+            scores.append((log_lik, log_q))
+    return filtered.nll.sum() / n_steps, n_steps, scores
+
+
+def paper_nelbo(q: torch.Tensor, log_lik: torch.Tensor) -> torch.Tensor:
+    """NELBO of one segment for a q on the simplex (N,): -sum_z q log pi_a(segment | z) + KL(q || Uniform(N))."""
+    return -(q * log_lik).sum() + (torch.special.xlogy(q, q) + q * math.log(q.shape[-1])).sum()
+
+
+@pytest.mark.parametrize(
+    "information_weight, rule",
+    [(0.0, "smoothed"), (0.7, "smoothed"), (0.0, "filtered"), (0.0, "map_drop"), (0.0, "k_segments")],
+)
+def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration(information_weight, rule):
+    """The paper's M-step (skill_posterior="pcoc") recomputed from its definition with a Python loop over
+    segments and skills, and the optional w (log N - I(z; segment)) term from the segments' q; under every
+    segmentation rule."""
+    policy = make_policy(
+        skill_posterior="pcoc",
+        skill_information_weight=information_weight,
+        segmentation_rule=rule,
+        k_segments=3,
+        map_drop_zeta=3,
+    )
+    batch = make_batch(pad_from={0: 20})
+    loss, info = policy.forward(batch)
+    e_nll, n_steps, scores = segment_by_segment(policy, batch)
+    nelbo, qs = 0.0, []
+    for log_lik, log_q in scores:
+        q = log_q.exp()
+        nelbo = nelbo + paper_nelbo(q, log_lik)
+        qs.append(q)
+    n_segments = len(scores)
     usage = torch.stack(qs).detach().mean(0)
     entropy_of_usage = -sum(float(u) * math.log(float(u)) for u in usage)
     mean_entropy = -sum(float((q * q.log()).sum().detach()) for q in qs) / len(qs)
@@ -135,6 +160,60 @@ def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration(information_weight, rule)
     assert info["segments_per_window"] == pytest.approx(n_segments / B)
     assert n_segments > B  # some window was actually cut, so the gathering is exercised
     assert info["e_nll"] == pytest.approx(float(e_nll.detach()), rel=1e-5)
+
+
+def test_the_exact_skill_posterior_is_the_nelbo_at_its_minimum_and_pcoc_learns_it():
+    """skill_posterior="exact": per segment, -log mean_z pi_a(segment | z) (the NELBO at q = p(z | segment)) plus
+    KL(p(z | segment) || q(z | h)) for PCOC, against a loop over segments; no q on the simplex gives a lower
+    NELBO than the posterior; the heads' gradient does not depend on PCOC, and PCOC's comes from the KL alone."""
+    policy = make_policy()  # the default
+    assert policy.config.skill_posterior == "exact"
+    batch = make_batch(pad_from={0: 20})
+    loss, info = policy.forward(batch)
+    e_nll, n_steps, scores = segment_by_segment(policy, batch)
+    assert len(scores) > B
+    expected, classifier_kl = e_nll, 0.0
+    dirichlet = torch.distributions.Dirichlet(torch.ones(3))
+    for log_lik, log_q in scores:
+        posterior = torch.softmax(log_lik, -1)
+        nelbo = -torch.logsumexp(log_lik - math.log(3), -1)
+        torch.testing.assert_close(paper_nelbo(posterior, log_lik), nelbo, rtol=1e-5, atol=1e-4)
+        for q in dirichlet.sample((50,)).to(log_lik.dtype):
+            assert float(paper_nelbo(q, log_lik).detach()) >= float(nelbo.detach()) - 1e-4
+        kl = (posterior * (torch.log_softmax(log_lik, -1) - log_q)).sum()
+        expected = expected + (nelbo + kl) / n_steps
+        classifier_kl = classifier_kl + kl / n_steps
+    torch.testing.assert_close(loss, expected, rtol=1e-4, atol=1e-4)
+    assert info["classifier_kl"] == pytest.approx(float(classifier_kl.detach()), rel=1e-4, abs=1e-6)
+    m_step = float((expected - e_nll - classifier_kl).detach())
+    assert info["reconstruction"] + info["kl"] == pytest.approx(m_step, rel=1e-4)
+
+    def head_grads(pcoc_shift: float) -> tuple[list[torch.Tensor], torch.Tensor]:
+        policy.zero_grad()
+        with torch.no_grad():
+            policy.model.pcoc.prior_mean += pcoc_shift
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        grads = [p.grad.clone() for p in policy.model.primitive_prior.parameters()]
+        return grads, policy.model.pcoc.prior_mean.grad.clone()
+
+    before, pcoc_grad = head_grads(0.0)
+    after, _ = head_grads(0.5)
+    for g0, g1 in zip(before, after):
+        torch.testing.assert_close(g0, g1)
+    assert bool(pcoc_grad.abs().sum() > 0)
+
+
+def test_the_segmenter_has_its_own_feature_size():
+    """segmenter_n_phi sizes the E-step's backbone and prior only; None keeps n_phi for both."""
+    policy = make_policy(n_phi=6, segmenter_n_phi=4)
+    assert policy.model.segmenter.prior.mean.shape == (4, DA)
+    assert policy.model.primitive_prior.mean.shape == (3, 6, DA)
+    loss, _ = policy.forward(make_batch())
+    assert torch.isfinite(loss)
+    assert make_policy(n_phi=6).model.segmenter.prior.mean.shape == (6, DA)
+    with pytest.raises(ValueError, match="segmenter_n_phi"):
+        make_config(segmenter_n_phi=0)
 
 
 def test_padded_steps_are_masked():
@@ -264,11 +343,15 @@ def test_select_action_needs_a_plan():
         policy.select_action(obs)
 
 
-@pytest.mark.parametrize("phase", [False, True])
-def test_adapt_then_select_action_runs_each_conditioned_skill_for_r_max_steps(phase):
+@pytest.mark.parametrize("phase, shared_cov", [(False, False), (True, False), (False, True)])
+def test_adapt_then_select_action_runs_each_conditioned_skill_for_r_max_steps(phase, shared_cov):
     """With primitive_phase the backbone also reads how far into its skill a step is: offset / segment
-    length on the demo, steps run / r_max when acting (held at 1 once the last skill runs past its r_max)."""
-    policy = make_policy(segmentation_rule="k_segments", k_segments=3, primitive_phase=phase)
+    length on the demo, steps run / r_max when acting (held at 1 once the last skill runs past its r_max).
+    With shared_head_covariance the heads' one P0 conditions every plan step."""
+    policy = make_policy(
+        segmentation_rule="k_segments", k_segments=3, primitive_phase=phase, shared_head_covariance=shared_cov
+    )
+    assert policy.model.primitive_prior.cov_factor.ndim == (2 if shared_cov else 3)
     assert policy.model.primitive_backbone[0].in_features == DS + DE + int(phase)
     demo = make_batch(seed=3)
     observations = {OBS_STATE: demo[OBS_STATE][0], OBS_ENV_STATE: demo[OBS_ENV_STATE][0]}
