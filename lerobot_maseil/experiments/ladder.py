@@ -67,16 +67,21 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_maseil.command_line import run_command
-from lerobot_maseil.experiments.stages import relative_paths, run_adapt, run_cli, run_stage
+from lerobot_maseil.experiments.stages import (
+    last_train_log,
+    lerobot_train_command,
+    relative_paths,
+    run_adapt,
+    run_cli,
+    run_lerobot_train,
+    run_stage,
+)
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.kinematics import STATE_FEATURES
 from lerobot_maseil.kitchen.protocol import (
     SOURCES,
     ProtocolSettings,
     evaluate_on_target,
-    last_train_log,
-    lerobot_train_command,
-    run_lerobot_train,
     run_target,
     score_summary,
     stage_data,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -126,3 +127,41 @@ def run_segment(stage: Path, checkpoint: str, dataset: str, threads: int, extra_
     summary = json.loads((out / "segmentation" / "summary.json").read_text())
     plots = sorted(str(p) for p in (out / "segmentation" / "plots").glob("*.png"))
     return {"summary": summary, "plots": plots, "wall_s": wall}
+
+
+def lerobot_train_command(args: Sequence[str], run_dir: Path, steps: int, batch_size: int, seed: int) -> list[str]:
+    """The lerobot-train command line. Its defaults (one save at the end, ten log lines, no loader worker)
+    come before `args` so that an override such as --save_freq=500 wins (the last occurrence of a flag does);
+    the flags the protocol owns come after."""
+    # No loader worker: with the plugin's one-slice window reads (fast_windows) a batch loads in ~15 ms, and a
+    # worker process only takes a core from the update (make bench-train: 0.17 s a step with none, 0.75 with 2).
+    defaults = [f"--save_freq={steps}", f"--log_freq={max(1, steps // 10)}", "--num_workers=0"]
+    owned = [f"--output_dir={run_dir}", f"--steps={steps}", f"--batch_size={batch_size}", f"--seed={seed}"]
+    return [str(BIN / "lerobot-train"), *defaults, *args, *owned]
+
+
+def run_lerobot_train(
+    stage: Path, args: Sequence[str], steps: int, batch_size: int, seed: int, threads: int, log_name: str = "train.log"
+) -> dict:
+    """`lerobot-train <args>` into `stage/run` for `steps` steps, saving once at the end: its checkpoint, wall
+    time and last logged loss parts. An interrupted earlier run of the stage is removed and started again."""
+    run_dir = stage / "run"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)
+    wall = run_cli(lerobot_train_command(args, run_dir, steps, batch_size, seed), stage / log_name, threads)
+    return {
+        "checkpoint": str(run_dir / "checkpoints" / "last" / "pretrained_model"),
+        "steps": steps,
+        "batch_size": batch_size,
+        "wall_s": wall,
+        "last_log": last_train_log(stage / log_name),
+    }
+
+
+def last_train_log(log: Path) -> dict[str, float]:
+    """The loss parts of lerobot-train's last logged step (`key:value` pairs of its INFO line)."""
+    lines = [line for line in log.read_text().splitlines() if " step:" in line and "loss:" in line]
+    if not lines:
+        return {}
+    pairs = re.findall(r"([\w/]+):(-?[\d.]+(?:e[-+]?\d+)?)\b", "step:" + lines[-1].split(" step:", 1)[1])
+    return {k: float(v) for k, v in pairs}

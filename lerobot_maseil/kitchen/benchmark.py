@@ -52,6 +52,7 @@ from lerobot_maseil.experiments.stages import (
     finish_stage,
     relative_paths,
     run_adapt,
+    run_lerobot_train,
     run_segment,
     stage_result,
 )
@@ -61,7 +62,6 @@ from lerobot_maseil.kitchen.protocol import (
     SOURCES,
     ProtocolSettings,
     run_kitchen_eval,
-    run_lerobot_train,
     select_action_latency,
     switching_args,
     write_target_demos,

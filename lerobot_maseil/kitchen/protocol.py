@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import shutil
 import time
 from collections.abc import Sequence
@@ -35,7 +34,15 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_maseil.command_line import run_command
-from lerobot_maseil.experiments.stages import BIN, relative_paths, run_adapt, run_cli, run_segment, run_stage
+from lerobot_maseil.experiments.stages import (
+    BIN,
+    relative_paths,
+    run_adapt,
+    run_cli,
+    run_lerobot_train,
+    run_segment,
+    run_stage,
+)
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.kinematics import STATE_FEATURES, check_state_features
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, resolve_task_order
@@ -225,35 +232,6 @@ def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
 PROTOCOL_TRAIN_FLAGS = ("--output_dir", "--steps", "--batch_size", "--seed", "--dataset.root", "--config_path")
 
 
-def lerobot_train_command(args: Sequence[str], run_dir: Path, steps: int, batch_size: int, seed: int) -> list[str]:
-    """The lerobot-train command line. Its defaults (one save at the end, ten log lines, no loader worker)
-    come before `args` so that an override such as --save_freq=500 wins (the last occurrence of a flag does);
-    the flags the protocol owns come after."""
-    # No loader worker: with the plugin's one-slice window reads (fast_windows) a batch loads in ~15 ms, and a
-    # worker process only takes a core from the update (make bench-train: 0.17 s a step with none, 0.75 with 2).
-    defaults = [f"--save_freq={steps}", f"--log_freq={max(1, steps // 10)}", "--num_workers=0"]
-    owned = [f"--output_dir={run_dir}", f"--steps={steps}", f"--batch_size={batch_size}", f"--seed={seed}"]
-    return [str(BIN / "lerobot-train"), *defaults, *args, *owned]
-
-
-def run_lerobot_train(
-    stage: Path, args: Sequence[str], steps: int, batch_size: int, seed: int, threads: int, log_name: str = "train.log"
-) -> dict:
-    """`lerobot-train <args>` into `stage/run` for `steps` steps, saving once at the end: its checkpoint, wall
-    time and last logged loss parts. An interrupted earlier run of the stage is removed and started again."""
-    run_dir = stage / "run"
-    if run_dir.exists():
-        shutil.rmtree(run_dir)
-    wall = run_cli(lerobot_train_command(args, run_dir, steps, batch_size, seed), stage / log_name, threads)
-    return {
-        "checkpoint": str(run_dir / "checkpoints" / "last" / "pretrained_model"),
-        "steps": steps,
-        "batch_size": batch_size,
-        "wall_s": wall,
-        "last_log": last_train_log(stage / log_name),
-    }
-
-
 def stage_train(s: ProtocolSettings, root: Path, data: dict) -> dict:
     args = [f"--config_path={s.train_config}", f"--dataset.root={data['train']}", *s.policy_overrides]
     return run_stage(
@@ -261,15 +239,6 @@ def stage_train(s: ProtocolSettings, root: Path, data: dict) -> dict:
         lambda stage: run_lerobot_train(stage, args, s.train_steps, s.batch_size, s.seed, s.threads),
         {"args": args, "steps": s.train_steps, "batch_size": s.batch_size, "seed": s.seed},
     )
-
-
-def last_train_log(log: Path) -> dict[str, float]:
-    """The loss parts of lerobot-train's last logged step (`key:value` pairs of its INFO line)."""
-    lines = [line for line in log.read_text().splitlines() if " step:" in line and "loss:" in line]
-    if not lines:
-        return {}
-    pairs = re.findall(r"([\w/]+):(-?[\d.]+(?:e[-+]?\d+)?)\b", "step:" + lines[-1].split(" step:", 1)[1])
-    return {k: float(v) for k, v in pairs}
 
 
 def stage_adapt(s: ProtocolSettings, root: Path, data: dict, train: dict) -> dict:

@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from lerobot_maseil.experiments import stages
 from lerobot_maseil.kitchen import protocol
 from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
 from lerobot_maseil.kitchen.protocol import ProtocolSettings, score_summary
@@ -27,7 +28,7 @@ def test_last_train_log_reads_the_loss_parts(tmp_path):
         "INFO 2026-12-15 19:14:29 ot_train.py:641 step:60 smpl:480 ep:2 epch:0.04 loss:13.924 grdn:5.496 "
         "lr:1.0e-03 e_nll:6.196 skill_usage_entropy:0.003\n"
     )
-    parts = protocol.last_train_log(log)
+    parts = stages.last_train_log(log)
     assert parts["step"] == 60 and parts["loss"] == pytest.approx(13.924) and parts["lr"] == pytest.approx(1e-3)
     assert parts["skill_usage_entropy"] == pytest.approx(0.003)
 
@@ -50,7 +51,7 @@ def test_invalid_settings_name_the_field(field, value):
 
 
 def test_a_training_override_beats_the_protocols_defaults_but_not_the_flags_it_owns(tmp_path):
-    from lerobot_maseil.kitchen.protocol import lerobot_train_command
+    from lerobot_maseil.experiments.stages import lerobot_train_command
 
     command = lerobot_train_command(["--policy.n_skills=4", "--save_freq=500"], tmp_path / "run", 2000, 8, 1)
 
