@@ -23,7 +23,7 @@ import numpy as np
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY, SUBTASK_INDEX
-from lerobot_maseil.io_utils import claim_output_dir, replaced_directory
+from lerobot_maseil.recording import write_episodes
 
 OUTPUT_KIND = "toy switching dataset"
 STATE_DIM, ACTION_DIM = 6, 4
@@ -70,34 +70,8 @@ def write_toy_dataset(
     root: str | Path, episodes: int = 12, steps: int = 120, fps: int = 10, seed: int = 0, overwrite: bool = False
 ) -> Path:
     """Write the toy dataset as a local LeRobotDataset v3 at `root` (atomically; nothing pushed)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = Path(root)
-    claim_output_dir(root, OUTPUT_KIND, overwrite=overwrite)
-    with replaced_directory(root, OUTPUT_KIND) as tmp:
-        dataset = LeRobotDataset.create(
-            repo_id=f"local/{root.name}", fps=fps, features=toy_features(), root=tmp, use_videos=False
-        )
-        for index, episode in enumerate(toy_episodes(episodes, steps, seed)):
-            skill = episode[SUBTASK_INDEX]
-            boundary = np.r_[False, skill[1:] != skill[:-1]]
-            dataset.save_episode(
-                episode_data={
-                    "size": steps,
-                    "task": [TASK] * steps,
-                    "episode_index": index,
-                    "index": None,
-                    "task_index": None,
-                    "frame_index": np.arange(steps),
-                    "timestamp": (np.arange(steps) / fps).astype(np.float32),
-                    OBS_STATE: episode[OBS_STATE],
-                    ACTION: episode[ACTION],
-                    SUBTASK_INDEX: skill[:, None],
-                    SUBTASK_BOUNDARY: boundary[:, None],
-                }
-            )
-        dataset.finalize()
-    return root
+    data = toy_episodes(episodes, steps, seed)
+    return write_episodes(root, OUTPUT_KIND, toy_features(), data, fps, TASK, overwrite=overwrite)
 
 
 def main(argv: list[str] | None = None) -> None:
