@@ -129,6 +129,42 @@ def run_segment(stage: Path, checkpoint: str, dataset: str, threads: int, extra_
     return {"summary": summary, "plots": plots, "wall_s": wall}
 
 
+def run_lerobot_eval(
+    stage: Path,
+    checkpoint: str,
+    args: Sequence[str],
+    n_episodes: int,
+    batch_size: int,
+    seed: int,
+    threads: int,
+) -> dict:
+    """`lerobot-eval --policy.path=<checkpoint> <args>` (the policy's and the env's flags) into `stage/run`:
+    its per-episode metrics (sum_rewards, max_rewards, successes of its one task), command and wall time."""
+    run_dir = stage / "run"
+    if run_dir.exists():  # an interrupted earlier run of this stage: start it again
+        shutil.rmtree(run_dir)
+    command = [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        *args,
+        f"--eval.n_episodes={n_episodes}",
+        f"--eval.batch_size={min(batch_size, n_episodes)}",
+        f"--seed={seed}",
+        f"--output_dir={run_dir}",
+        # One process: LeRobot's default async vector env starts a worker per episode, which on 2 cores took
+        # 75 s for 10 x 280 kitchen steps of BC against 22 s in process (same scores: each env keeps its seed).
+        "--eval.use_async_envs=false",
+        # No videos: rendering (~0.05 s a kitchen frame on CPU) would take 7x the rollouts; recording the
+        # rollouts as a dataset is LeRobot 0.6's only switch that turns lerobot-eval's 10 videos off.
+        "--eval.recording=true",
+    ]
+    wall = run_cli(command, stage / "eval.log", threads)
+    metrics = json.loads((run_dir / "eval_info.json").read_text())["per_task"][0]["metrics"]
+    episodes = {k: metrics[k] for k in ("sum_rewards", "max_rewards", "successes") if k in metrics}
+    return {"args": command[1:], "wall_s": wall, **episodes}
+
+
 def lerobot_train_command(args: Sequence[str], run_dir: Path, steps: int, batch_size: int, seed: int) -> list[str]:
     """The lerobot-train command line. Its defaults (one save at the end, ten log lines, no loader worker)
     come before `args` so that an override such as --save_freq=500 wins (the last occurrence of a flag does);

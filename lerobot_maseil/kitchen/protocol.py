@@ -24,8 +24,6 @@ results at the end; its numbers are never typed anywhere else.
 from __future__ import annotations
 
 import argparse
-import json
-import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -35,10 +33,9 @@ import numpy as np
 
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.experiments.stages import (
-    BIN,
     relative_paths,
     run_adapt,
-    run_cli,
+    run_lerobot_eval,
     run_lerobot_train,
     run_segment,
     run_stage,
@@ -264,34 +261,17 @@ def run_kitchen_eval(
 ) -> dict:
     """`lerobot-eval --env.type=franka_kitchen` of a checkpoint in `stage/run`: its scores and wall time.
     `env_args`: more --env.* arguments (e.g. --env.state_features=kinematic)."""
-    run_dir = stage / "run"
-    if run_dir.exists():  # an interrupted earlier run of this stage: start it again
-        shutil.rmtree(run_dir)
     args = [
-        str(BIN / "lerobot-eval"),
-        f"--policy.path={checkpoint}",
-        "--policy.device=cpu",
         *policy_args,
         "--env.type=franka_kitchen",
         f"--env.task_order={target}",
         f"--env.init_state={init_state}",
         f"--env.episode_length={episode_length}",
         *env_args,
-        f"--eval.n_episodes={n_episodes}",
-        f"--eval.batch_size={min(batch_size, n_episodes)}",
-        f"--seed={seed}",
-        f"--output_dir={run_dir}",
-        # One process: LeRobot's default async vector env starts a worker per episode, which on 2 cores took
-        # 75 s for 10 x 280 steps of BC against 22 s in process (same scores: each env keeps its seed).
-        "--eval.use_async_envs=false",
-        # No videos: rendering (~0.05 s a frame on CPU) would take 7x the rollouts; recording the rollouts as a
-        # dataset is LeRobot 0.6's only switch that turns lerobot-eval's 10 videos off.
-        "--eval.recording=true",
     ]
-    wall = run_cli(args, stage / "eval.log", threads)
-    info = json.loads((run_dir / "eval_info.json").read_text())
-    scores = [float(x) for x in info["per_task"][0]["metrics"]["sum_rewards"]]
-    return {"args": args[1:], "wall_s": wall, **score_summary(scores)}
+    run = run_lerobot_eval(stage, checkpoint, args, n_episodes, batch_size, seed, threads)
+    scores = [float(x) for x in run["sum_rewards"]]
+    return {"args": run["args"], "wall_s": run["wall_s"], **score_summary(scores)}
 
 
 def evaluate_on_target(
