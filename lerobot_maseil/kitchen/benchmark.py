@@ -47,6 +47,7 @@ import numpy as np
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.command_line import run_command
+from lerobot_maseil.experiments.peers import ACT_SMALL, DIFFUSION_SMALL
 from lerobot_maseil.experiments.stages import (
     RESULT,
     finish_stage,
@@ -107,38 +108,21 @@ class System:
 # CPU with 2 runs sharing it. Measured there, one thread each, 2 runs at once: MASEIL ~1.4 s per step at
 # batch 8 (T = 250 windows; LeRobot's loading of the windows takes ~40% of the CPU), ACT-small ~0.45,
 # diffusion-small ~0.3, BC ~0.08 at batch 64; a lerobot-eval of 10 episodes ~55 s, a lerobot-train start
-# ~15 s. ACT and diffusion are LeRobot's, unchanged but smaller: ACT at its defaults (40M parameters) trains
-# at 1.6 s/step here, diffusion at its defaults infers at 1.7 s per step (100 denoising steps).
+# ~15 s. ACT and diffusion are LeRobot's, unchanged but smaller (experiments/peers.py).
 SYSTEMS: dict[str, System] = {
     s.name: s
     for s in (
         System("bc", ("--policy.type=goal_bc",), pretrain_steps=1000, batch_size=64, finetune_steps=200),
         System(
             "act",
-            (
-                "--policy.type=act",
-                "--policy.dim_model=256",
-                "--policy.dim_feedforward=1024",
-                "--policy.n_encoder_layers=2",
-                "--policy.n_vae_encoder_layers=2",
-                "--policy.chunk_size=50",
-                "--policy.n_action_steps=50",
-                "--policy.optimizer_lr=1e-4",
-            ),
+            ACT_SMALL,
             pretrain_steps=400,
             batch_size=8,
             finetune_steps=100,
         ),
         System(
             "diffusion",
-            (
-                "--policy.type=diffusion",
-                "--policy.down_dims=[64,128,256]",
-                "--policy.num_inference_steps=10",
-                "--policy.horizon=16",
-                "--policy.n_action_steps=8",
-                "--policy.scheduler_warmup_steps=50",
-            ),
+            DIFFUSION_SMALL,
             pretrain_steps=500,
             batch_size=8,
             finetune_steps=150,
