@@ -35,10 +35,10 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import segmentation
+from lerobot_maseil.experiments.kitchen_protocol import DEFAULT_TRAIN_CONFIG
 from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY, true_boundaries
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.dataset import KITCHEN_FEATURES, episode_frames, load_human_demos, select_orders
-from lerobot_maseil.kitchen.protocol import DEFAULT_TRAIN_CONFIG
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, estep
 from lerobot_maseil.policy.processor_maseil import make_maseil_pre_post_processors

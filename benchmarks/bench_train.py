@@ -40,7 +40,7 @@ from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "train_maseil_kitchen.json"
 ORDERS = ("MKSH", "MKTL", "KBLH")
-BASELINES = ("bc", "act", "diffusion")  # kitchen/benchmark.py's SYSTEMS
+BASELINES = ("bc", "act", "diffusion")  # experiments/kitchen_benchmark.py's SYSTEMS
 BIN = Path(sys.executable).parent
 
 
@@ -169,7 +169,7 @@ def lerobot_train(
 def baselines(root: Path, work: Path, steps: int, num_workers: int) -> dict:
     """The kitchen benchmark's baselines (goal_bc, ACT, diffusion, at its settings and batch sizes) through the
     same lerobot-train on the same data: s/step and what the benchmark's pre-training steps cost in minutes."""
-    from lerobot_maseil.kitchen.benchmark import SYSTEMS
+    from lerobot_maseil.experiments.kitchen_benchmark import SYSTEMS
 
     rows = {}
     for name in BASELINES:

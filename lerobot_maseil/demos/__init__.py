@@ -1,1 +1,1 @@
-"""Runnable demonstrations (`make demo-synthetic`; `make demo` runs `lerobot_maseil.kitchen.protocol`)."""
+"""Runnable demonstrations (`make demo-synthetic`; `make demo` runs `lerobot_maseil.experiments.kitchen_protocol`)."""

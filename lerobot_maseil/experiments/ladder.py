@@ -2,7 +2,7 @@
 
     python -m lerobot_maseil.experiments.ladder --sources human,scripted --seeds 0,1,2   (make bench-ladder)
 
-Each row runs the same protocol (kitchen/protocol.py: the target order never trained on, its demos for
+Each row runs the same protocol (experiments/kitchen_protocol.py: the target order never trained on, its demos for
 adaptation, lerobot-eval on the target, 10 episodes), so that a row's drop from the row above says what
 costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of theirs reaches the method.
 
@@ -48,7 +48,7 @@ effector's pose and its vectors to the objects' handle sites, kitchen/kinematics
 lead the issue names. The primed rows 4' and 5' keep the method's checkpoint and change only the adaptation
 and the switching; rows 3-5 train the heads on the labelled segments too.
 
-The MASEIL rows are kitchen/protocol.py's own stages at out/<source>/seed<k>/maseil_<features> (a protocol
+The MASEIL rows are experiments/kitchen_protocol.py's own stages at out/<source>/seed<k>/maseil_<features> (a protocol
 run with the same settings there is picked up, not repeated); the oracle rows reuse its data stage. Runs
 resume by stage; the report (report.json / report.md, beside `--results`) is rebuilt from every finished
 stage at the end, so two ladder processes with different --seeds may share one --out.
@@ -67,6 +67,14 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_maseil.command_line import run_command
+from lerobot_maseil.experiments.kitchen_protocol import (
+    SOURCES,
+    ProtocolSettings,
+    evaluate_on_target,
+    run_target,
+    score_summary,
+    stage_data,
+)
 from lerobot_maseil.experiments.stages import (
     last_train_log,
     lerobot_train_command,
@@ -78,14 +86,6 @@ from lerobot_maseil.experiments.stages import (
 )
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.kinematics import STATE_FEATURES
-from lerobot_maseil.kitchen.protocol import (
-    SOURCES,
-    ProtocolSettings,
-    evaluate_on_target,
-    run_target,
-    score_summary,
-    stage_data,
-)
 from lerobot_maseil.kitchen.tasks import resolve_task_order
 
 DEMO_COUNTS = (1, 3, 10)  # the demo-count rows: the same checkpoint adapted on this many target demos

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from lerobot_maseil.experiments.kitchen_protocol import score_summary
 from lerobot_maseil.experiments.ladder import (
     ROW_TITLES,
     LadderSettings,
@@ -17,7 +18,6 @@ from lerobot_maseil.experiments.ladder import (
     write_report,
 )
 from lerobot_maseil.experiments.stages import finish_stage
-from lerobot_maseil.kitchen.protocol import score_summary
 
 
 @pytest.mark.parametrize(

@@ -63,3 +63,13 @@ def test_a_failing_cli_raises_with_its_log(tmp_path):
     assert wall > 0 and (tmp_path / "ok.log").read_text() == "hello\n"
     with pytest.raises(RuntimeError, match=r"(?s)failed \(exit 3\).*went wrong"):
         run_cli([sys.executable, "-c", "import sys; print('went wrong'); sys.exit(3)"], tmp_path / "bad.log", 1)
+
+
+def test_the_kitchen_experiments_old_module_names_still_give_the_moved_modules():
+    """kitchen/protocol.py and kitchen/benchmark.py moved under experiments/; the old names live one release."""
+    import importlib
+
+    from lerobot_maseil.experiments import kitchen_benchmark, kitchen_protocol
+
+    assert importlib.import_module("lerobot_maseil.kitchen.protocol") is kitchen_protocol
+    assert importlib.import_module("lerobot_maseil.kitchen.benchmark") is kitchen_benchmark

@@ -10,10 +10,10 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from lerobot_maseil.kitchen import benchmark
-from lerobot_maseil.kitchen.benchmark import BenchmarkSettings, calibration_metrics
+from lerobot_maseil.experiments import kitchen_benchmark as benchmark
+from lerobot_maseil.experiments.kitchen_benchmark import BenchmarkSettings, calibration_metrics
+from lerobot_maseil.experiments.kitchen_protocol import score_summary
 from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
-from lerobot_maseil.kitchen.protocol import score_summary
 from tests.recorded_eval import assert_scores_are_the_recorded_rollouts
 
 
@@ -152,12 +152,12 @@ def test_readme_block_is_replaced_by_the_reports_command_and_table(tmp_path):
     readme = tmp_path / "README.md"
     start, end = benchmark.README_MARKERS
     readme.write_text(f"intro\n{start}\nold numbers\n{end}\noutro\n")
-    report = "# title\n\n`python -m lerobot_maseil.kitchen.benchmark`\n\nprose\n\n| source | system | MBLS |\n|---|---|---|\n| human | bc | 1.00 |\n\nmore"
+    report = "# title\n\n`python -m lerobot_maseil.experiments.kitchen_benchmark`\n\nprose\n\n| source | system | MBLS |\n|---|---|---|\n| human | bc | 1.00 |\n\nmore"
     benchmark.update_readme(readme, report)
     text = readme.read_text()
     assert "old numbers" not in text and text.startswith("intro\n") and text.endswith(f"{end}\noutro\n")
     assert (
-        "`python -m lerobot_maseil.kitchen.benchmark`\n\n| source | system | MBLS |\n|---|---|---|\n| human | bc | 1.00 |\n"
+        "`python -m lerobot_maseil.experiments.kitchen_benchmark`\n\n| source | system | MBLS |\n|---|---|---|\n| human | bc | 1.00 |\n"
         in text
     )
     assert "prose" not in text and "more" not in text

@@ -10,10 +10,10 @@ import shlex
 import numpy as np
 import pytest
 
+from lerobot_maseil.experiments import kitchen_benchmark as benchmark
+from lerobot_maseil.experiments.kitchen_benchmark import SYSTEMS, BenchmarkSettings
+from lerobot_maseil.experiments.kitchen_protocol import score_summary
 from lerobot_maseil.experiments.stages import RESULT
-from lerobot_maseil.kitchen import benchmark
-from lerobot_maseil.kitchen.benchmark import SYSTEMS, BenchmarkSettings
-from lerobot_maseil.kitchen.protocol import score_summary
 
 
 def test_the_printed_command_parses_back_to_the_same_settings(tmp_path):

@@ -6,10 +6,10 @@ import json
 
 import pytest
 
+from lerobot_maseil.experiments import kitchen_protocol as protocol
 from lerobot_maseil.experiments import stages
-from lerobot_maseil.kitchen import protocol
+from lerobot_maseil.experiments.kitchen_protocol import ProtocolSettings, score_summary
 from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
-from lerobot_maseil.kitchen.protocol import ProtocolSettings, score_summary
 from tests.recorded_eval import assert_scores_are_the_recorded_rollouts
 
 

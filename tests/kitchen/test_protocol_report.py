@@ -9,8 +9,8 @@ import shlex
 import numpy as np
 import pytest
 
-from lerobot_maseil.kitchen import protocol
-from lerobot_maseil.kitchen.protocol import ProtocolSettings, score_summary
+from lerobot_maseil.experiments import kitchen_protocol as protocol
+from lerobot_maseil.experiments.kitchen_protocol import ProtocolSettings, score_summary
 
 
 def test_the_printed_command_parses_back_to_the_same_settings(tmp_path):
