@@ -399,7 +399,7 @@ def stage_evaluate(
         b.init_state(source),
         b.episode_length,
         b.n_eval_episodes,
-        10,
+        b.n_eval_episodes,  # one batch of envs (stages.run_lerobot_eval)
         seed,
         threads=1,
     )

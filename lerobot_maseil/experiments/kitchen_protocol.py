@@ -121,6 +121,11 @@ class ProtocolSettings:
         for name in POSITIVE_SETTINGS:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if self.eval_batch_size < self.n_eval_episodes:  # stages.run_lerobot_eval: one batch of envs
+            raise ValueError(
+                f"eval_batch_size ({self.eval_batch_size}) < n_eval_episodes ({self.n_eval_episodes}): lerobot-eval "
+                "runs every episode in one batch here"
+            )
         if not 1 <= self.adapt_demos <= 10:
             raise ValueError(f"adapt_demos: expected 1..10 (few-shot), got {self.adapt_demos}")
         if self.source == "scripted" and self.adapt_demos > self.target_episodes:

@@ -139,7 +139,14 @@ def run_lerobot_eval(
     threads: int,
 ) -> dict:
     """`lerobot-eval --policy.path=<checkpoint> <args>` (the policy's and the env's flags) into `stage/run`:
-    its per-episode metrics (sum_rewards, max_rewards, successes of its one task), command and wall time."""
+    its per-episode metrics (sum_rewards, max_rewards, successes of its one task), command and wall time.
+    All episodes run as one batch of envs: LeRobot 0.6's rollout recording (the switch that turns videos off,
+    below) creates its dataset folders again at each batch and fails on the second."""
+    if batch_size < n_episodes:
+        raise ValueError(
+            f"lerobot-eval of {n_episodes} episodes in batches of {batch_size}: its recording (no videos) fails "
+            "from the second batch in LeRobot 0.6, so the batch size must cover every episode"
+        )
     run_dir = stage / "run"
     if run_dir.exists():  # an interrupted earlier run of this stage: start it again
         shutil.rmtree(run_dir)
@@ -149,7 +156,7 @@ def run_lerobot_eval(
         "--policy.device=cpu",
         *args,
         f"--eval.n_episodes={n_episodes}",
-        f"--eval.batch_size={min(batch_size, n_episodes)}",
+        f"--eval.batch_size={n_episodes}",
         f"--seed={seed}",
         f"--output_dir={run_dir}",
         # One process: LeRobot's default async vector env starts a worker per episode, which on 2 cores took

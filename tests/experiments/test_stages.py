@@ -73,3 +73,11 @@ def test_the_kitchen_experiments_old_module_names_still_give_the_moved_modules()
 
     assert importlib.import_module("lerobot_maseil.kitchen.protocol") is kitchen_protocol
     assert importlib.import_module("lerobot_maseil.kitchen.benchmark") is kitchen_benchmark
+
+
+def test_an_eval_in_several_batches_is_refused_before_lerobot_eval_starts(tmp_path):
+    from lerobot_maseil.experiments.stages import run_lerobot_eval
+
+    with pytest.raises(ValueError, match="batch size must cover every episode"):
+        run_lerobot_eval(tmp_path / "eval", "no/checkpoint", ["--env.type=pusht"], 20, 10, 0, 1)
+    assert not (tmp_path / "eval").exists()
