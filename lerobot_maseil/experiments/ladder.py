@@ -278,7 +278,8 @@ INT_SETTINGS = (
 
 # --- rows ---------------------------------------------------------------------------------------------------
 def row_expert(s: ProtocolSettings, target: str, root: Path) -> dict:
-    """The scripted expert, noise-free, `n_eval_episodes` rollouts of the target from v1's default start."""
+    """The scripted expert, noise-free, `n_eval_episodes` rollouts of the target from v1's default start,
+    within the evaluation's own `episode_length` (so the check holds the horizon every other row gets)."""
     from lerobot_maseil.kitchen.record_expert import record
 
     def compute(stage: Path) -> dict:
@@ -289,13 +290,18 @@ def row_expert(s: ProtocolSettings, target: str, root: Path) -> dict:
             episodes_per_order=s.n_eval_episodes,
             action_noise=0.0,
             seed=s.seed + 700_000,
+            max_steps=s.episode_length,
             write=False,
         )
         n = len(resolve_task_order(target))
         scores = [float(n)] * summary["successful"] + [float(f["score"]) for f in summary["failed"]]
-        return {**score_summary(scores, n), "wall_s": time.perf_counter() - start}
+        # How much of the horizon the expert itself needs: a policy slower than it by the rest fails the last
+        # subtask although it does every skill right.
+        steps = {"mean_steps": float(np.mean(summary["lengths"])), "episode_length": s.episode_length}
+        return {**score_summary(scores, n), **steps, "wall_s": time.perf_counter() - start}
 
-    return run_stage(root / "expert", compute, {"target": target, "n": s.n_eval_episodes, "seed": s.seed})
+    inputs = {"target": target, "n": s.n_eval_episodes, "seed": s.seed, "episode_length": s.episode_length}
+    return run_stage(root / "expert", compute, inputs)
 
 
 def row_oracle_skill_bc(s: ProtocolSettings, target: str, root: Path, ladder: LadderSettings) -> dict:

@@ -107,6 +107,7 @@ def record(
         "rollouts": len(rollouts),
         "successful": len(kept),
         "failed": [{k: r[k] for k in ("order", "seed", "score", "phase")} for r in rollouts if not r["success"]],
+        "lengths": [r["length"] for r in rollouts],  # steps each rollout took (to its last subtask, or stopped)
         "action_noise": action_noise,
         "action_label": action_label,
         "out": str(out),

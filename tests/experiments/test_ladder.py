@@ -41,6 +41,8 @@ def test_the_expert_row_scores_the_expert_full_marks(tmp_path):
     s = LadderSettings(out=tmp_path, n_eval_episodes=2).protocol("scripted", 0, "joints")
     result = row_expert(s, "MBLS", tmp_path / "cell")
     assert result["scores"] == [4.0, 4.0] and result["mean"] == 4.0
+    # ... within the evaluation's horizon, which the row states beside the steps the expert needed.
+    assert result["episode_length"] == s.episode_length and 0 < result["mean_steps"] <= s.episode_length
     assert json.loads((tmp_path / "cell" / "expert" / "result.json").read_text())["mean"] == 4.0
 
 
@@ -147,3 +149,10 @@ def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resume
     assert set(counts["table"]["scripted"]) == {"maseil_fixed_demos1"}
     assert json.loads((root / "adapt_demos1" / "result.json").read_text())["episodes"] == [0]
     assert not (root / "adapt_demos3").exists() and log.stat().st_mtime_ns == before
+
+
+def test_the_expert_row_holds_the_expert_to_the_evaluation_horizon(tmp_path):
+    """An expert that needs more steps than the episode has scores what it reached in them, not full marks."""
+    s = LadderSettings(out=tmp_path, n_eval_episodes=1, episode_length=60).protocol("scripted", 0, "joints")
+    result = row_expert(s, "MBLS", tmp_path / "cell")
+    assert result["mean"] < 4.0 and result["mean_steps"] <= 60
