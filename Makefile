@@ -10,7 +10,7 @@ OUT ?= outputs/demo
 DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
 
-.PHONY: venv ffmpeg-libs test lint format demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick bench-ladder bench-train clean
+.PHONY: venv ffmpeg-libs test lint format demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick bench-ladder bench-train bench-pusht clean
 
 venv: $(STAMP)
 
@@ -50,7 +50,7 @@ format: $(STAMP)
 
 # Scripted kitchen data -> lerobot-train maseil -> lerobot-maseil-adapt -> lerobot-eval -> report (~25 min).
 demo: $(STAMP)
-	$(PY) -m lerobot_maseil.kitchen.protocol --source scripted --targets MBLS --out $(OUT) --train-steps $(DEMO_STEPS)
+	$(PY) -m lerobot_maseil.experiments.kitchen_protocol --source scripted --targets MBLS --out $(OUT) --train-steps $(DEMO_STEPS)
 
 # MOCA alone on synthetic switching streams (a few minutes).
 demo-synthetic: $(STAMP)
@@ -70,10 +70,10 @@ bench-segmentation: $(STAMP)
 # MASEIL vs goal-conditioned BC, ACT and diffusion: 2 sources x 3 orders x 3 seeds (<= 3 h on 2 cores);
 # writes benchmarks/results/kitchen.{json,md} and plots. The quick mode (<= 15 min) writes under outputs/.
 bench-kitchen: $(STAMP)
-	$(PY) -m lerobot_maseil.kitchen.benchmark
+	$(PY) -m lerobot_maseil.experiments.kitchen_benchmark
 
 bench-kitchen-quick: $(STAMP)
-	$(PY) -m lerobot_maseil.kitchen.benchmark --quick
+	$(PY) -m lerobot_maseil.experiments.kitchen_benchmark --quick
 
 # lerobot-train's wall per step against the model's own step, LeRobot's reads vs the plugin's (fast_windows), per
 # num_workers (~6 min on 2 cores; BENCH_TRAIN_ARGS=--full adds the config's 20,000 steps); writes
@@ -88,6 +88,12 @@ bench-train: $(STAMP)
 LADDER_ARGS ?=
 bench-ladder: $(STAMP)
 	$(PY) -m lerobot_maseil.experiments.ladder $(LADDER_ARGS)
+
+# The second environment: MASEIL vs LeRobot's ACT and diffusion on PushT (gym-pusht), scripted demos, equal
+# steps and batch (PUSHT_ARGS="--seeds 0,1,2" for more seeds); writes benchmarks/results/pusht.{json,md}.
+PUSHT_ARGS ?=
+bench-pusht: $(STAMP)
+	$(PY) -m lerobot_maseil.experiments.pusht $(PUSHT_ARGS)
 
 # Every bad input of docs/reliability.md, run against the real tools; rewrites that table (~6 min, needs the demos).
 reliability: $(STAMP)
