@@ -69,7 +69,7 @@ INT_FLAGS = (
     "episode_length",
     "threads",
 )
-QUICK = {"train_episodes": 4, "adapt_demos": 2, "train_steps": 4, "n_eval_episodes": 2, "episode_length": 20}
+QUICK = {"train_episodes": 2, "adapt_demos": 2, "train_steps": 4, "n_eval_episodes": 2, "episode_length": 20}
 
 
 @dataclass

@@ -66,23 +66,24 @@ def test_a_bar_the_expert_cannot_reach_is_refused_before_anything_is_written(tmp
 
 
 @pytest.mark.slow
-def test_maseil_trains_adapts_evaluates_and_segments_on_pusht_beside_act(tmp_path):
+def test_maseil_trains_adapts_evaluates_and_segments_on_pusht(tmp_path):
     from lerobot_maseil.experiments.pusht import main
 
     out, results = tmp_path / "run", tmp_path / "report"
-    report = main(["--quick", "--systems", "maseil,act", "--out", str(out), "--results", str(results)])
+    # MASEIL alone keeps the suite short; ACT and diffusion run through the same stages (the kitchen benchmark's
+    # tests train them).
+    report = main(["--quick", "--systems", "maseil", "--out", str(out), "--results", str(results)])
     table = report["table"]
-    assert set(table) == {"expert", "start", "maseil", "act"}
+    assert set(table) == {"expert", "start", "maseil"}
     run = report["runs"][0]
     expert = run["expert"]  # the scripted expert on lerobot-eval's resets, scored as lerobot-eval scores
     assert len(expert["max_rewards"]) == 2
     assert all(0.0 <= a <= b <= 1.0 for a, b in zip(expert["start_rewards"], expert["max_rewards"], strict=True))
-    for system in ("maseil", "act"):
-        evaluated = run["eval"][system]
-        assert len(evaluated["max_rewards"]) == 2  # --quick: 2 lerobot-eval episodes
-        assert 0.0 <= table[system]["mean_max_reward"] <= 1.0
-        assert "--env.type=pusht" in evaluated["args"]
-        assert table[system]["parameters"] > 0
+    evaluated = run["eval"]["maseil"]
+    assert len(evaluated["max_rewards"]) == 2  # --quick: 2 lerobot-eval episodes
+    assert 0.0 <= table["maseil"]["mean_max_reward"] <= 1.0
+    assert "--env.type=pusht" in evaluated["args"]
+    assert table["maseil"]["parameters"] > 0
     # MASEIL was evaluated adapted: lerobot-eval read the checkpoint lerobot-maseil-adapt wrote.
     assert f"--policy.path={out / 'seed0' / 'adapt' / 'checkpoint'}" in run["eval"]["maseil"]["args"]
     assert run["adapt"]["episodes"] == [0, 1]  # --quick: the 2 adaptation demos, never trained on
