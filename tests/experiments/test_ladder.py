@@ -110,7 +110,9 @@ def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resume
     assert set(cells) == set(ladder_module.DEFAULT_ROWS)
     for row, by_features in cells.items():
         assert set(by_features) == {"kinematic"} and by_features["kinematic"]["MBLS"]["seeds"] == [0], row
-    assert cells["expert"]["kinematic"]["MBLS"]["mean"] == 4.0  # the harness check, 2 noise-free rollouts
+    # The harness check holds the expert to the run's 12-step horizon, in which it cannot open the microwave
+    # (~40 steps); test_the_expert_row_scores_the_expert_full_marks checks 4.0 at the protocol's 280.
+    assert cells["expert"]["kinematic"]["MBLS"]["mean"] == 0.0
     root = tmp_path / "runs" / "scripted" / "seed0" / "maseil_kinematic" / "scripted" / "MBLS"
     for stage in (
         "oracle_skill_bc/eval",
