@@ -43,8 +43,7 @@ from lerobot_maseil.experiments.stages import (
     run_stage,
 )
 from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
-from lerobot_maseil.pusht.dataset import EPISODE_LENGTH, OBS_TYPE, make_pusht_env, record
-from lerobot_maseil.pusht.expert import expert_actions
+from lerobot_maseil.pusht.dataset import EPISODE_LENGTH, OBS_TYPE, make_pusht_env, record, rollout
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "train_maseil_pusht.json"
 ADAPT_SEED_OFFSET = 100_000  # reset seeds of the adaptation demos: far from every training demo's
@@ -122,12 +121,11 @@ def stage_expert(s: PushtSettings, seed: int) -> dict:
         env, best, start, successes = make_pusht_env(), [], [], []
         began = time.perf_counter()
         for episode in range(s.n_eval_episodes):
-            env.reset(seed=EVAL_SEED_OFFSET + seed + episode)
-            rewards = [info["coverage"] for _, _, info in expert_actions(env.unwrapped, max_steps=s.episode_length)]
-            rewards = np.minimum(1.0, np.asarray(rewards) / SUCCESS_COVERAGE)  # gym-pusht's reward
+            _, reported = rollout(env, EVAL_SEED_OFFSET + seed + episode, max_steps=s.episode_length)
+            rewards = np.minimum(1.0, reported["coverage"] / SUCCESS_COVERAGE)  # gym-pusht's reward
             best.append(float(rewards.max()))
             start.append(float(rewards[0]))
-            successes.append(bool(rewards.max() >= 1.0))
+            successes.append(bool(reported["is_success"].any()))
         env.close()
         return {
             "max_rewards": best,

@@ -52,24 +52,28 @@ def make_pusht_env():
     return gym.make("gym_pusht/PushT-v0", obs_type=OBS_TYPE, max_episode_steps=EPISODE_LENGTH)
 
 
-def rollout(env, seed: int, settings: ExpertSettings = ExpertSettings()) -> tuple[dict, float]:
-    """One expert episode from the env's reset with `seed`: its frames and its final coverage."""
+def rollout(
+    env, seed: int, settings: ExpertSettings = ExpertSettings(), max_steps: int = EPISODE_LENGTH
+) -> tuple[dict, dict]:
+    """One expert episode from the env's reset with `seed`: its frames, and what the env reported after each
+    step (`coverage` (T,), `is_success` (T,)); both empty when the expert finds no push worth making."""
     obs, _ = env.reset(seed=seed)
-    states, objects, actions, skills, coverage = [], [], [], [], 0.0
-    for action, skill, info in expert_actions(env.unwrapped, settings, EPISODE_LENGTH):
+    states, objects, actions, skills, coverage, success = [], [], [], [], [], []
+    for action, skill, info in expert_actions(env.unwrapped, settings, max_steps):
         states.append(obs["agent_pos"])
         objects.append(obs["environment_state"])
         actions.append(action)
         skills.append(skill)
         obs = env.unwrapped.get_obs()
-        coverage = float(info["coverage"])
+        coverage.append(float(info["coverage"]))
+        success.append(bool(info["is_success"]))
     frames = {
         OBS_STATE: np.asarray(states, np.float32).reshape(-1, 2),
         OBS_ENV_STATE: np.asarray(objects, np.float32).reshape(-1, 16),
         ACTION: np.asarray(actions, np.float32).reshape(-1, 2),
         SUBTASK_INDEX: np.asarray(skills, np.int64),
     }
-    return frames, coverage
+    return frames, {"coverage": np.asarray(coverage), "is_success": np.asarray(success, bool)}
 
 
 def record(
@@ -91,7 +95,8 @@ def record(
     for k in range(max_rollouts):
         if len(kept) == episodes:
             break
-        frames, coverage = rollout(env, seed + k)
+        frames, reported = rollout(env, seed + k)
+        coverage = float(reported["coverage"][-1]) if len(reported["coverage"]) else 0.0
         coverages.append(coverage)
         if coverage >= min_coverage and len(frames[ACTION]) >= 2:
             kept.append(frames)

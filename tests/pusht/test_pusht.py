@@ -24,11 +24,15 @@ def env():
 
 
 def test_the_expert_is_deterministic_and_pushes_the_block_to_its_goal(env):
-    frames, coverage = rollout(env, SEED)
-    again, coverage_again = rollout(env, SEED)
+    frames, reported = rollout(env, SEED)
+    again, reported_again = rollout(env, SEED)
     for key in frames:
         np.testing.assert_array_equal(frames[key], again[key])
-    assert coverage == coverage_again and coverage >= 0.8
+    assert reported["coverage"][-1] == reported_again["coverage"][-1]
+    # Along the way the env's polygon overlap can differ in the last bit (same frames, same final coverage).
+    np.testing.assert_allclose(reported["coverage"], reported_again["coverage"], rtol=0, atol=1e-12)
+    assert reported["coverage"][-1] >= 0.8 and len(reported["coverage"]) == len(frames[ACTION])
+    assert reported["is_success"][-1] == (reported["coverage"][-1] > 0.95)  # gym-pusht's success threshold
     # What the dataset's diagnostic labels say: it approaches first, then alternates approach and push.
     skills = frames[SUBTASK_INDEX]
     assert skills[0] == 0 and set(np.unique(skills)) == {0, 1}
