@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from tqdm import tqdm
 
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY, SUBTASK_INDEX
@@ -92,6 +93,7 @@ def record(
     max_rollouts = 4 * episodes if max_rollouts is None else max_rollouts
     env = make_pusht_env()
     kept, coverages = [], []
+    bar = tqdm(total=episodes, desc="expert rollouts kept", unit="ep")  # ~8 s a rollout
     for k in range(max_rollouts):
         if len(kept) == episodes:
             break
@@ -100,6 +102,9 @@ def record(
         coverages.append(coverage)
         if coverage >= min_coverage and len(frames[ACTION]) >= 2:
             kept.append(frames)
+            bar.update(1)
+        bar.set_postfix(tried=len(coverages))
+    bar.close()
     env.close()
     if len(kept) < episodes:
         raise RuntimeError(
