@@ -32,7 +32,7 @@ from torch import Tensor, nn
 
 from lerobot_maseil.bayes import alpaca, moca, pcoc, segmentation
 from lerobot_maseil.dataset_checks import check_dataset_finite
-from lerobot_maseil.networks import mlp
+from lerobot_maseil.networks import last_outputs, mlp
 from lerobot_maseil.policy import estep
 from lerobot_maseil.policy.configuration_maseil import MaseilConfig
 from lerobot_maseil.policy.observations import environment_state
@@ -178,12 +178,10 @@ class Maseil(nn.Module):
 
     def embed(self, segments: Segments) -> Tensor:
         """h_j: the last LSTM state of each segment, projected to the PCOC embedding, (S, embedding_dim)."""
-        # Padded, not packed: the LSTM is causal, so the output at a segment's last step never sees its padding,
-        # and on CPU the packed LSTM's backward zero-fills a full (sum(lengths), 4H) gradient per step (measured,
-        # batch 8 x 250 steps, one thread: 0.91 -> 0.70-0.80 s per training step on kitchen windows).
-        outputs, _ = self.lstm(segments.values)  # (S, L, hidden)
-        last = outputs[torch.arange(outputs.shape[0], device=outputs.device), segments.lengths - 1]
-        return self.projection(last)
+        # Padded groups of similar length, not packed: on CPU the packed LSTM's backward zero-fills a full
+        # (sum(lengths), 4H) gradient per step (measured, batch 8 x 250 steps, one thread: 0.91 -> 0.70-0.80 s
+        # per training step on kitchen windows), and one padded batch runs every segment to the longest.
+        return self.projection(last_outputs(self.lstm, segments.values, segments.lengths))
 
     def skill_log_posterior(self, segments: Segments) -> Tensor:
         """log q(z | h_j) for every segment and skill, (S, N), from PCOC's prior statistics."""
