@@ -66,47 +66,55 @@ static inline void lattice_interval(const double *f_in, const double *g_in, cons
  * Returns 0, or -1 when the state buffer cannot be allocated. */
 int maseil_lattice_log_predictive(const double *psi, const double *residual, double *ll, int64_t batch,
                                   int64_t steps, int64_t n_phi, int64_t n_y, int64_t levels, int64_t runs,
-                                  double log_norm, double *min_var_out)
+                                  double log_norm, double *min_var_out, int threads)
 {
     const int64_t dim = n_phi + n_y;
-    double *fwd = malloc(sizeof(double) * (size_t)(steps * (2 * dim + 2)));
-    if (fwd == NULL)
-        return -1;
-    double *bwd = fwd + steps * dim, *var_fwd = bwd + steps * dim, *var_bwd = var_fwd + steps;
     const double half_n_y = 0.5 * (double)n_y;
     double min_var = DBL_MAX;
+    int status = 0;
 
-    for (int64_t s = 0; s < batch; ++s) {
-        const double *psi_s = psi + s * steps * n_phi, *residual_s = residual + s * steps * n_y;
-        double *ll_s = ll + s * steps * runs;
+#pragma omp parallel num_threads(threads) reduction(min : min_var) reduction(| : status)
+    {
+        double *fwd = malloc(sizeof(double) * (size_t)(steps * (2 * dim + 2))); /* one state per thread */
+        if (fwd == NULL)
+            status = -1;
+        /* every thread meets the worksharing loop, a thread without its buffer skipping its sequences */
+#pragma omp for schedule(static)
+        for (int64_t s = 0; s < batch; ++s) {
+            if (fwd == NULL)
+                continue;
+            double *bwd = fwd + steps * dim, *var_fwd = bwd + steps * dim, *var_bwd = var_fwd + steps;
+            const double *psi_s = psi + s * steps * n_phi, *residual_s = residual + s * steps * n_y;
+            double *ll_s = ll + s * steps * runs;
 
-        lattice_level0(psi_s, residual_s, fwd, bwd, var_fwd, var_bwd, steps, n_phi, n_y);
-        for (int64_t b = 0; b < steps; ++b) {
-            double sq = 0.0;
-            for (int64_t k = n_phi; k < dim; ++k)
-                sq += fwd[b * dim + k] * fwd[b * dim + k];
-            ll_s[b * runs] = log_norm - half_n_y * log(var_fwd[b]) - 0.5 * sq / var_fwd[b];
-        }
-        for (int64_t r = 1; r < levels; ++r) {
-            for (int64_t b = steps - 1; b >= r; --b) {
-                double *f = fwd + b * dim; /* f(a+1, b), becomes f(a, b); g(a, b-1) gives g(a, b) */
-                double var_f, var_g;
-                lattice_interval(f, bwd + (b - 1) * dim, psi_s + (b - r) * n_phi, var_fwd[b], var_bwd[b - 1], f,
-                                 bwd + b * dim, n_phi, dim, &var_f, &var_g);
+            lattice_level0(psi_s, residual_s, fwd, bwd, var_fwd, var_bwd, steps, n_phi, n_y);
+            for (int64_t b = 0; b < steps; ++b) {
                 double sq = 0.0;
-#pragma omp simd reduction(+ : sq)
                 for (int64_t k = n_phi; k < dim; ++k)
-                    sq += f[k] * f[k];
-                var_fwd[b] = var_f;
-                var_bwd[b] = var_g;
-                min_var = fmin(min_var, fmin(var_f, var_g));
-                ll_s[b * runs + r] = log_norm - half_n_y * log(var_f) - 0.5 * sq / var_f;
+                    sq += fwd[b * dim + k] * fwd[b * dim + k];
+                ll_s[b * runs] = log_norm - half_n_y * log(var_fwd[b]) - 0.5 * sq / var_fwd[b];
+            }
+            for (int64_t r = 1; r < levels; ++r) {
+                for (int64_t b = steps - 1; b >= r; --b) {
+                    double *f = fwd + b * dim; /* f(a+1, b), becomes f(a, b); g(a, b-1) gives g(a, b) */
+                    double var_f, var_g;
+                    lattice_interval(f, bwd + (b - 1) * dim, psi_s + (b - r) * n_phi, var_fwd[b], var_bwd[b - 1], f,
+                                     bwd + b * dim, n_phi, dim, &var_f, &var_g);
+                    double sq = 0.0;
+#pragma omp simd reduction(+ : sq)
+                    for (int64_t k = n_phi; k < dim; ++k)
+                        sq += f[k] * f[k];
+                    var_fwd[b] = var_f;
+                    var_bwd[b] = var_g;
+                    min_var = fmin(min_var, fmin(var_f, var_g));
+                    ll_s[b * runs + r] = log_norm - half_n_y * log(var_f) - 0.5 * sq / var_f;
+                }
             }
         }
+        free(fwd);
     }
-    free(fwd);
     *min_var_out = min_var;
-    return 0;
+    return status;
 }
 
 /* The adjoint of maseil_lattice_log_predictive: given grad_ll (B, T, runs) (d loss / d ll, entries with
@@ -126,111 +134,119 @@ int maseil_lattice_log_predictive(const double *psi, const double *residual, dou
  * upward sweep over b has already read. Returns 0, or -1 when the level buffer cannot be allocated. */
 int maseil_lattice_backward(const double *psi, const double *residual, const double *grad_ll, double *grad_psi,
                             double *grad_residual, int64_t batch, int64_t steps, int64_t n_phi, int64_t n_y,
-                            int64_t levels, int64_t runs)
+                            int64_t levels, int64_t runs, int threads)
 {
     const int64_t dim = n_phi + n_y, level_size = steps * (2 * dim + 2);
-    /* levels' states, then the four adjoint buffers (f, g: T x D; F, G: T) */
-    double *work = malloc(sizeof(double) * (size_t)(levels * level_size + steps * (2 * dim + 2)));
-    if (work == NULL)
-        return -1;
-    double *adj_f = work + levels * level_size, *adj_g = adj_f + steps * dim;
-    double *adj_vf = adj_g + steps * dim, *adj_vg = adj_vf + steps;
     const double half_n_y = 0.5 * (double)n_y;
+    int status = 0;
 
-    for (int64_t s = 0; s < batch; ++s) {
-        const double *psi_s = psi + s * steps * n_phi, *residual_s = residual + s * steps * n_y;
-        const double *grad_ll_s = grad_ll + s * steps * runs;
-        double *grad_psi_s = grad_psi + s * steps * n_phi, *grad_residual_s = grad_residual + s * steps * n_y;
+#pragma omp parallel num_threads(threads) reduction(| : status)
+    {
+        /* per thread: the levels' states, then the four adjoint buffers (f, g: T x D; F, G: T) */
+        double *work = malloc(sizeof(double) * (size_t)(levels * level_size + steps * (2 * dim + 2)));
+        if (work == NULL)
+            status = -1;
+        /* every thread meets the worksharing loop, a thread without its buffer skipping its sequences */
+#pragma omp for schedule(static)
+        for (int64_t s = 0; s < batch; ++s) {
+            if (work == NULL)
+                continue;
+            double *adj_f = work + levels * level_size, *adj_g = adj_f + steps * dim;
+            double *adj_vf = adj_g + steps * dim, *adj_vg = adj_vf + steps;
+            const double *psi_s = psi + s * steps * n_phi, *residual_s = residual + s * steps * n_y;
+            const double *grad_ll_s = grad_ll + s * steps * runs;
+            double *grad_psi_s = grad_psi + s * steps * n_phi, *grad_residual_s = grad_residual + s * steps * n_y;
 
-        /* Forward, every level kept: level r's f, g at [r][b], F, G after them. */
-        lattice_level0(psi_s, residual_s, work, work + steps * dim, work + 2 * steps * dim,
-                       work + 2 * steps * dim + steps, steps, n_phi, n_y);
-        for (int64_t r = 1; r < levels; ++r) {
-            const double *below = work + (r - 1) * level_size;
-            const double *f_below = below, *g_below = below + steps * dim;
-            const double *vf_below = below + 2 * steps * dim, *vg_below = vf_below + steps;
-            double *level = work + r * level_size;
-            double *f_level = level, *g_level = level + steps * dim;
-            double *vf_level = level + 2 * steps * dim, *vg_level = vf_level + steps;
-            for (int64_t b = r; b < steps; ++b)
-                lattice_interval(f_below + b * dim, g_below + (b - 1) * dim, psi_s + (b - r) * n_phi, vf_below[b],
-                                 vg_below[b - 1], f_level + b * dim, g_level + b * dim, n_phi, dim, vf_level + b,
-                                 vg_level + b);
-        }
-
-        /* Adjoint, top level down. The readout of level r adds to f's residual part and to F. */
-        for (int64_t i = 0; i < steps * (2 * dim + 2); ++i)
-            adj_f[i] = 0.0;
-        for (int64_t r = levels - 1; r >= 0; --r) {
-            const double *level = work + r * level_size;
-            const double *f_level = level, *vf_level = level + 2 * steps * dim;
-            for (int64_t b = r; b < steps; ++b) {
-                const double *f = f_level + b * dim;
-                double sq = 0.0;
-                for (int64_t k = n_phi; k < dim; ++k)
-                    sq += f[k] * f[k];
-                const double var = vf_level[b], upstream = grad_ll_s[b * runs + r];
-                const double adj_sq = -0.5 * upstream / var;
-                adj_vf[b] += upstream * (-half_n_y + 0.5 * sq / var) / var;
-                double *a_f = adj_f + b * dim;
-                for (int64_t k = n_phi; k < dim; ++k)
-                    a_f[k] += 2.0 * adj_sq * f[k];
+            /* Forward, every level kept: level r's f, g at [r][b], F, G after them. */
+            lattice_level0(psi_s, residual_s, work, work + steps * dim, work + 2 * steps * dim,
+                           work + 2 * steps * dim + steps, steps, n_phi, n_y);
+            for (int64_t r = 1; r < levels; ++r) {
+                const double *below = work + (r - 1) * level_size;
+                const double *f_below = below, *g_below = below + steps * dim;
+                const double *vf_below = below + 2 * steps * dim, *vg_below = vf_below + steps;
+                double *level = work + r * level_size;
+                double *f_level = level, *g_level = level + steps * dim;
+                double *vf_level = level + 2 * steps * dim, *vg_level = vf_level + steps;
+                for (int64_t b = r; b < steps; ++b)
+                    lattice_interval(f_below + b * dim, g_below + (b - 1) * dim, psi_s + (b - r) * n_phi, vf_below[b],
+                                     vg_below[b - 1], f_level + b * dim, g_level + b * dim, n_phi, dim, vf_level + b,
+                                     vg_level + b);
             }
-            if (r == 0)
-                break;
-            const double *below = work + (r - 1) * level_size;
-            const double *f_below = below, *g_below = below + steps * dim;
-            const double *vf_below = below + 2 * steps * dim, *vg_below = vf_below + steps;
-            for (int64_t b = r; b < steps; ++b) {
-                const double *f_in = f_below + b * dim, *g_in = g_below + (b - 1) * dim;
-                const double *psi_a = psi_s + (b - r) * n_phi;
-                double *a_f = adj_f + b * dim, *a_g = adj_g + b * dim, *a_g_in = adj_g + (b - 1) * dim;
-                double delta = 0.0;
+
+            /* Adjoint, top level down. The readout of level r adds to f's residual part and to F. */
+            for (int64_t i = 0; i < steps * (2 * dim + 2); ++i)
+                adj_f[i] = 0.0;
+            for (int64_t r = levels - 1; r >= 0; --r) {
+                const double *level = work + r * level_size;
+                const double *f_level = level, *vf_level = level + 2 * steps * dim;
+                for (int64_t b = r; b < steps; ++b) {
+                    const double *f = f_level + b * dim;
+                    double sq = 0.0;
+                    for (int64_t k = n_phi; k < dim; ++k)
+                        sq += f[k] * f[k];
+                    const double var = vf_level[b], upstream = grad_ll_s[b * runs + r];
+                    const double adj_sq = -0.5 * upstream / var;
+                    adj_vf[b] += upstream * (-half_n_y + 0.5 * sq / var) / var;
+                    double *a_f = adj_f + b * dim;
+                    for (int64_t k = n_phi; k < dim; ++k)
+                        a_f[k] += 2.0 * adj_sq * f[k];
+                }
+                if (r == 0)
+                    break;
+                const double *below = work + (r - 1) * level_size;
+                const double *f_below = below, *g_below = below + steps * dim;
+                const double *vf_below = below + 2 * steps * dim, *vg_below = vf_below + steps;
+                for (int64_t b = r; b < steps; ++b) {
+                    const double *f_in = f_below + b * dim, *g_in = g_below + (b - 1) * dim;
+                    const double *psi_a = psi_s + (b - r) * n_phi;
+                    double *a_f = adj_f + b * dim, *a_g = adj_g + b * dim, *a_g_in = adj_g + (b - 1) * dim;
+                    double delta = 0.0;
 #pragma omp simd reduction(+ : delta)
-                for (int64_t p = 0; p < n_phi; ++p)
-                    delta += f_in[p] * psi_a[p];
-                const double vf_in = vf_below[b], vg_in = vg_below[b - 1];
-                const double gain_f = delta / vg_in, gain_g = delta / vf_in;
-                const double a_vf = adj_vf[b], a_vg = adj_vg[b];
-                double a_gain_f = -a_vf * delta, a_gain_g = -a_vg * delta;
+                    for (int64_t p = 0; p < n_phi; ++p)
+                        delta += f_in[p] * psi_a[p];
+                    const double vf_in = vf_below[b], vg_in = vg_below[b - 1];
+                    const double gain_f = delta / vg_in, gain_g = delta / vf_in;
+                    const double a_vf = adj_vf[b], a_vg = adj_vg[b];
+                    double a_gain_f = -a_vf * delta, a_gain_g = -a_vg * delta;
 #pragma omp simd reduction(+ : a_gain_f, a_gain_g)
-                for (int64_t d = 0; d < dim; ++d) {
-                    a_gain_f -= a_f[d] * g_in[d];
-                    a_gain_g -= a_g[d] * f_in[d];
-                }
-                const double a_delta = a_gain_f / vg_in + a_gain_g / vf_in - a_vf * gain_f - a_vg * gain_g;
-                /* level r - 1's adjoints: g(a, b-1) one point down (read at b - 1 already), f(a+1, b) in place */
+                    for (int64_t d = 0; d < dim; ++d) {
+                        a_gain_f -= a_f[d] * g_in[d];
+                        a_gain_g -= a_g[d] * f_in[d];
+                    }
+                    const double a_delta = a_gain_f / vg_in + a_gain_g / vf_in - a_vf * gain_f - a_vg * gain_g;
+                    /* level r - 1's adjoints: g(a, b-1) one point down (read at b - 1 already), f(a+1, b) in place */
 #pragma omp simd
-                for (int64_t d = 0; d < dim; ++d) {
-                    const double af = a_f[d], ag = a_g[d];
-                    a_g_in[d] = ag - gain_f * af;
-                    a_f[d] = af - gain_g * ag;
-                }
+                    for (int64_t d = 0; d < dim; ++d) {
+                        const double af = a_f[d], ag = a_g[d];
+                        a_g_in[d] = ag - gain_f * af;
+                        a_f[d] = af - gain_g * ag;
+                    }
 #pragma omp simd
-                for (int64_t p = 0; p < n_phi; ++p) {
-                    a_f[p] += a_delta * psi_a[p];
-                    grad_psi_s[(b - r) * n_phi + p] += a_delta * f_in[p];
+                    for (int64_t p = 0; p < n_phi; ++p) {
+                        a_f[p] += a_delta * psi_a[p];
+                        grad_psi_s[(b - r) * n_phi + p] += a_delta * f_in[p];
+                    }
+                    adj_vg[b - 1] = a_vg - a_gain_f * gain_f / vg_in;
+                    adj_vf[b] = a_vf - a_gain_g * gain_g / vf_in;
                 }
-                adj_vg[b - 1] = a_vg - a_gain_f * gain_f / vg_in;
-                adj_vf[b] = a_vf - a_gain_g * gain_g / vf_in;
+                /* level r - 1's g at T - 1 and f, F at r - 1 feed nothing above it; g, G at T - 1 get no adjoint */
+                for (int64_t d = 0; d < dim; ++d)
+                    adj_g[(steps - 1) * dim + d] = 0.0;
+                adj_vg[steps - 1] = 0.0;
             }
-            /* level r - 1's g at T - 1 and f, F at r - 1 feed nothing above it; g, G at T - 1 get no adjoint */
-            for (int64_t d = 0; d < dim; ++d)
-                adj_g[(steps - 1) * dim + d] = 0.0;
-            adj_vg[steps - 1] = 0.0;
+            /* Level 0: f = g = (psi_b, residual_b), F = G = 1 + |psi_b|^2. */
+            for (int64_t b = 0; b < steps; ++b) {
+                const double *a_f = adj_f + b * dim, *a_g = adj_g + b * dim;
+                const double a_var = adj_vf[b] + adj_vg[b];
+                for (int64_t p = 0; p < n_phi; ++p)
+                    grad_psi_s[b * n_phi + p] += a_f[p] + a_g[p] + 2.0 * psi_s[b * n_phi + p] * a_var;
+                for (int64_t k = 0; k < n_y; ++k)
+                    grad_residual_s[b * n_y + k] = a_f[n_phi + k] + a_g[n_phi + k];
+            }
         }
-        /* Level 0: f = g = (psi_b, residual_b), F = G = 1 + |psi_b|^2. */
-        for (int64_t b = 0; b < steps; ++b) {
-            const double *a_f = adj_f + b * dim, *a_g = adj_g + b * dim;
-            const double a_var = adj_vf[b] + adj_vg[b];
-            for (int64_t p = 0; p < n_phi; ++p)
-                grad_psi_s[b * n_phi + p] += a_f[p] + a_g[p] + 2.0 * psi_s[b * n_phi + p] * a_var;
-            for (int64_t k = 0; k < n_y; ++k)
-                grad_residual_s[b * n_y + k] = a_f[n_phi + k] + a_g[n_phi + k];
-        }
+        free(work);
     }
-    free(work);
-    return 0;
+    return status;
 }
 
 static inline double logaddexp(double a, double b)
@@ -256,8 +272,10 @@ static double finite_logsumexp(const double *x, int64_t n, double exp_floor)
  * ll, log_belief, log_posterior: (B, T, R); nll: (B, T); log_hazard, log_stay: (B,); mask: (B, T) or NULL. */
 void maseil_run_length_filter(const double *ll, const double *log_hazard, const double *log_stay,
                               const uint8_t *mask, double *nll, double *log_belief, double *log_posterior,
-                              int64_t batch, int64_t steps, int64_t runs, double log_zero, double exp_floor)
+                              int64_t batch, int64_t steps, int64_t runs, double log_zero, double exp_floor,
+                              int threads)
 {
+#pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t s = 0; s < batch; ++s) {
         const double lh = log_hazard[s], ls = log_stay[s];
         const double *belief = NULL; /* the current b_t: a row of log_belief once written */
@@ -301,8 +319,9 @@ void maseil_run_length_filter(const double *ll, const double *log_hazard, const 
 void maseil_run_length_filter_backward(const double *log_posterior, const uint8_t *mask, const double *grad_nll,
                                        const double *grad_belief, const double *grad_posterior, double *grad_ll,
                                        double *grad_log_hazard, double *grad_log_stay, double *scratch,
-                                       int64_t batch, int64_t steps, int64_t runs)
+                                       int64_t batch, int64_t steps, int64_t runs, int threads)
 {
+#pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t s = 0; s < batch; ++s) {
         double *adj_next = scratch + 2 * s * runs, *adj_post = adj_next + runs;
         double adj_hazard = 0.0, adj_stay = 0.0;
@@ -353,8 +372,9 @@ void maseil_run_length_filter_backward(const double *log_posterior, const uint8_
 void maseil_run_length_smoother(const double *ll, const double *log_posterior, const double *log_hazard,
                                 const double *log_stay, const uint8_t *mask, double *log_marginal,
                                 double *changepoint_prob, double *beta, int64_t batch, int64_t steps,
-                                int64_t runs, double exp_floor)
+                                int64_t runs, double exp_floor, int threads)
 {
+#pragma omp parallel for num_threads(threads) schedule(static)
     for (int64_t s = 0; s < batch; ++s) {
         const double lh = log_hazard[s], ls = log_stay[s];
         double *beta_s = beta + 2 * s * runs;
@@ -389,4 +409,15 @@ void maseil_run_length_smoother(const double *ll, const double *log_posterior, c
             changepoint_prob[s * steps + t] = (mask == NULL || mask[s * steps + t]) ? exp(marginal[0]) : 0.0;
         }
     }
+}
+
+/* 1 where built with OpenMP: each kernel then splits its batch over `threads` threads of the caller's OpenMP
+ * team (torch's own, sharing its runtime), 0 where the caller has to split it (and passes threads = 1). */
+int maseil_openmp(void)
+{
+#ifdef _OPENMP
+    return 1;
+#else
+    return 0;
+#endif
 }

@@ -34,6 +34,13 @@ _SOURCE = Path(__file__).with_name("_moca_native.c")
 # crtfastmath.o, whose constructor turns on flush-to-zero for the whole process (torch included).
 _COMPILE_FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-ffast-math", "-fPIC", "-c")
 _LINK_FLAGS = ("-shared", "-lm")
+# -fopenmp: each kernel splits its batch over the caller's OpenMP team, which in a torch process is torch's
+# own (libgomp.so.1, already loaded, is the runtime the library binds to). Python threads would compete with
+# that team: after each torch op its idle workers spin for milliseconds (GOMP_SPINCOUNT; pause is slow on
+# AMD), holding the cores the kernels' threads need (measured, 2 cores: the lattice over 8 sequences took
+# 12.4 ms on 2 Python threads, as on 1; 7.7 ms with the spin off). Without OpenMP support the library is
+# built without it, and _over_batch splits the batch over Python threads instead.
+_OPENMP_FLAGS = ("-fopenmp",)
 _DISABLE_ENV = "LEROBOT_MASEIL_NATIVE"
 logger = logging.getLogger(__name__)
 
@@ -57,10 +64,12 @@ def _compiler() -> str | None:
     return os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
 
 
-def _build(compiler: str) -> Path:
+def _build(compiler: str, openmp: bool = True) -> Path:
     source = _SOURCE.read_bytes()
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
-    parts = [source.decode(), " ".join(_COMPILE_FLAGS + _LINK_FLAGS), version, platform.machine(), _cpu_signature()]
+    extra = _OPENMP_FLAGS if openmp else ()
+    compile_flags, link_flags = _COMPILE_FLAGS + extra, _LINK_FLAGS + extra
+    parts = [source.decode(), " ".join(compile_flags + link_flags), version, platform.machine(), _cpu_signature()]
     key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
     target = _cache_dir() / f"moca-native-{key}.so"
     if target.exists():
@@ -71,8 +80,8 @@ def _build(compiler: str) -> Path:
     obj = partial[: -len(".tmp")] + ".o"
     try:
         for command in (
-            [compiler, *_COMPILE_FLAGS, str(_SOURCE), "-o", obj],
-            [compiler, obj, *_LINK_FLAGS, "-o", partial],
+            [compiler, *compile_flags, str(_SOURCE), "-o", obj],
+            [compiler, obj, *link_flags, "-o", partial],
         ):
             proc = subprocess.run(command, capture_output=True, text=True)
             if proc.returncode != 0:
@@ -85,7 +94,17 @@ def _build(compiler: str) -> Path:
     return target
 
 
+_loaded_by = 0  # the process that loaded the library: the one whose OpenMP team the kernels may use
 _unavailable: dict[str, tuple[str, str]] = {}  # why the last _library() call returned None (see unavailable_reason)
+
+
+def _load(compiler: str, openmp: bool) -> ctypes.CDLL:
+    path = _build(compiler, openmp)
+    try:
+        return ctypes.CDLL(str(path))
+    except OSError:  # a cached file that does not load (truncated by a crash, say): build it again
+        path.unlink(missing_ok=True)
+        return ctypes.CDLL(str(_build(compiler, openmp)))
 
 
 @functools.cache
@@ -100,12 +119,11 @@ def _library() -> ctypes.CDLL | None:
         _unavailable["reason"] = ("no compiler", "none of $CC, cc, gcc found")
         return None
     try:
-        path = _build(compiler)
         try:
-            lib = ctypes.CDLL(str(path))
-        except OSError:  # a cached file that does not load (truncated by a crash, say): build it again
-            path.unlink(missing_ok=True)
-            lib = ctypes.CDLL(str(_build(compiler)))
+            lib = _load(compiler, openmp=True)
+        except (OSError, RuntimeError) as err:  # no OpenMP in this toolchain (Apple clang, say): build without
+            logger.info("compiled MOCA kernels built without OpenMP: %s", err)
+            lib = _load(compiler, openmp=False)
     except (OSError, RuntimeError, subprocess.SubprocessError) as err:
         logger.warning("compiled MOCA kernels unavailable, inference runs in torch: %s", err)
         _unavailable["reason"] = ("build failed", f"{type(err).__name__}: {err}")
@@ -113,18 +131,23 @@ def _library() -> ctypes.CDLL | None:
     lattice = lib.maseil_lattice_log_predictive
     lattice.restype = ctypes.c_int
     lattice.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 6 + [ctypes.c_double, ctypes.POINTER(ctypes.c_double)]
+    lattice.argtypes += [ctypes.c_int]
     lattice_adjoint = lib.maseil_lattice_backward
     lattice_adjoint.restype = ctypes.c_int
-    lattice_adjoint.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_int64] * 6
+    lattice_adjoint.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_int64] * 6 + [ctypes.c_int]
     filter_ = lib.maseil_run_length_filter
     filter_.restype = None
-    filter_.argtypes = [ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_double] * 2
+    filter_.argtypes = [ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_double] * 2 + [ctypes.c_int]
     adjoint = lib.maseil_run_length_filter_backward
     adjoint.restype = None
-    adjoint.argtypes = [ctypes.c_void_p] * 9 + [ctypes.c_int64] * 3
+    adjoint.argtypes = [ctypes.c_void_p] * 9 + [ctypes.c_int64] * 3 + [ctypes.c_int]
     smoother = lib.maseil_run_length_smoother
     smoother.restype = None
-    smoother.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_int64] * 3 + [ctypes.c_double]
+    smoother.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_int64] * 3 + [ctypes.c_double] + [ctypes.c_int]
+    lib.maseil_openmp.restype = ctypes.c_int
+    lib.maseil_openmp.argtypes = []
+    global _loaded_by
+    _loaded_by = os.getpid()
     return lib
 
 
@@ -171,15 +194,20 @@ def _pool(workers: int, pid: int) -> ThreadPoolExecutor:
 
 
 def _over_batch(batch: int, run) -> list:
-    """run(lo, hi) on chunks of the batch, one per torch intra-op thread: ctypes releases the GIL during the
-    call, so the chunks run in parallel."""
+    """run(lo, hi, threads) over the batch: in one call on torch's thread count where the kernels split the batch
+    over OpenMP themselves, else on chunks, one per torch intra-op thread, each call serial (ctypes releases the
+    GIL during the call, so the chunks run in parallel). A forked child (a DataLoader worker, say) takes the
+    chunks: GNU OpenMP's team does not survive a fork, and a parallel region in the child would wait on it."""
     if batch == 0:
         return []
-    bounds = torch.linspace(0, batch, min(torch.get_num_threads(), batch) + 1).round().long().tolist()
+    threads = min(torch.get_num_threads(), batch)
+    if _loaded().maseil_openmp() and os.getpid() == _loaded_by:
+        return [run(0, batch, threads)]
+    bounds = torch.linspace(0, batch, threads + 1).round().long().tolist()
     chunks = [(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
     if len(chunks) == 1:
-        return [run(*chunks[0])]
-    return list(_pool(len(chunks), os.getpid()).map(lambda chunk: run(*chunk), chunks))
+        return [run(*chunks[0], 1)]
+    return list(_pool(len(chunks), os.getpid()).map(lambda chunk: run(*chunk, 1), chunks))
 
 
 def _float64(x: Tensor) -> Tensor:
@@ -222,7 +250,7 @@ class _Lattice(torch.autograd.Function):
         n_y = residual64.shape[-1]
         ll = psi64.new_zeros(batch, steps, runs)
 
-        def run(lo: int, hi: int) -> float:
+        def run(lo: int, hi: int, threads: int) -> float:
             min_var = ctypes.c_double()
             status = lib.maseil_lattice_log_predictive(
                 _address(psi64, lo * steps * n_phi),
@@ -236,6 +264,7 @@ class _Lattice(torch.autograd.Function):
                 runs,
                 0.0,
                 ctypes.byref(min_var),
+                threads,
             )
             if status != 0:
                 raise MemoryError("compiled lattice: no memory for one sequence's (T, n_phi + n_y) state")
@@ -257,7 +286,7 @@ class _Lattice(torch.autograd.Function):
         grad_ll = _float64(grad_ll)
         grad_psi, grad_residual = torch.zeros_like(psi), torch.empty_like(residual)
 
-        def run(lo: int, hi: int) -> None:
+        def run(lo: int, hi: int, threads: int) -> None:
             status = lib.maseil_lattice_backward(
                 _address(psi, lo * steps * n_phi),
                 _address(residual, lo * steps * n_y),
@@ -270,6 +299,7 @@ class _Lattice(torch.autograd.Function):
                 n_y,
                 ctx.levels,
                 runs,
+                threads,
             )
             if status != 0:
                 raise MemoryError("compiled lattice adjoint: no memory for one sequence's levels")
@@ -299,7 +329,7 @@ class _Filter(torch.autograd.Function):
         mask_bytes = _mask_bytes(mask)
         nll, log_belief, log_posterior = ll.new_empty(batch, steps), torch.empty_like(ll), torch.empty_like(ll)
 
-        def run(lo: int, hi: int) -> None:
+        def run(lo: int, hi: int, threads: int) -> None:
             row, cell = lo * steps * runs, lo * steps
             lib.maseil_run_length_filter(
                 _address(ll, row),
@@ -314,6 +344,7 @@ class _Filter(torch.autograd.Function):
                 runs,
                 log_zero,
                 exp_floor,
+                threads,
             )
 
         _over_batch(batch, run)
@@ -333,7 +364,7 @@ class _Filter(torch.autograd.Function):
         grad_hazard, grad_stay = log_posterior.new_empty(batch), log_posterior.new_empty(batch)
         scratch = log_posterior.new_empty(batch, 2 * runs)
 
-        def run(lo: int, hi: int) -> None:
+        def run(lo: int, hi: int, threads: int) -> None:
             row, cell = lo * steps * runs, lo * steps
             lib.maseil_run_length_filter_backward(
                 _address(log_posterior, row),
@@ -348,6 +379,7 @@ class _Filter(torch.autograd.Function):
                 hi - lo,
                 steps,
                 runs,
+                threads,
             )
 
         _over_batch(batch, run)
@@ -375,7 +407,7 @@ def run_length_smoother(
         ll.new_empty(batch, 2 * runs),
     )
 
-    def run(lo: int, hi: int) -> None:
+    def run(lo: int, hi: int, threads: int) -> None:
         row, cell = lo * steps * runs, lo * steps
         lib.maseil_run_length_smoother(
             _address(ll, row),
@@ -390,6 +422,7 @@ def run_length_smoother(
             steps,
             runs,
             exp_floor,
+            threads,
         )
 
     _over_batch(batch, run)

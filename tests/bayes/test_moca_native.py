@@ -256,6 +256,28 @@ def test_without_a_compiler_inference_runs_in_torch_with_a_warning(fresh_build, 
         assert torch.equal(got[name], want[name]), name
 
 
+def test_a_toolchain_without_openmp_builds_serial_kernels_split_over_python_threads(fresh_build, monkeypatch):
+    prior = random_prior(3, 2, seed=4)
+    g = torch.Generator().manual_seed(4)
+    phi, y = (
+        torch.randn(5, 20, 3, generator=g, dtype=torch.float64),
+        torch.randn(5, 20, 2, generator=g, dtype=torch.float64),
+    )
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        assert _native._loaded().maseil_openmp() == 1  # gcc here: the kernels split the batch themselves
+        want = _outputs(*_inference(prior, phi, y, 8, -2.0, None))
+        monkeypatch.setattr(_native, "_OPENMP_FLAGS", ("-fno-such-openmp-flag",))  # the OpenMP build fails
+        _native._library.cache_clear()
+        assert _native._loaded().maseil_openmp() == 0
+        got = _outputs(*_inference(prior, phi, y, 8, -2.0, None))
+    finally:
+        torch.set_num_threads(threads)
+    for name in want:
+        assert torch.equal(got[name], want[name]), name
+
+
 def test_switched_off_by_environment(fresh_build, monkeypatch):
     monkeypatch.setenv("LEROBOT_MASEIL_NATIVE", "0")
     assert not _native.available()
