@@ -254,15 +254,28 @@ def log_evidence(prior: Prior, seg: SegmentStats) -> Tensor:
     # In float64 (one small Cholesky per segment and head: cheap next to the E-step), returned in the
     # prior's dtype; gradients flow through the casts.
     out_dtype = prior.mean.dtype
-    prior = prior.double()
-    seg = SegmentStats(*(x.double() for x in (seg.gram, seg.cross, seg.y_sq, seg.count)))
+    prior, seg = prior.double(), _double(seg)
     chol = prior.cov_cholesky  # C, (..., n_phi, n_phi)
-    k0 = prior.mean
-    gram_k0 = seg.gram @ k0  # Phi^T Phi K0, (..., n_phi, n_y)
-    residual_sq = seg.y_sq - 2 * (k0 * seg.cross).sum(-2) + (k0 * gram_k0).sum(-2)  # diag(E^T E), (..., n_y)
+    gram_k0 = seg.gram @ prior.mean  # Phi^T Phi K0, (..., n_phi, n_y)
+    whitened_gram = chol.transpose(-1, -2) @ seg.gram @ chol  # C^T Phi^T Phi C, (..., n_phi, n_phi)
     whitened_cross = chol.transpose(-1, -2) @ (seg.cross - gram_k0)  # C^T Phi^T E, (..., n_phi, n_y)
-    eye = torch.eye(n_phi, dtype=chol.dtype, device=chol.device)
-    a_chol, info = torch.linalg.cholesky_ex(eye + chol.transpose(-1, -2) @ seg.gram @ chol)  # L_A
+    return _evidence(prior, seg, gram_k0, whitened_gram, whitened_cross).to(out_dtype)
+
+
+def _double(seg: SegmentStats) -> SegmentStats:
+    return SegmentStats(*(x.double() for x in (seg.gram, seg.cross, seg.y_sq, seg.count)))
+
+
+def _evidence(
+    prior: Prior, seg: SegmentStats, gram_k0: Tensor, whitened_gram: Tensor, whitened_cross: Tensor
+) -> Tensor:
+    """log p(Y | Phi) (`log_evidence`'s formula) from the segments' statistics and their products with the prior,
+    float64, broadcast: gram_k0 = Phi^T Phi K0, whitened_gram = C^T Phi^T Phi C, whitened_cross = C^T Phi^T E."""
+    n_phi, n_y = prior.mean.shape[-2:]
+    k0 = prior.mean
+    residual_sq = seg.y_sq - 2 * (k0 * seg.cross).sum(-2) + (k0 * gram_k0).sum(-2)  # diag(E^T E), (..., n_y)
+    eye = torch.eye(n_phi, dtype=whitened_gram.dtype, device=whitened_gram.device)
+    a_chol, info = torch.linalg.cholesky_ex(eye + whitened_gram)  # L_A
     if bool((info != 0).any()):
         raise ValueError("seg.gram: I + C^T Phi^T Phi C is not positive definite even in float64; rescale the features")
     explained = _solve_lower(a_chol, whitened_cross).square().sum(-2)  # (..., n_y)
@@ -273,7 +286,7 @@ def log_evidence(prior: Prior, seg: SegmentStats) -> Tensor:
         + n * prior.noise_var.log().sum(-1)
         + n_y * log_det_ratio
         + ((residual_sq - explained) / prior.noise_var).sum(-1)
-    ).to(out_dtype)
+    )
 
 
 def _solve_lower(chol: Tensor, rhs: Tensor) -> Tensor:
@@ -298,12 +311,30 @@ def segment_log_evidence(prior: Prior, phi: Tensor, y: Tensor, mask: Tensor | No
 def score_heads(prior: Prior, seg: SegmentStats) -> Tensor:
     """Log evidence of every segment (S,) under every head (N,) of a multi-head prior: (S, N).
 
-    The Gram statistics are computed once per segment and shared by all heads; each head costs one
-    n_phi x n_phi Cholesky.
+    `log_evidence` on every (segment, head) pair, with the pairs' products formed as whole-batch matrix
+    products: Phi^T Phi C over all pairs is one (S n_phi, n_phi) x (n_phi, N n_phi) product, and C^T times it
+    one product per head, where broadcast matmuls would make S x N products of n_phi x n_phi matrices
+    (measured, S = 30, N = 7, n_phi = 32, forward + backward: 30 -> 12 ms for C^T Phi^T Phi C). Each pair still
+    costs one n_phi x n_phi Cholesky.
     """
     if prior.mean.ndim != 3:
         raise ValueError(f"prior.mean: expected a multi-head prior (N, n_phi, n_y), got {tuple(prior.mean.shape)}")
     if seg.gram.ndim != 3:
         raise ValueError(f"seg.gram: expected a batch of segments (S, n_phi, n_phi), got {tuple(seg.gram.shape)}")
-    per_segment = SegmentStats(seg.gram[:, None], seg.cross[:, None], seg.y_sq[:, None], seg.count[:, None])
-    return log_evidence(prior, per_segment)
+    n_phi, n_y = _check_prior(prior)
+    check_tensor("seg.gram", seg.gram, shape=(n_phi, n_phi))
+    check_tensor("seg.cross", seg.cross, shape=(n_phi, n_y))
+    out_dtype = prior.mean.dtype
+    prior, seg = prior.double(), _double(seg)
+    chol = prior.cov_cholesky  # C, (N, n_phi, n_phi), or (n_phi, n_phi) shared by the heads
+    gram_k0 = torch.einsum("sij,njk->snik", seg.gram, prior.mean)  # Phi^T Phi K0, (S, N, n_phi, n_y)
+    cross_error = seg.cross[:, None] - gram_k0  # Phi^T E, (S, N, n_phi, n_y)
+    if chol.ndim == 3:
+        gram_chol = torch.einsum("sij,njk->snik", seg.gram, chol)  # Phi^T Phi C, (S, N, n_phi, n_phi)
+        whitened_gram = torch.einsum("nji,snjk->snik", chol, gram_chol)  # C^T Phi^T Phi C
+        whitened_cross = torch.einsum("nji,snjk->snik", chol, cross_error)  # C^T Phi^T E, (S, N, n_phi, n_y)
+    else:
+        whitened_gram = (chol.transpose(-1, -2) @ seg.gram @ chol)[:, None]  # one per segment, (S, 1, ...)
+        whitened_cross = torch.einsum("ji,snjk->snik", chol, cross_error)
+    per_pair = SegmentStats(seg.gram[:, None], seg.cross[:, None], seg.y_sq[:, None], seg.count[:, None])
+    return _evidence(prior, per_pair, gram_k0, whitened_gram, whitened_cross).to(out_dtype)
