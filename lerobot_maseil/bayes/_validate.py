@@ -41,9 +41,18 @@ def check_tensor(
             raise ValueError(f"{name}: expected shape {pretty}, got {tuple(x.shape)}")
     if min_ndim is not None and x.ndim < min_ndim:
         raise ValueError(f"{name}: expected at least {min_ndim} dimensions, got shape {tuple(x.shape)}")
-    if finite and x.is_floating_point() and not bool(torch.isfinite(x).all()):
+    if finite and x.is_floating_point() and not all_finite(x):
         raise ValueError(f"{name}: contains NaN or inf")
     return x
+
+
+def all_finite(x: Tensor) -> bool:
+    """Whether every entry of a floating tensor is finite, in one reduction where it is: a NaN or inf entry makes
+    the sum NaN or inf, so a finite sum proves them all finite; only a non-finite sum (an inf or NaN entry, or
+    finite entries whose sum overflows) pays the elementwise test. The checks run on every training step, where
+    isfinite(x).all() took four passes over each tensor (~2 ms a step of the kitchen config's E-step)."""
+    with torch.no_grad():
+        return bool(torch.isfinite(x.sum())) or bool(torch.isfinite(x).all())
 
 
 def check_same_dtype(**tensors: Tensor) -> None:

@@ -49,7 +49,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from . import _native, alpaca
-from ._validate import LOG_ZERO, check_prefix_mask, check_tensor
+from ._validate import LOG_ZERO, all_finite, check_prefix_mask, check_tensor
 
 PredictiveMethod = Literal["lattice", "blocked", "banded", "recursive"]
 DEFAULT_BLOCK_SIZE = 16
@@ -413,14 +413,14 @@ def run_length_log_predictive(
         raise ValueError(f"block_size: expected >= 1, got {block_size}")
     form = _FORMS[method]
     ll = form(prior, phi, y, max_run_length, block_size)
-    if ll is not None and bool(torch.isfinite(ll).all()):
+    if ll is not None and all_finite(ll):
         return ll
     if phi.dtype != torch.float64:
         # Covariance-form statistics cannot hold the spread of scales that huge features under a broad prior
         # produce in float32 (a downdate loses positive-definiteness): redo the batch in float64.
         prior64 = prior.double()
         ll = form(prior64, phi.double(), y.double(), max_run_length, block_size)
-        if ll is not None and bool(torch.isfinite(ll).all()):
+        if ll is not None and all_finite(ll):
             return ll.to(phi.dtype)
     raise ValueError("phi: the run-length predictive is numerically singular even in float64; rescale the features")
 
