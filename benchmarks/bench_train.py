@@ -11,13 +11,15 @@ On the human demos of three orders (MKSH, MKTL, KBLH), with `configs/train_masei
 - lerobot-train: the real command for `--steps` steps, per (reads, num_workers): its own logged per-step
   times (`updt_s` + `data_s`, averaged over the log windows after the first). The headline ratio alternates
   the model step and lerobot-train as a user runs it, `--pairs` times (A B A B), and takes the median pair.
+- model step against the code issue 18 was measured at (`--then`, default its commit): the same saved batches
+  timed by each tree in its own process, A B A B; `model_step_speedup` is the median pair's ratio (goal >= 2).
 - `--full`: the config's 20,000 steps once, as a user runs it; its wall time is `full_training_minutes`.
   Without it that key is null and `projected_full_training_minutes` says what the measured per-step wall
   would give (a projection, named as one).
 
 Every figure runs in one invocation, so the ratios compare like with like on this noisy machine. Writes
 train.json (top level: `lerobot_train_over_model_step` for the config as a user runs it, with its
-num_workers and the plugin's reads, and `full_training_minutes`) and train.md.
+num_workers and the plugin's reads, `model_step_speedup` and `full_training_minutes`) and train.md.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ CONFIG = ROOT / "configs" / "train_maseil_kitchen.json"
 ORDERS = ("MKSH", "MKTL", "KBLH")
 BASELINES = ("bc", "act", "diffusion")  # experiments/kitchen_benchmark.py's SYSTEMS
 BIN = Path(sys.executable).parent
+# The commit issue 18 was measured at (its "today": model step 0.15 s), the baseline of the model step speed-up.
+FILED_AT = "a8d622c"
 
 
 def training_data(work: Path) -> Path:
@@ -93,21 +97,21 @@ def data_path_ms(root: Path, rounds: int = 3, samples: int = 30) -> dict:
     return {mode: float(np.median(t)) for mode, t in times.items()}
 
 
-def model_step_s(root: Path, n_batches: int = 8, rounds: int = 2) -> dict:
+def model_step_s(root: Path, n_batches: int = 8, rounds: int = 2, batches: list | None = None) -> dict:
     """Seconds of forward + backward + clip + AdamW on preprocessed batches, in process: `n_batches` different
     batches (windows differ in how many segments they hold, and so in cost) `rounds` times, after one warm-up
-    round. The mean is what compares with lerobot-train's logged per-step means."""
+    round. The mean is what compares with lerobot-train's logged per-step means. `batches` (preprocessed, as
+    `preprocessed_batches` makes them) replaces the fresh ones, so that two code trees time the same windows."""
     import torch
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
+    from lerobot.policies.factory import make_policy
 
     import lerobot_maseil.plugin  # noqa: F401  (registers maseil, as lerobot-train's plugin discovery does)
 
-    cfg, meta, dataset = config_and_dataset(root)
+    cfg, meta, _ = config_and_dataset(root)
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=meta)
-    preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    loader = iter(torch.utils.data.DataLoader(dataset, batch_size=config_value("batch_size"), shuffle=True))
-    batches = [preprocessor(next(loader)) for _ in range(n_batches)]
+    if batches is None:
+        batches = preprocessed_batches(root, n_batches)
     optimizer = cfg.get_optimizer_preset().build(policy.parameters())
     times = []
     for k in range(rounds + 1):
@@ -124,9 +128,71 @@ def model_step_s(root: Path, n_batches: int = 8, rounds: int = 2) -> dict:
         "mean_s": float(np.mean(times)),
         "median_s": float(np.median(times)),
         "min_s": float(np.min(times)),
-        "batches": n_batches,
+        "batches": len(batches),
         "threads": torch.get_num_threads(),
     }
+
+
+def preprocessed_batches(root: Path, n_batches: int) -> list:
+    """`n_batches` shuffled batches of the config's size, through the policy's preprocessor (seeded)."""
+    import torch
+    from lerobot.policies.factory import make_pre_post_processors
+
+    import lerobot_maseil.plugin  # noqa: F401
+
+    cfg, meta, dataset = config_and_dataset(root)
+    torch.manual_seed(0)
+    preprocessor, _ = make_pre_post_processors(cfg, dataset_stats=meta.stats)
+    loader = iter(torch.utils.data.DataLoader(dataset, batch_size=config_value("batch_size"), shuffle=True))
+    return [preprocessor(next(loader)) for _ in range(n_batches)]
+
+
+def model_step_against(root: Path, work: Path, commit: str, pairs: int, n_batches: int = 8) -> dict:
+    """The model step of this tree against the code at `commit` (the issue's "today"), on the same saved batches,
+    each in its own process (the tree's lerobot_maseil and kitchen config first on the path), A B A B `pairs`
+    times: per-pair ratios of the means and their median."""
+    import torch
+
+    trees = {"now": ROOT, "then": work / f"tree_{commit}"}
+    if not (trees["then"] / "lerobot_maseil").is_dir():
+        staging = Path(tempfile.mkdtemp(dir=work))
+        archive = subprocess.run(
+            ["git", "-C", str(ROOT), "archive", commit, "lerobot_maseil", "lerobot_policy_maseil", "configs"],
+            capture_output=True,
+            check=True,
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", str(staging)], input=archive, check=True)
+        os.replace(staging, trees["then"])
+    saved = work / "model_step_batches.pt"
+    torch.save(preprocessed_batches(root, n_batches), saved)
+    runs = []
+    for _ in range(pairs):
+        pair = {}
+        for name, tree in trees.items():
+            env = {**os.environ, "PYTHONPATH": str(tree)}
+            args = [sys.executable, __file__, "--model-step-worker", str(tree), str(root), str(saved)]
+            done = subprocess.run(args, capture_output=True, text=True, env=env)
+            if done.returncode != 0:
+                raise RuntimeError(f"model step worker on {tree} failed:\n{done.stderr[-3000:]}")
+            pair[name] = json.loads(done.stdout.strip().splitlines()[-1])
+        pair["speedup"] = pair["then"]["mean_s"] / pair["now"]["mean_s"]
+        runs.append(pair)
+    return {"commit": commit, "pairs": runs, "speedup": float(np.median([p["speedup"] for p in runs]))}
+
+
+def _model_step_worker(tree: str, root: str, saved: str) -> None:
+    """One side of model_step_against: the model step of the lerobot_maseil found first on the path (the tree's,
+    by PYTHONPATH) with that tree's kitchen config, on the saved batches; prints one JSON line."""
+    import torch
+
+    import lerobot_maseil
+
+    global CONFIG
+    CONFIG = Path(tree) / "configs" / "train_maseil_kitchen.json"
+    if not Path(lerobot_maseil.__file__).is_relative_to(tree):
+        raise RuntimeError(f"lerobot_maseil came from {lerobot_maseil.__file__}, not from the tree {tree}")
+    result = model_step_s(Path(root), batches=torch.load(saved, weights_only=False))
+    print(json.dumps({"tree": tree, **result}))
 
 
 def lerobot_train(
@@ -227,12 +293,16 @@ def markdown(report: dict) -> str:
             f"| {name} | {row['batch_size']} | {row['step_s']:.3f} ({row['update_s']:.3f} + {row['data_s']:.3f}) | "
             f"{row['benchmark_pretrain_steps']} | {row['benchmark_pretrain_minutes']:.1f} |"
         )
-    m = report["model_step"]
+    m, a = report["model_step"], report["model_step_against"]
     full = report["full_training_minutes"]
     lines += [
         "",
         f"Model step alone (forward + backward + clip + AdamW, {m['threads']} threads, {m['batches']} different "
         f"batches): {m['mean_s']:.3f} s mean, {m['median_s']:.3f} s median.",
+        f"**model_step_speedup** against {a['commit']} (where the issue measured 0.15 s), the same 8 batches, "
+        f"each tree in its own process, median of {len(a['pairs'])} A B pairs "
+        f"({', '.join(f'{p["then"]["mean_s"]:.3f} / {p["now"]["mean_s"]:.3f} s' for p in a['pairs'])}): "
+        f"{report['model_step_speedup']:.2f}x (goal >= 2).",
         f"**lerobot_train_over_model_step** (config's num_workers={report['config_num_workers']}, plugin's reads; "
         f"median of {len(report['pairs'])} A B pairs: "
         f"{', '.join(f'{p["ratio"]:.2f}' for p in report['pairs'])}): "
@@ -245,12 +315,15 @@ def markdown(report: dict) -> str:
 
 
 def main() -> None:
+    if sys.argv[1:2] == ["--model-step-worker"]:
+        return _model_step_worker(*sys.argv[2:5])
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     parser.add_argument("--work", type=Path, default=ROOT / "outputs" / "bench_train")
     parser.add_argument("--steps", type=int, default=60, help="lerobot-train steps per measured run")
     parser.add_argument("--full", action="store_true", help="also train the config's 20,000 steps once")
     parser.add_argument("--pairs", type=int, default=3, help="(model step, lerobot-train) pairs of the headline ratio")
+    parser.add_argument("--then", default=FILED_AT, help="the commit whose model step the speed-up is measured against")
     args = parser.parse_args()
     if args.pairs < 1 or args.steps < 20:
         parser.error("--pairs needs >= 1, and --steps >= 20 (the first of lerobot-train's log windows is dropped)")
@@ -270,6 +343,8 @@ def main() -> None:
         "num_workers": workers,
     }
     report["data_path_ms"] = data_path_ms(root)
+    report["model_step_against"] = model_step_against(root, args.work, args.then, args.pairs)
+    report["model_step_speedup"] = report["model_step_against"]["speedup"]
     # The headline ratio, A B A B: the model step in process, then lerobot-train as a user runs it, `pairs`
     # times; each pair's ratio, and their median (one pair alone read 1.16 or 1.77 on this VM, minutes apart).
     pairs = []
