@@ -7,9 +7,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
-
-from lerobot_maseil.optimizers import FusedAdamWConfig
 
 SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
 SEGMENTATION_RULES = ("smoothed", "filtered", "map_drop", "k_segments", "effect")
@@ -360,8 +359,8 @@ class MaseilConfig(PreTrainedConfig):
         if self.optimizer_weight_decay < 0 or self.optimizer_grad_clip_norm < 0:
             raise ValueError("optimizer_weight_decay, optimizer_grad_clip_norm: expected >= 0")
 
-    def get_optimizer_preset(self) -> FusedAdamWConfig:
-        return FusedAdamWConfig(
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
             lr=self.optimizer_lr,
             weight_decay=self.optimizer_weight_decay,
             grad_clip_norm=self.optimizer_grad_clip_norm,
