@@ -15,55 +15,115 @@
 #include <stdint.h>
 #include <stdlib.h>
 
-/* Level 0 of one sequence, stored at each point b: f(b, b) = g(b, b) = y_b = (psi_b, residual_b) in
- * f + b D and g + b D, F = G = 1 + |psi_b|^2 in var_f[b], var_g[b]. */
-static void lattice_level0(const double *psi_s, const double *residual_s, double *f, double *g, double *var_f,
-                           double *var_g, int64_t steps, int64_t n_phi, int64_t n_y)
+/* The lattice kernels hold one sequence's level in a component-major layout: component d of f(a, b) for
+ * every point b of the level is one row f[d * T + b] (g likewise), and F, G are rows of T. The intervals of
+ * one level are independent of each other, so every step of the recursion is a loop over the points b of a
+ * level, contiguous in memory, which vectorises (the loops over the n_phi + n_y components, ~40 long, are
+ * the outer ones). A point-major layout vectorised only the short component loops: 3-4x slower. */
+typedef struct {
+    double *f, *g;         /* (D, T) each */
+    double *var_f, *var_g; /* (T) each */
+} lattice_level_t;
+
+static size_t lattice_level_doubles(int64_t steps, int64_t dim)
 {
-    const int64_t dim = n_phi + n_y;
+    return (size_t)(steps * (2 * dim + 2));
+}
+
+static lattice_level_t lattice_level_at(double *base, int64_t steps, int64_t dim)
+{
+    lattice_level_t level = {base, base + steps * dim, base + 2 * steps * dim, base + 2 * steps * dim + steps};
+    return level;
+}
+
+/* psi_t (n_phi, T): one sequence's psi (T, n_phi) transposed, the rows the recursion reads at a = b - r. */
+static void lattice_transpose_psi(const double *psi_s, double *psi_t, int64_t steps, int64_t n_phi)
+{
+    for (int64_t b = 0; b < steps; ++b)
+        for (int64_t p = 0; p < n_phi; ++p)
+            psi_t[p * steps + b] = psi_s[b * n_phi + p];
+}
+
+/* Level 0 of one sequence: f(b, b) = g(b, b) = y_b = (psi_b, residual_b), F = G = 1 + |psi_b|^2. */
+static void lattice_level0(const double *psi_s, const double *residual_s, lattice_level_t level, int64_t steps,
+                           int64_t n_phi, int64_t n_y)
+{
     for (int64_t b = 0; b < steps; ++b) {
         double var = 1.0;
         for (int64_t p = 0; p < n_phi; ++p) {
-            f[b * dim + p] = g[b * dim + p] = psi_s[b * n_phi + p];
-            var += psi_s[b * n_phi + p] * psi_s[b * n_phi + p];
+            const double x = psi_s[b * n_phi + p];
+            level.f[p * steps + b] = level.g[p * steps + b] = x;
+            var += x * x;
         }
         for (int64_t k = 0; k < n_y; ++k)
-            f[b * dim + n_phi + k] = g[b * dim + n_phi + k] = residual_s[b * n_y + k];
-        var_f[b] = var_g[b] = var;
+            level.f[(n_phi + k) * steps + b] = level.g[(n_phi + k) * steps + b] = residual_s[b * n_y + k];
+        level.var_f[b] = level.var_g[b] = var;
     }
 }
 
-/* One interval of the recursion: f(a, b) into f and g(a, b) into g from f_in = f(a+1, b), g_in = g(a, b-1)
- * and their variances vf_in, vg_in; F(a, b), G(a, b) into *var_f, *var_g. f may be f_in itself (each
- * component is read before it is written). */
-static inline void lattice_interval(const double *f_in, const double *g_in, const double *psi_a, double vf_in,
-                                    double vg_in, double *f, double *g, int64_t n_phi, int64_t dim, double *var_f,
-                                    double *var_g)
+/* Level r from level r - 1 (`below`) at its points b in [r, T), a = b - r (moca.py's _lattice_levels has
+ * the equations): Delta(a, b) = f_psi(a+1, b) . psi_a into delta, the gains Delta / G(a, b-1) and
+ * Delta / F(a+1, b) into gain_f, gain_g, then f(a, b), g(a, b), F, G into `out`. out.f and out.var_f may be
+ * below's (point b reads only point b there); out.g and out.var_g may not (point b reads g(a, b-1) at b-1).
+ * Returns the smallest F or G written. */
+static double lattice_level(lattice_level_t below, lattice_level_t out, const double *psi_t, double *delta,
+                            double *gain_f, double *gain_g, int64_t r, int64_t steps, int64_t n_phi, int64_t dim)
 {
-    double delta = 0.0; /* <f(a+1, b), g(a, b-1)> = f_psi(a+1, b) . psi_a */
-#pragma omp simd reduction(+ : delta)
-    for (int64_t p = 0; p < n_phi; ++p)
-        delta += f_in[p] * psi_a[p];
-    const double gain_f = delta / vg_in, gain_g = delta / vf_in;
+    for (int64_t b = r; b < steps; ++b)
+        delta[b] = 0.0;
+    for (int64_t p = 0; p < n_phi; ++p) {
+        const double *f = below.f + p * steps, *psi_row = psi_t + p * steps; /* psi_a = psi_row[b - r] */
 #pragma omp simd
-    for (int64_t d = 0; d < dim; ++d) {
-        const double f_old = f_in[d], g_old = g_in[d];
-        f[d] = f_old - gain_f * g_old;
-        g[d] = g_old - gain_g * f_old;
+        for (int64_t b = r; b < steps; ++b)
+            delta[b] += f[b] * psi_row[b - r];
     }
-    *var_f = vf_in - gain_f * delta;
-    *var_g = vg_in - gain_g * delta;
+    double min_var = DBL_MAX;
+#pragma omp simd reduction(min : min_var)
+    for (int64_t b = r; b < steps; ++b) {
+        const double vf = below.var_f[b], vg = below.var_g[b - 1], d = delta[b];
+        const double gf = d / vg, gg = d / vf;
+        gain_f[b] = gf;
+        gain_g[b] = gg;
+        out.var_f[b] = vf - gf * d;
+        out.var_g[b] = vg - gg * d;
+        min_var = fmin(min_var, fmin(vf - gf * d, vg - gg * d));
+    }
+    for (int64_t d = 0; d < dim; ++d) {
+        const double *f_in = below.f + d * steps, *g_in = below.g + d * steps; /* g(a, b-1) at b - 1 */
+        double *f = out.f + d * steps, *g = out.g + d * steps;
+#pragma omp simd
+        for (int64_t b = r; b < steps; ++b) {
+            const double f_old = f_in[b], g_old = g_in[b - 1];
+            f[b] = f_old - gain_f[b] * g_old;
+            g[b] = g_old - gain_g[b] * f_old;
+        }
+    }
+    return min_var;
 }
 
-/* The lattice recursion (moca.py's _lattice_levels, whose docstring has the equations), in place over
- * levels: level r's f(a, b) and g(a, b) are stored at their last point b and need level r-1's f at b and g
- * at b - 1, so sweeping b downwards reads every input before it is overwritten.
+/* |f's residual part|^2 of a level at its points b in [r, T) into sq. */
+static void lattice_residual_sq(lattice_level_t level, double *sq, int64_t r, int64_t steps, int64_t n_phi,
+                                int64_t dim)
+{
+    for (int64_t b = r; b < steps; ++b)
+        sq[b] = 0.0;
+    for (int64_t k = n_phi; k < dim; ++k) {
+        const double *f = level.f + k * steps;
+#pragma omp simd
+        for (int64_t b = r; b < steps; ++b)
+            sq[b] += f[b] * f[b];
+    }
+}
+
+/* The lattice recursion over levels, one level in place of the one below (g and G alternate between two
+ * rows, since point b reads the level below's g at b - 1).
  *
  * psi (B, T, n_phi) and residual (B, T, n_y): contiguous float64, the whitened features and residuals.
  * ll (B, T, runs): float64, zero-filled by the caller; ll[s, b, r] is written for r < levels and r <= b.
  * log_norm: -0.5 * sum_k (log 2 pi + log sigma_k^2).
  * *min_var: the smallest conditional variance F or G met (>= 1 in exact arithmetic).
- * Returns 0, or -1 when the state buffer cannot be allocated. */
+ * threads: the OpenMP threads the batch is split over (see maseil_openmp).
+ * Returns 0, or -1 when a thread's buffers cannot be allocated. */
 int maseil_lattice_log_predictive(const double *psi, const double *residual, double *ll, int64_t batch,
                                   int64_t steps, int64_t n_phi, int64_t n_y, int64_t levels, int64_t runs,
                                   double log_norm, double *min_var_out, int threads)
@@ -75,173 +135,242 @@ int maseil_lattice_log_predictive(const double *psi, const double *residual, dou
 
 #pragma omp parallel num_threads(threads) reduction(min : min_var) reduction(| : status)
     {
-        double *fwd = malloc(sizeof(double) * (size_t)(steps * (2 * dim + 2))); /* one state per thread */
-        if (fwd == NULL)
+        /* per thread: a level, the other g and G, psi transposed, 4 rows of scratch */
+        double *work = malloc(sizeof(double) * (lattice_level_doubles(steps, dim) + (size_t)(steps * (dim + 1)) +
+                                                (size_t)(steps * n_phi) + 4 * (size_t)steps));
+        if (work == NULL)
             status = -1;
-        /* every thread meets the worksharing loop, a thread without its buffer skipping its sequences */
+        /* every thread meets the worksharing loop, a thread without its buffers skipping its sequences */
 #pragma omp for schedule(static)
         for (int64_t s = 0; s < batch; ++s) {
-            if (fwd == NULL)
+            if (work == NULL)
                 continue;
-            double *bwd = fwd + steps * dim, *var_fwd = bwd + steps * dim, *var_bwd = var_fwd + steps;
+            lattice_level_t cur = lattice_level_at(work, steps, dim);
+            double *g_other = work + lattice_level_doubles(steps, dim), *var_g_other = g_other + steps * dim;
+            double *psi_t = var_g_other + steps, *delta = psi_t + steps * n_phi;
+            double *gain_f = delta + steps, *gain_g = gain_f + steps, *value = gain_g + steps;
+            lattice_level_t next = {cur.f, g_other, cur.var_f, var_g_other};
             const double *psi_s = psi + s * steps * n_phi, *residual_s = residual + s * steps * n_y;
             double *ll_s = ll + s * steps * runs;
 
-            lattice_level0(psi_s, residual_s, fwd, bwd, var_fwd, var_bwd, steps, n_phi, n_y);
-            for (int64_t b = 0; b < steps; ++b) {
-                double sq = 0.0;
-                for (int64_t k = n_phi; k < dim; ++k)
-                    sq += fwd[b * dim + k] * fwd[b * dim + k];
-                ll_s[b * runs] = log_norm - half_n_y * log(var_fwd[b]) - 0.5 * sq / var_fwd[b];
-            }
-            for (int64_t r = 1; r < levels; ++r) {
-                for (int64_t b = steps - 1; b >= r; --b) {
-                    double *f = fwd + b * dim; /* f(a+1, b), becomes f(a, b); g(a, b-1) gives g(a, b) */
-                    double var_f, var_g;
-                    lattice_interval(f, bwd + (b - 1) * dim, psi_s + (b - r) * n_phi, var_fwd[b], var_bwd[b - 1], f,
-                                     bwd + b * dim, n_phi, dim, &var_f, &var_g);
-                    double sq = 0.0;
-#pragma omp simd reduction(+ : sq)
-                    for (int64_t k = n_phi; k < dim; ++k)
-                        sq += f[k] * f[k];
-                    var_fwd[b] = var_f;
-                    var_bwd[b] = var_g;
-                    min_var = fmin(min_var, fmin(var_f, var_g));
-                    ll_s[b * runs + r] = log_norm - half_n_y * log(var_f) - 0.5 * sq / var_f;
+            lattice_transpose_psi(psi_s, psi_t, steps, n_phi);
+            lattice_level0(psi_s, residual_s, cur, steps, n_phi, n_y);
+            for (int64_t r = 0; r < levels; ++r) {
+                if (r > 0) {
+                    min_var = fmin(min_var, lattice_level(cur, next, psi_t, delta, gain_f, gain_g, r, steps, n_phi, dim));
+                    double *g = cur.g, *var_g = cur.var_g; /* next's g, G become the level below */
+                    cur.g = next.g, cur.var_g = next.var_g;
+                    next.g = g, next.var_g = var_g;
                 }
+                lattice_residual_sq(cur, value, r, steps, n_phi, dim);
+#pragma omp simd
+                for (int64_t b = r; b < steps; ++b)
+                    value[b] = log_norm - half_n_y * log(cur.var_f[b]) - 0.5 * value[b] / cur.var_f[b];
+                for (int64_t b = r; b < steps; ++b)
+                    ll_s[b * runs + r] = value[b];
             }
         }
-        free(fwd);
+        free(work);
     }
     *min_var_out = min_var;
     return status;
 }
 
-/* The adjoint of maseil_lattice_log_predictive: given grad_ll (B, T, runs) (d loss / d ll, entries with
- * r > b or r >= levels ignored), writes grad_psi (B, T, n_phi) and grad_residual (B, T, n_y). The constant
- * log_norm carries no gradient here (the caller adds its share). Per sequence it first re-runs the forward
- * recursion keeping every level (levels x T x (2 D + 2) doubles, ~16 MB at T = 250, R = 100: it stays in L3,
- * where storing the whole batch's levels in the forward would stream ~8x that through memory), then runs
- * the recursion's adjoint from the top level down, as moca.py's _Lattice.backward does:
- *
- *   forward at level r, point b (a = b - r), inputs f_in = f(a+1, b), g_in = g(a, b-1), vf_in, vg_in:
+/* One sequence's adjoint state: the adjoints of f and F at the points that hold them (level r - 1's adjoint
+ * of f(a+1, b) is level r's at b, updated in place); those of g and G go one point down, b - 1, into the
+ * other of two row sets (`*_below`), swapped after each level. */
+typedef struct {
+    double *f, *g, *g_below;        /* (D, T) each */
+    double *var_f, *var_g, *var_g_below; /* (T) each */
+    double *grad_psi_t;             /* d loss / d psi, transposed: (n_phi, T) */
+    double *gain_f, *gain_g, *a_gain_f, *a_gain_g, *a_delta, *scratch; /* rows of T */
+} lattice_adjoint_t;
+
+/* The readout of level r, ll[b, r] = log_norm - n_y/2 log F - |f[n_phi:]|^2 / (2 F), adds to the adjoints of
+ * f's residual part and of F at the points b in [r, T). */
+static void lattice_readout_adjoint(lattice_level_t level, const double *grad_ll_s, lattice_adjoint_t *adj,
+                                    int64_t r, int64_t steps, int64_t n_phi, int64_t dim, int64_t runs,
+                                    double half_n_y)
+{
+    double *sq = adj->scratch, *coef = adj->a_delta;
+    lattice_residual_sq(level, sq, r, steps, n_phi, dim);
+#pragma omp simd
+    for (int64_t b = r; b < steps; ++b) {
+        const double var = level.var_f[b], upstream = grad_ll_s[b * runs + r];
+        adj->var_f[b] += upstream * (-half_n_y + 0.5 * sq[b] / var) / var;
+        coef[b] = -upstream / var;
+    }
+    for (int64_t k = n_phi; k < dim; ++k) {
+        const double *f = level.f + k * steps;
+        double *a_f = adj->f + k * steps;
+#pragma omp simd
+        for (int64_t b = r; b < steps; ++b)
+            a_f[b] += coef[b] * f[b];
+    }
+}
+
+/* The adjoint of level r's intervals (r >= 1) given the level below, at the points b in [r, T), a = b - r:
+ *   forward, inputs f_in = f(a+1, b), g_in = g(a, b-1), vf_in, vg_in:
  *     delta = f_in[:n_phi] . psi_a,  gain_f = delta / vg_in,  gain_g = delta / vf_in
  *     f = f_in - gain_f g_in,  g = g_in - gain_g f_in,  F = vf_in - gain_f delta,  G = vg_in - gain_g delta
- *     ll[b, r] = log_norm - n_y/2 log F - |f[n_phi:]|^2 / (2 F)
- *
- * The adjoints of level r live in one buffer per quantity, at the point b that holds them: level r - 1's
- * adjoint of f(a+1, b) is written over level r's at b, and that of g(a, b-1) one point down, which the
- * upward sweep over b has already read. Returns 0, or -1 when the level buffer cannot be allocated. */
+ * leaves level r - 1's adjoints in adj (f, F in place; g, G in the swapped rows) and adds psi's. */
+static void lattice_interval_adjoint(lattice_level_t below, const double *psi_t, lattice_adjoint_t *adj, int64_t r,
+                                     int64_t steps, int64_t n_phi, int64_t dim)
+{
+    double *delta = adj->scratch, *gain_f = adj->gain_f, *gain_g = adj->gain_g;
+    double *a_gain_f = adj->a_gain_f, *a_gain_g = adj->a_gain_g, *a_delta = adj->a_delta;
+    for (int64_t b = r; b < steps; ++b)
+        delta[b] = 0.0;
+    for (int64_t p = 0; p < n_phi; ++p) {
+        const double *f_in = below.f + p * steps, *psi_row = psi_t + p * steps;
+#pragma omp simd
+        for (int64_t b = r; b < steps; ++b)
+            delta[b] += f_in[b] * psi_row[b - r];
+    }
+#pragma omp simd
+    for (int64_t b = r; b < steps; ++b) {
+        gain_f[b] = delta[b] / below.var_g[b - 1];
+        gain_g[b] = delta[b] / below.var_f[b];
+        a_gain_f[b] = -adj->var_f[b] * delta[b];
+        a_gain_g[b] = -adj->var_g[b] * delta[b];
+    }
+    for (int64_t d = 0; d < dim; ++d) {
+        const double *f_in = below.f + d * steps, *g_in = below.g + d * steps;
+        const double *a_f = adj->f + d * steps, *a_g = adj->g + d * steps;
+#pragma omp simd
+        for (int64_t b = r; b < steps; ++b) {
+            a_gain_f[b] -= a_f[b] * g_in[b - 1];
+            a_gain_g[b] -= a_g[b] * f_in[b];
+        }
+    }
+#pragma omp simd
+    for (int64_t b = r; b < steps; ++b) {
+        const double vf_in = below.var_f[b], vg_in = below.var_g[b - 1];
+        const double a_vf = adj->var_f[b], a_vg = adj->var_g[b];
+        a_delta[b] = a_gain_f[b] / vg_in + a_gain_g[b] / vf_in - a_vf * gain_f[b] - a_vg * gain_g[b];
+        adj->var_g_below[b - 1] = a_vg - a_gain_f[b] * gain_f[b] / vg_in;
+        adj->var_f[b] = a_vf - a_gain_g[b] * gain_g[b] / vf_in;
+    }
+    for (int64_t d = 0; d < dim; ++d) {
+        double *a_f = adj->f + d * steps, *a_g_in = adj->g_below + d * steps; /* g(a, b-1)'s at b - 1 */
+        const double *a_g = adj->g + d * steps;
+#pragma omp simd
+        for (int64_t b = r; b < steps; ++b) {
+            const double af = a_f[b], ag = a_g[b];
+            a_g_in[b - 1] = ag - gain_f[b] * af;
+            a_f[b] = af - gain_g[b] * ag;
+        }
+    }
+    for (int64_t p = 0; p < n_phi; ++p) {
+        double *a_f = adj->f + p * steps, *grad_psi_row = adj->grad_psi_t + p * steps;
+        const double *f_in = below.f + p * steps, *psi_row = psi_t + p * steps;
+#pragma omp simd
+        for (int64_t b = r; b < steps; ++b) {
+            a_f[b] += a_delta[b] * psi_row[b - r];
+            grad_psi_row[b - r] += a_delta[b] * f_in[b];
+        }
+    }
+    /* level r - 1's g and G at T - 1 feed nothing above it */
+    for (int64_t d = 0; d < dim; ++d)
+        adj->g_below[d * steps + steps - 1] = 0.0;
+    adj->var_g_below[steps - 1] = 0.0;
+    double *swap = adj->g; /* the rows below become level r - 1's */
+    adj->g = adj->g_below, adj->g_below = swap;
+    swap = adj->var_g, adj->var_g = adj->var_g_below, adj->var_g_below = swap;
+}
+
+/* Levels per block of the adjoint's recomputation: the forward keeps every LATTICE_BLOCK-th level, and the
+ * adjoint re-runs one block at a time from its first level, so a thread holds ~2 sqrt(R) levels (~3.5 MB at
+ * T = 250, R = 100) instead of R (~17 MB, which two threads streamed through memory: the adjoint took 2.5x
+ * the forward's work in 4x its time). */
+#define LATTICE_BLOCK 10
+
+/* The adjoint of maseil_lattice_log_predictive: given grad_ll (B, T, runs) (d loss / d ll, entries with
+ * r > b or r >= levels ignored), writes grad_psi (B, T, n_phi; added to, the caller zero-fills it) and
+ * grad_residual (B, T, n_y). The constant log_norm carries no gradient here (the caller adds its share).
+ * Per sequence: the forward recursion keeping levels 0, K, 2K, ... (K = LATTICE_BLOCK), then from the top
+ * block down each block's levels recomputed from its first and the recursion's adjoint run through them.
+ * Returns 0, or -1 when a thread's buffers cannot be allocated. */
 int maseil_lattice_backward(const double *psi, const double *residual, const double *grad_ll, double *grad_psi,
                             double *grad_residual, int64_t batch, int64_t steps, int64_t n_phi, int64_t n_y,
                             int64_t levels, int64_t runs, int threads)
 {
-    const int64_t dim = n_phi + n_y, level_size = steps * (2 * dim + 2);
+    const int64_t dim = n_phi + n_y, n_blocks = (levels - 1 + LATTICE_BLOCK - 1) / LATTICE_BLOCK;
+    const size_t level_size = lattice_level_doubles(steps, dim);
     const double half_n_y = 0.5 * (double)n_y;
     int status = 0;
 
 #pragma omp parallel num_threads(threads) reduction(| : status)
     {
-        /* per thread: the levels' states, then the four adjoint buffers (f, g: T x D; F, G: T) */
-        double *work = malloc(sizeof(double) * (size_t)(levels * level_size + steps * (2 * dim + 2)));
+        /* per thread: the kept levels (one per block), a block's levels, the adjoint rows (3 x (D, T) + 3 x T),
+         * psi and its gradient transposed (2 x (n_phi, T)), 6 rows of scratch */
+        const size_t kept = (size_t)(n_blocks > 0 ? n_blocks : 1), held = kept + LATTICE_BLOCK;
+        double *work = malloc(sizeof(double) * (held * level_size + (size_t)(steps * (3 * dim + 3)) +
+                                                2 * (size_t)(steps * n_phi) + 6 * (size_t)steps));
         if (work == NULL)
             status = -1;
-        /* every thread meets the worksharing loop, a thread without its buffer skipping its sequences */
+        /* every thread meets the worksharing loop, a thread without its buffers skipping its sequences */
 #pragma omp for schedule(static)
         for (int64_t s = 0; s < batch; ++s) {
             if (work == NULL)
                 continue;
-            double *adj_f = work + levels * level_size, *adj_g = adj_f + steps * dim;
-            double *adj_vf = adj_g + steps * dim, *adj_vg = adj_vf + steps;
+            double *block = work + kept * level_size, *rows = work + held * level_size;
+            lattice_adjoint_t adj;
+            adj.f = rows, adj.g = adj.f + steps * dim, adj.g_below = adj.g + steps * dim;
+            adj.var_f = adj.g_below + steps * dim, adj.var_g = adj.var_f + steps, adj.var_g_below = adj.var_g + steps;
+            double *psi_t = adj.var_g_below + steps;
+            adj.grad_psi_t = psi_t + steps * n_phi, adj.gain_f = adj.grad_psi_t + steps * n_phi;
+            adj.gain_g = adj.gain_f + steps, adj.a_gain_f = adj.gain_g + steps, adj.a_gain_g = adj.a_gain_f + steps;
+            adj.a_delta = adj.a_gain_g + steps, adj.scratch = adj.a_delta + steps;
             const double *psi_s = psi + s * steps * n_phi, *residual_s = residual + s * steps * n_y;
             const double *grad_ll_s = grad_ll + s * steps * runs;
             double *grad_psi_s = grad_psi + s * steps * n_phi, *grad_residual_s = grad_residual + s * steps * n_y;
 
-            /* Forward, every level kept: level r's f, g at [r][b], F, G after them. */
-            lattice_level0(psi_s, residual_s, work, work + steps * dim, work + 2 * steps * dim,
-                           work + 2 * steps * dim + steps, steps, n_phi, n_y);
-            for (int64_t r = 1; r < levels; ++r) {
-                const double *below = work + (r - 1) * level_size;
-                const double *f_below = below, *g_below = below + steps * dim;
-                const double *vf_below = below + 2 * steps * dim, *vg_below = vf_below + steps;
-                double *level = work + r * level_size;
-                double *f_level = level, *g_level = level + steps * dim;
-                double *vf_level = level + 2 * steps * dim, *vg_level = vf_level + steps;
-                for (int64_t b = r; b < steps; ++b)
-                    lattice_interval(f_below + b * dim, g_below + (b - 1) * dim, psi_s + (b - r) * n_phi, vf_below[b],
-                                     vg_below[b - 1], f_level + b * dim, g_level + b * dim, n_phi, dim, vf_level + b,
-                                     vg_level + b);
+            /* Forward, keeping the first level of every block (block j starts at level j K). The levels in
+             * between alternate between two of the block's slots. */
+            lattice_transpose_psi(psi_s, psi_t, steps, n_phi);
+            lattice_level0(psi_s, residual_s, lattice_level_at(work, steps, dim), steps, n_phi, n_y);
+            for (int64_t j = 1; j < n_blocks; ++j) {
+                lattice_level_t from = lattice_level_at(work + (j - 1) * level_size, steps, dim);
+                for (int64_t r = (j - 1) * LATTICE_BLOCK + 1; r <= j * LATTICE_BLOCK; ++r) {
+                    lattice_level_t to = r == j * LATTICE_BLOCK ? lattice_level_at(work + j * level_size, steps, dim)
+                                                                 : lattice_level_at(block + (r % 2) * level_size, steps, dim);
+                    lattice_level(from, to, psi_t, adj.scratch, adj.gain_f, adj.gain_g, r, steps, n_phi, dim);
+                    from = to;
+                }
             }
 
-            /* Adjoint, top level down. The readout of level r adds to f's residual part and to F. */
-            for (int64_t i = 0; i < steps * (2 * dim + 2); ++i)
-                adj_f[i] = 0.0;
-            for (int64_t r = levels - 1; r >= 0; --r) {
-                const double *level = work + r * level_size;
-                const double *f_level = level, *vf_level = level + 2 * steps * dim;
-                for (int64_t b = r; b < steps; ++b) {
-                    const double *f = f_level + b * dim;
-                    double sq = 0.0;
-                    for (int64_t k = n_phi; k < dim; ++k)
-                        sq += f[k] * f[k];
-                    const double var = vf_level[b], upstream = grad_ll_s[b * runs + r];
-                    const double adj_sq = -0.5 * upstream / var;
-                    adj_vf[b] += upstream * (-half_n_y + 0.5 * sq / var) / var;
-                    double *a_f = adj_f + b * dim;
-                    for (int64_t k = n_phi; k < dim; ++k)
-                        a_f[k] += 2.0 * adj_sq * f[k];
+            /* Adjoint, top block down: block j's levels j K + 1 .. min(j K + K, levels - 1) recomputed from its
+             * kept level j K (slot i holds level j K + 1 + i), then the adjoint of those levels, top down. */
+            for (int64_t i = 0; i < steps * (3 * dim + 3); ++i) /* every adjoint row */
+                adj.f[i] = 0.0;
+            for (int64_t i = 0; i < steps * n_phi; ++i)
+                adj.grad_psi_t[i] = 0.0;
+            for (int64_t j = n_blocks - 1; j >= 0; --j) {
+                const int64_t lo = j * LATTICE_BLOCK, hi = lo + LATTICE_BLOCK < levels - 1 ? lo + LATTICE_BLOCK : levels - 1;
+                for (int64_t r = lo + 1; r <= hi; ++r)
+                    lattice_level(r == lo + 1 ? lattice_level_at(work + j * level_size, steps, dim)
+                                              : lattice_level_at(block + (r - lo - 2) * level_size, steps, dim),
+                                  lattice_level_at(block + (r - lo - 1) * level_size, steps, dim), psi_t,
+                                  adj.scratch, adj.gain_f, adj.gain_g, r, steps, n_phi, dim);
+                for (int64_t r = hi; r > lo; --r) {
+                    const lattice_level_t level = lattice_level_at(block + (r - lo - 1) * level_size, steps, dim);
+                    const lattice_level_t below = r == lo + 1 ? lattice_level_at(work + j * level_size, steps, dim)
+                                                              : lattice_level_at(block + (r - lo - 2) * level_size, steps, dim);
+                    lattice_readout_adjoint(level, grad_ll_s, &adj, r, steps, n_phi, dim, runs, half_n_y);
+                    lattice_interval_adjoint(below, psi_t, &adj, r, steps, n_phi, dim);
                 }
-                if (r == 0)
-                    break;
-                const double *below = work + (r - 1) * level_size;
-                const double *f_below = below, *g_below = below + steps * dim;
-                const double *vf_below = below + 2 * steps * dim, *vg_below = vf_below + steps;
-                for (int64_t b = r; b < steps; ++b) {
-                    const double *f_in = f_below + b * dim, *g_in = g_below + (b - 1) * dim;
-                    const double *psi_a = psi_s + (b - r) * n_phi;
-                    double *a_f = adj_f + b * dim, *a_g = adj_g + b * dim, *a_g_in = adj_g + (b - 1) * dim;
-                    double delta = 0.0;
-#pragma omp simd reduction(+ : delta)
-                    for (int64_t p = 0; p < n_phi; ++p)
-                        delta += f_in[p] * psi_a[p];
-                    const double vf_in = vf_below[b], vg_in = vg_below[b - 1];
-                    const double gain_f = delta / vg_in, gain_g = delta / vf_in;
-                    const double a_vf = adj_vf[b], a_vg = adj_vg[b];
-                    double a_gain_f = -a_vf * delta, a_gain_g = -a_vg * delta;
-#pragma omp simd reduction(+ : a_gain_f, a_gain_g)
-                    for (int64_t d = 0; d < dim; ++d) {
-                        a_gain_f -= a_f[d] * g_in[d];
-                        a_gain_g -= a_g[d] * f_in[d];
-                    }
-                    const double a_delta = a_gain_f / vg_in + a_gain_g / vf_in - a_vf * gain_f - a_vg * gain_g;
-                    /* level r - 1's adjoints: g(a, b-1) one point down (read at b - 1 already), f(a+1, b) in place */
-#pragma omp simd
-                    for (int64_t d = 0; d < dim; ++d) {
-                        const double af = a_f[d], ag = a_g[d];
-                        a_g_in[d] = ag - gain_f * af;
-                        a_f[d] = af - gain_g * ag;
-                    }
-#pragma omp simd
-                    for (int64_t p = 0; p < n_phi; ++p) {
-                        a_f[p] += a_delta * psi_a[p];
-                        grad_psi_s[(b - r) * n_phi + p] += a_delta * f_in[p];
-                    }
-                    adj_vg[b - 1] = a_vg - a_gain_f * gain_f / vg_in;
-                    adj_vf[b] = a_vf - a_gain_g * gain_g / vf_in;
-                }
-                /* level r - 1's g at T - 1 and f, F at r - 1 feed nothing above it; g, G at T - 1 get no adjoint */
-                for (int64_t d = 0; d < dim; ++d)
-                    adj_g[(steps - 1) * dim + d] = 0.0;
-                adj_vg[steps - 1] = 0.0;
             }
+            lattice_readout_adjoint(lattice_level_at(work, steps, dim), grad_ll_s, &adj, 0, steps, n_phi, dim, runs,
+                                    half_n_y);
             /* Level 0: f = g = (psi_b, residual_b), F = G = 1 + |psi_b|^2. */
             for (int64_t b = 0; b < steps; ++b) {
-                const double *a_f = adj_f + b * dim, *a_g = adj_g + b * dim;
-                const double a_var = adj_vf[b] + adj_vg[b];
+                const double a_var = adj.var_f[b] + adj.var_g[b];
                 for (int64_t p = 0; p < n_phi; ++p)
-                    grad_psi_s[b * n_phi + p] += a_f[p] + a_g[p] + 2.0 * psi_s[b * n_phi + p] * a_var;
+                    grad_psi_s[b * n_phi + p] += adj.grad_psi_t[p * steps + b] + adj.f[p * steps + b] +
+                                                 adj.g[p * steps + b] + 2.0 * psi_s[b * n_phi + p] * a_var;
                 for (int64_t k = 0; k < n_y; ++k)
-                    grad_residual_s[b * n_y + k] = a_f[n_phi + k] + a_g[n_phi + k];
+                    grad_residual_s[b * n_y + k] = adj.f[(n_phi + k) * steps + b] + adj.g[(n_phi + k) * steps + b];
             }
         }
         free(work);

@@ -1,5 +1,6 @@
 """The compiled MOCA inference kernels against the torch forms they implement (moca.py is the specification)."""
 
+import contextlib
 import logging
 import os
 import sys
@@ -107,21 +108,29 @@ def test_float32_in_float32_out_with_float64_accuracy():
         assert torch.allclose(got[name].double(), want[name], rtol=1e-6, atol=1e-5), name
 
 
-def test_splitting_the_batch_over_threads_changes_no_bit():
-    prior = random_prior(3, 2, seed=9)
-    g = torch.Generator().manual_seed(9)
-    phi, y = (
-        torch.randn(7, 25, 3, generator=g, dtype=torch.float64),
-        torch.randn(7, 25, 2, generator=g, dtype=torch.float64),
-    )
+@contextlib.contextmanager
+def _torch_threads(n: int):
     threads = torch.get_num_threads()
-    results = []
+    torch.set_num_threads(n)
     try:
-        for n in (1, 3):
-            torch.set_num_threads(n)
-            results.append(_outputs(*_inference(prior, phi, y, 10, -2.0, None)))
+        yield
     finally:
         torch.set_num_threads(threads)
+
+
+def _sequences(batch: int, steps: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """phi (batch, steps, 3) and y (batch, steps, 2), float64, for random_prior(3, 2)."""
+    g = torch.Generator().manual_seed(seed)
+    return tuple(torch.randn(batch, steps, n, generator=g, dtype=torch.float64) for n in (3, 2))
+
+
+def test_splitting_the_batch_over_threads_changes_no_bit():
+    prior = random_prior(3, 2, seed=9)
+    phi, y = _sequences(7, 25, seed=9)
+    results = []
+    for n in (1, 3):
+        with _torch_threads(n):
+            results.append(_outputs(*_inference(prior, phi, y, 10, -2.0, None)))
     for name in results[0]:
         assert torch.equal(results[0][name], results[1][name]), name
 
@@ -258,22 +267,14 @@ def test_without_a_compiler_inference_runs_in_torch_with_a_warning(fresh_build, 
 
 def test_a_toolchain_without_openmp_builds_serial_kernels_split_over_python_threads(fresh_build, monkeypatch):
     prior = random_prior(3, 2, seed=4)
-    g = torch.Generator().manual_seed(4)
-    phi, y = (
-        torch.randn(5, 20, 3, generator=g, dtype=torch.float64),
-        torch.randn(5, 20, 2, generator=g, dtype=torch.float64),
-    )
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
+    phi, y = _sequences(5, 20, seed=4)
+    with _torch_threads(2):
         assert _native._loaded().maseil_openmp() == 1  # gcc here: the kernels split the batch themselves
         want = _outputs(*_inference(prior, phi, y, 8, -2.0, None))
         monkeypatch.setattr(_native, "_OPENMP_FLAGS", ("-fno-such-openmp-flag",))  # the OpenMP build fails
         _native._library.cache_clear()
         assert _native._loaded().maseil_openmp() == 0
         got = _outputs(*_inference(prior, phi, y, 8, -2.0, None))
-    finally:
-        torch.set_num_threads(threads)
     for name in want:
         assert torch.equal(got[name], want[name]), name
 
