@@ -1,10 +1,7 @@
-"""Segmentation as a dataset preprocessing stage: a trained MASEIL E-step cuts every episode into skills.
+"""Segmentation as a dataset preprocessing stage: a trained MASEIL E-step cuts every episode into skills (the
+library under `lerobot-maseil-segment`, lerobot_maseil.tools.segment).
 
-    lerobot-maseil-segment --policy.path=CKPT/pretrained_model --dataset.root=IN --output_dir=OUT
-        [--dataset.repo_id=ID] [--rule smoothed|filtered|map_drop|k_segments] [--threshold P] [--min-segment-length L]
-        [--zeta Z] [--k K] [--episodes 0 3 7] [--plots N] [--batch-size B] [--overwrite]
-
-Reads the LeRobotDataset at IN (never modified) and writes a NEW LeRobotDataset at OUT with all of IN's
+`segment_dataset` reads the LeRobotDataset at IN (never modified) and writes a NEW LeRobotDataset at OUT with all of IN's
 columns plus, per frame:
 
     segment_index     int64    index of the frame's segment within its episode (0 at the first frame)
@@ -33,7 +30,6 @@ every completion.
 
 from __future__ import annotations
 
-import argparse
 import shutil
 import time
 from collections.abc import Sequence
@@ -47,7 +43,6 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from tqdm import tqdm
 
 from lerobot_maseil.bayes import segmentation
-from lerobot_maseil.command_line import run_command
 from lerobot_maseil.dataset_checks import check_features, check_finite, policy_columns
 from lerobot_maseil.ground_truth import (
     DEFAULT_END_MARGIN,
@@ -60,7 +55,6 @@ from lerobot_maseil.io_utils import claim_output_dir, replaced_directory, scratc
 from lerobot_maseil.plotting import plot_run_length_belief
 from lerobot_maseil.policy import estep
 from lerobot_maseil.policy.checkpoint import load_checkpoint
-from lerobot_maseil.policy.configuration_maseil import SEGMENTATION_RULES
 from lerobot_maseil.policy.observations import environment_state
 
 SEGMENT_INDEX = "segment_index"
@@ -425,70 +419,3 @@ def segment_dataset(
         shutil.rmtree(subset_tmp, ignore_errors=True)
     plot_paths = [out / p.relative_to(tmp) for p in plot_paths]
     return SegmentDatasetResult(out, output_repo_id, summary, plot_paths)
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(
-        prog="lerobot-maseil-segment", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--policy.path", dest="policy_path", required=True, type=Path, help="pretrained_model dir")
-    parser.add_argument("--dataset.root", dest="dataset_root", required=True, type=Path)
-    parser.add_argument("--dataset.repo_id", dest="repo_id", default=None, help="default: local/<root name>")
-    parser.add_argument("--output_dir", "--output-dir", dest="output_dir", required=True, type=Path)
-    parser.add_argument("--output_repo_id", dest="output_repo_id", default=None, help="default: <repo_id>_segmented")
-    parser.add_argument(
-        "--rule", choices=SEGMENTATION_RULES, default=None, help="default: the checkpoint's segmentation_rule"
-    )
-    parser.add_argument("--threshold", type=float, default=None, help="smoothed / filtered rule: changepoint_threshold")
-    parser.add_argument("--min-segment-length", type=int, default=None)
-    parser.add_argument("--zeta", type=int, default=None, help="map_drop rule: map_drop_zeta")
-    parser.add_argument("--k", dest="k_segments", type=int, default=None, help="k_segments rule: segments per episode")
-    parser.add_argument("--episodes", type=int, nargs="+", default=None, help="source episode indices (default: all)")
-    parser.add_argument("--plots", type=int, default=0, help="plot the first N episodes")
-    parser.add_argument("--batch-size", type=int, default=8, help="episodes per E-step batch")
-    parser.add_argument("--tolerance", type=int, default=DEFAULT_TOLERANCE, help="boundary match window, steps")
-    parser.add_argument(
-        "--end-margin",
-        type=int,
-        default=DEFAULT_END_MARGIN,
-        help="drop the last true boundary when fewer frames follow it",
-    )
-    parser.add_argument("--device", default=None, help="default: the checkpoint's device")
-    parser.add_argument("--overwrite", action="store_true")
-    args = parser.parse_args(argv)
-    result = segment_dataset(
-        args.policy_path,
-        args.dataset_root,
-        args.output_dir,
-        repo_id=args.repo_id,
-        output_repo_id=args.output_repo_id,
-        rule=args.rule,
-        threshold=args.threshold,
-        min_segment_length=args.min_segment_length,
-        zeta=args.zeta,
-        k_segments=args.k_segments,
-        episodes=args.episodes,
-        plots=args.plots,
-        batch_size=args.batch_size,
-        tolerance=args.tolerance,
-        end_margin=args.end_margin,
-        overwrite=args.overwrite,
-        device=args.device,
-    )
-    summary = result.summary
-    line = f"wrote {result.output_dir} ({summary['n_episodes']} episodes, rule {summary['segmentation']['rule']}"
-    if summary["ground_truth"]:
-        s = summary["boundary_score"]
-        line += f", boundary P/R/F1 (+-{summary['tolerance']}) {s['precision']:.3f}/{s['recall']:.3f}/{s['f1']:.3f}"
-    if "skill_subtask_nmi" in summary:
-        line += f", skill-subtask NMI {summary['skill_subtask_nmi']:.3f}"
-    print(line + f", {summary['seconds_per_episode']:.3f} s per episode)")
-
-
-def cli() -> None:
-    """The console script: `main` with one-line errors (lerobot_maseil.command_line)."""
-    run_command(main, "lerobot-maseil-segment")
-
-
-if __name__ == "__main__":
-    cli()

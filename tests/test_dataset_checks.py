@@ -54,7 +54,7 @@ def bad_dataset(tmp_path_factory):
 
 
 def test_adapt_and_segment_name_the_bad_frame_before_any_work(bad_dataset, tmp_path):
-    from lerobot_maseil.policy.adapt_command import adapt_checkpoint
+    from lerobot_maseil.policy.adapt_checkpoint import adapt_checkpoint
     from lerobot_maseil.segment_dataset import segment_dataset
 
     root, checkpoint = bad_dataset

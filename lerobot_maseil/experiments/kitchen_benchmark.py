@@ -438,7 +438,7 @@ def normalised_demos(preprocessor, dataset_root: str) -> list[dict]:
     """Episodes of a dataset as dicts of normalised (T, d) tensors (state, environment state, action)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
-    from lerobot_maseil.policy.adapt_command import read_episodes
+    from lerobot_maseil.policy.adapt_checkpoint import read_episodes
 
     total = LeRobotDatasetMetadata(f"local/{Path(dataset_root).name}", root=dataset_root).total_episodes
     episodes = list(range(total))

@@ -368,7 +368,7 @@ def stage_latency(s: ProtocolSettings, root: Path, data: dict, adapted: dict, n_
     def compute(stage: Path) -> dict:
         import torch
 
-        from lerobot_maseil.policy.adapt_command import read_episodes
+        from lerobot_maseil.policy.adapt_checkpoint import read_episodes
         from lerobot_maseil.policy.checkpoint import load_checkpoint
 
         torch.set_num_threads(s.threads)

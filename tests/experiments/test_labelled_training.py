@@ -17,7 +17,7 @@ from lerobot_maseil.bayes import alpaca, pcoc
 from lerobot_maseil.experiments.labelled_training import LabelWindows, labelled_loss
 from lerobot_maseil.kitchen.dataset import write_kitchen_dataset
 from lerobot_maseil.kitchen.tasks import SUBTASKS, KitchenEpisode
-from lerobot_maseil.policy.adapt_command import adapt_checkpoint
+from lerobot_maseil.policy.adapt_checkpoint import adapt_checkpoint
 from tests.policy.test_adapt import DA, DE, DS, make_policy
 
 

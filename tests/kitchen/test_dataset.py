@@ -7,7 +7,6 @@ import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from lerobot_maseil.kitchen.convert import main as convert_main
 from lerobot_maseil.kitchen.dataset import (
     SUBTASK_BOUNDARY,
     SUBTASK_INDEX,
@@ -18,6 +17,7 @@ from lerobot_maseil.kitchen.dataset import (
     write_kitchen_dataset,
 )
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, SUBTASKS, KitchenEpisode, goal_vector, subtask_labels
+from lerobot_maseil.tools.kitchen_convert import main as convert_main
 
 
 def expected_labels(done_steps: np.ndarray, order, T: int) -> tuple[np.ndarray, np.ndarray]:

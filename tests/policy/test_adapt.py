@@ -14,7 +14,8 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import alpaca, moca
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, SkillPlan, adapt
-from lerobot_maseil.policy.adapt_command import adapt_checkpoint, main
+from lerobot_maseil.policy.adapt_checkpoint import adapt_checkpoint
+from lerobot_maseil.tools.adapt import main
 from tests.checkpoints import tiny_checkpoint
 
 DS, DE, DA, N_OBJ = 9, 51, 9, 21

@@ -9,7 +9,7 @@ import torch
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
-from lerobot_maseil.policy.adapt_command import read_episodes
+from lerobot_maseil.policy.adapt_checkpoint import read_episodes
 from lerobot_maseil.policy.adaptation import adapt
 from lerobot_maseil.policy.checkpoint import load_checkpoint
 from tests.cli import BIN, TINY_POLICY, convert_tiny_kitchen

@@ -18,7 +18,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.policy import MaseilPolicy, SkillPlan, adapt
-from lerobot_maseil.policy.adapt_command import adapt_checkpoint
+from lerobot_maseil.policy.adapt_checkpoint import adapt_checkpoint
 from tests.policy.test_adapt import DE, DS, kitchen_like, make_demo, make_policy  # noqa: F401  (fixture)
 
 BIN = Path(sys.executable).parent
