@@ -4,8 +4,9 @@ Nothing here imports lerobot; see ../shared/design/maths.md for the equations ea
 """
 
 from .alpaca import AlpacaPrior, Prior, SegmentStats, Stats, log_evidence, score_heads, segment_log_evidence
-from .moca import FilterOutput, Moca, SmootherOutput, run_length_filter, run_length_log_predictive, run_length_smoother
+from .moca import FilterOutput, Moca, SmootherOutput, run_length_filter, run_length_smoother
 from .pcoc import PcocPrior, PcocStats
+from .run_length_predictive import run_length_log_predictive
 from .segmentation import (
     BoundaryScore,
     boundary_score,

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ._validate import check_prefix_mask, check_tensor
-from .moca import time_to_window
+from .run_length_predictive import time_to_window
 
 
 def _lengths(mask: Tensor | None, batch: int, steps: int, device) -> Tensor:

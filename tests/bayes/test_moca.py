@@ -5,7 +5,7 @@ import torch
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from lerobot_maseil.bayes import moca
+from lerobot_maseil.bayes import moca, run_length_predictive
 
 from .brute_force import log_evidence_and_marginals
 from .conftest import kernels_context, random_prior
@@ -227,7 +227,7 @@ def test_float32_lattice_error_stays_within_its_stated_precision(scale):
         want = moca.run_length_log_predictive(prior.double(), phi.double(), y.double(), 30, method="recursive")
         prior_var = float((1 + (phi @ prior.cov_cholesky).square().sum(-1)).max())
     error = float((got.double() - want).abs().max())
-    if prior_var > moca._LATTICE_FLOAT32_MAX_PRIOR_VAR:  # scale 9: past the limit, computed in float64
+    if prior_var > run_length_predictive._LATTICE_FLOAT32_MAX_PRIOR_VAR:  # scale 9: past the limit, computed in float64
         assert error < 1e-4
     else:
         assert error < 5e-5 * prior_var
