@@ -65,9 +65,11 @@ from lerobot_maseil.experiments.stages import (
     run_adapt,
     run_lerobot_train,
     run_segment,
+    settings_record,
     stage_result,
+    write_report_files,
 )
-from lerobot_maseil.io_utils import replaced_file, write_json_atomic, write_text_atomic
+from lerobot_maseil.io_utils import replaced_file, write_text_atomic
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
 from lerobot_maseil.plotting import save_figure
 
@@ -729,10 +731,9 @@ def aggregate(results: dict, b: BenchmarkSettings) -> dict:
 def write_report(b: BenchmarkSettings, data: dict, results: dict, segmentation: dict, wall_s: float) -> dict:
     table = aggregate(results, b)
     cells = {f"{source}/{target}/{system.name}/seed{seed}": r for (source, target, system, seed), r in results.items()}
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(b).items()}
     systems = {name: asdict(b.system(name)) for name in b.systems}
     report = {
-        "settings": settings,
+        "settings": settings_record(b),
         "systems": systems,
         "scores": table,
         "segmentation": segmentation,
@@ -744,11 +745,10 @@ def write_report(b: BenchmarkSettings, data: dict, results: dict, segmentation: 
     report = relative_paths(report, b.out)
     b.results_dir.mkdir(parents=True, exist_ok=True)
     name = report_name(b)
-    write_json_atomic(b.results_dir / f"{name}.json", report)
     plots = copy_run_length_plots(b, segmentation, name)
     plot_scores(b.results_dir / f"{name}_scores.png", b, table)
     text = markdown(b, report, plots)
-    write_text_atomic(b.results_dir / f"{name}.md", text)
+    write_report_files(b.results_dir / name, report, text)
     if not b.quick and b.results_dir == BenchmarkSettings().results_dir:
         update_readme(REPO / "README.md", text)
     return report

@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +39,9 @@ from lerobot_maseil.experiments.stages import (
     run_lerobot_train,
     run_segment,
     run_stage,
+    settings_record,
+    write_report_files,
 )
-from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.kinematics import STATE_FEATURES, check_state_features
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, resolve_task_order
 from lerobot_maseil.plotting import save_figure
@@ -423,10 +424,8 @@ def run_target(s: ProtocolSettings, target: str) -> dict:
 
 # --- report ---------------------------------------------------------------------------------------------------
 def write_report(s: ProtocolSettings, results: dict[str, dict]) -> dict:
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()}
-    report = relative_paths({"settings": settings, "targets": results}, s.out)
-    write_json_atomic(s.out / "report.json", report)
-    write_text_atomic(s.out / "report.md", markdown_report(s, report["targets"]))
+    report = relative_paths({"settings": settings_record(s), "targets": results}, s.out)
+    write_report_files(s.out / "report", report, markdown_report(s, report["targets"]))
     plot_scores(s.out / "scores.png", s, results)
     return report
 

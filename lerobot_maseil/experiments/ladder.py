@@ -61,7 +61,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -83,8 +83,9 @@ from lerobot_maseil.experiments.stages import (
     run_cli,
     run_lerobot_train,
     run_stage,
+    settings_record,
+    write_report_files,
 )
-from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.kinematics import STATE_FEATURES
 from lerobot_maseil.kitchen.tasks import resolve_task_order
 
@@ -553,11 +554,9 @@ def finished_cells(ladder: LadderSettings) -> dict:
 
 def write_report(ladder: LadderSettings) -> dict:
     table = collect(ladder, finished_cells(ladder))
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(ladder).items()}
-    report = relative_paths({"settings": settings, "command": command_line(ladder), "table": table}, ladder.out)
-    ladder.results.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(ladder.results.with_suffix(".json"), report)
-    write_text_atomic(ladder.results.with_suffix(".md"), markdown(ladder, table))
+    record = {"settings": settings_record(ladder), "command": command_line(ladder), "table": table}
+    report = relative_paths(record, ladder.out)
+    write_report_files(ladder.results, report, markdown(ladder, table))
     return report
 
 

@@ -41,8 +41,9 @@ from lerobot_maseil.experiments.stages import (
     run_lerobot_train,
     run_segment,
     run_stage,
+    settings_record,
+    write_report_files,
 )
-from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.pusht.dataset import EPISODE_LENGTH, OBS_TYPE, make_pusht_env, record, rollout
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "train_maseil_pusht.json"
@@ -343,11 +344,13 @@ def markdown(s: PushtSettings, table: dict) -> str:
 
 def write_report(s: PushtSettings, runs: dict[int, dict]) -> dict:
     table = summarise(s, runs)
-    settings = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()}
-    report = {"settings": settings, "command": command_line(s), "table": table, "runs": relative_paths(runs, s.out)}
-    s.results.parent.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(s.results.with_suffix(".json"), report)
-    write_text_atomic(s.results.with_suffix(".md"), markdown(s, table))
+    report = {
+        "settings": settings_record(s),
+        "command": command_line(s),
+        "table": table,
+        "runs": relative_paths(runs, s.out),
+    }
+    write_report_files(s.results, report, markdown(s, table))
     return report
 
 

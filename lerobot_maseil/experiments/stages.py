@@ -20,10 +20,11 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from lerobot_maseil.io_utils import write_json_atomic
+from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 
 BIN = Path(sys.executable).parent  # console scripts of this environment (lerobot-train, lerobot-eval, ...)
 RESULT = "result.json"  # what a finished stage leaves in its directory
@@ -83,6 +84,19 @@ def relative_paths(value, root: Path):
             if value.startswith(base):
                 return value[len(base) :]
     return value
+
+
+def settings_record(settings) -> dict:
+    """An experiment's settings dataclass as its report records it: every field, paths as strings."""
+    return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(settings).items()}
+
+
+def write_report_files(stem: Path, report: dict, text: str) -> None:
+    """An experiment's report: `report` as stem.json and its markdown `text` as stem.md, each written atomically
+    (the folder made if missing)."""
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(stem.with_suffix(".json"), report)
+    write_text_atomic(stem.with_suffix(".md"), text)
 
 
 def run_adapt(
