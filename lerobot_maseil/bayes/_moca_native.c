@@ -115,6 +115,16 @@ static void lattice_residual_sq(lattice_level_t level, double *sq, int64_t r, in
     }
 }
 
+/* One OpenMP thread's buffer of n doubles. A failed allocation sets *status (the parallel region's reduction
+ * variable) to -1; the thread must still meet the worksharing loop, skipping its sequences. */
+static double *thread_buffer(size_t n, int *status)
+{
+    double *buffer = malloc(sizeof(double) * n);
+    if (buffer == NULL)
+        *status = -1;
+    return buffer;
+}
+
 /* The lattice recursion over levels, one level in place of the one below (g and G alternate between two
  * rows, since point b reads the level below's g at b - 1).
  *
@@ -136,11 +146,9 @@ int maseil_lattice_log_predictive(const double *psi, const double *residual, dou
 #pragma omp parallel num_threads(threads) reduction(min : min_var) reduction(| : status)
     {
         /* per thread: a level, the other g and G, psi transposed, 4 rows of scratch */
-        double *work = malloc(sizeof(double) * (lattice_level_doubles(steps, dim) + (size_t)(steps * (dim + 1)) +
-                                                (size_t)(steps * n_phi) + 4 * (size_t)steps));
-        if (work == NULL)
-            status = -1;
-        /* every thread meets the worksharing loop, a thread without its buffers skipping its sequences */
+        double *work = thread_buffer(lattice_level_doubles(steps, dim) + (size_t)(steps * (dim + 1)) +
+                                         (size_t)(steps * n_phi) + 4 * (size_t)steps,
+                                     &status);
 #pragma omp for schedule(static)
         for (int64_t s = 0; s < batch; ++s) {
             if (work == NULL)
@@ -305,11 +313,9 @@ int maseil_lattice_backward(const double *psi, const double *residual, const dou
         /* per thread: the kept levels (one per block), a block's levels, the adjoint rows (3 x (D, T) + 3 x T),
          * psi and its gradient transposed (2 x (n_phi, T)), 6 rows of scratch */
         const size_t kept = (size_t)(n_blocks > 0 ? n_blocks : 1), held = kept + LATTICE_BLOCK;
-        double *work = malloc(sizeof(double) * (held * level_size + (size_t)(steps * (3 * dim + 3)) +
-                                                2 * (size_t)(steps * n_phi) + 6 * (size_t)steps));
-        if (work == NULL)
-            status = -1;
-        /* every thread meets the worksharing loop, a thread without its buffers skipping its sequences */
+        double *work = thread_buffer(held * level_size + (size_t)(steps * (3 * dim + 3)) +
+                                         2 * (size_t)(steps * n_phi) + 6 * (size_t)steps,
+                                     &status);
 #pragma omp for schedule(static)
         for (int64_t s = 0; s < batch; ++s) {
             if (work == NULL)

@@ -130,8 +130,9 @@ def _library() -> ctypes.CDLL | None:
         return None
     lattice = lib.maseil_lattice_log_predictive
     lattice.restype = ctypes.c_int
-    lattice.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 6 + [ctypes.c_double, ctypes.POINTER(ctypes.c_double)]
-    lattice.argtypes += [ctypes.c_int]
+    lattice.argtypes = (
+        [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 6 + [ctypes.c_double, ctypes.POINTER(ctypes.c_double), ctypes.c_int]
+    )
     lattice_adjoint = lib.maseil_lattice_backward
     lattice_adjoint.restype = ctypes.c_int
     lattice_adjoint.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_int64] * 6 + [ctypes.c_int]
