@@ -248,13 +248,7 @@ def log_evidence(prior: Prior, seg: SegmentStats) -> Tensor:
     To score every head of a multi-head prior (N, ...) on segments (S, ...), pass segment stats
     unsqueezed to (S, 1, ...): the result is (S, N).
     """
-    n_phi, n_y = _check_prior(prior)
-    check_tensor("seg.gram", seg.gram, shape=(n_phi, n_phi))
-    check_tensor("seg.cross", seg.cross, shape=(n_phi, n_y))
-    # In float64 (one small Cholesky per segment and head: cheap next to the E-step), returned in the
-    # prior's dtype; gradients flow through the casts.
-    out_dtype = prior.mean.dtype
-    prior, seg = prior.double(), _double(seg)
+    prior, seg, out_dtype = _checked_double(prior, seg)
     chol = prior.cov_cholesky  # C, (..., n_phi, n_phi)
     gram_k0 = seg.gram @ prior.mean  # Phi^T Phi K0, (..., n_phi, n_y)
     whitened_gram = chol.transpose(-1, -2) @ seg.gram @ chol  # C^T Phi^T Phi C, (..., n_phi, n_phi)
@@ -262,8 +256,15 @@ def log_evidence(prior: Prior, seg: SegmentStats) -> Tensor:
     return _evidence(prior, seg, gram_k0, whitened_gram, whitened_cross).to(out_dtype)
 
 
-def _double(seg: SegmentStats) -> SegmentStats:
-    return SegmentStats(*(x.double() for x in (seg.gram, seg.cross, seg.y_sq, seg.count)))
+def _checked_double(prior: Prior, seg: SegmentStats) -> tuple[Prior, SegmentStats, torch.dtype]:
+    """The prior and segment statistics checked and in float64 (one small Cholesky per segment and head: cheap
+    next to the E-step), with the prior's dtype, which the evidence is returned in; gradients flow through the
+    casts."""
+    n_phi, n_y = _check_prior(prior)
+    check_tensor("seg.gram", seg.gram, shape=(n_phi, n_phi))
+    check_tensor("seg.cross", seg.cross, shape=(n_phi, n_y))
+    seg64 = SegmentStats(*(x.double() for x in (seg.gram, seg.cross, seg.y_sq, seg.count)))
+    return prior.double(), seg64, prior.mean.dtype
 
 
 def _evidence(
@@ -321,11 +322,7 @@ def score_heads(prior: Prior, seg: SegmentStats) -> Tensor:
         raise ValueError(f"prior.mean: expected a multi-head prior (N, n_phi, n_y), got {tuple(prior.mean.shape)}")
     if seg.gram.ndim != 3:
         raise ValueError(f"seg.gram: expected a batch of segments (S, n_phi, n_phi), got {tuple(seg.gram.shape)}")
-    n_phi, n_y = _check_prior(prior)
-    check_tensor("seg.gram", seg.gram, shape=(n_phi, n_phi))
-    check_tensor("seg.cross", seg.cross, shape=(n_phi, n_y))
-    out_dtype = prior.mean.dtype
-    prior, seg = prior.double(), _double(seg)
+    prior, seg, out_dtype = _checked_double(prior, seg)
     chol = prior.cov_cholesky  # C, (N, n_phi, n_phi), or (n_phi, n_phi) shared by the heads
     gram_k0 = torch.einsum("sij,njk->snik", seg.gram, prior.mean)  # Phi^T Phi K0, (S, N, n_phi, n_y)
     cross_error = seg.cross[:, None] - gram_k0  # Phi^T E, (S, N, n_phi, n_y)
