@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -75,6 +75,9 @@ class ProtocolSettings:
     # Data.
     demos_path: Path | None = None  # human demos (default: ../shared/data/kitchen_demos or MASEIL_KITCHEN_DEMOS)
     play_orders: int = 40  # scripted: random feasible orders (target excluded), one rollout each
+    # One training run shared by every target, on data that excludes all of them (the issue's "pre-train once";
+    # a third of the training compute for three targets), instead of one run per target without that target.
+    train_once: bool = False
     target_episodes: int = 10  # scripted: rollouts of the target (adaptation + segmentation F1)
     # Scripted expert: exploration noise on the applied action, and which action is recorded ("clean": the
     # expert's own, DART-style, so that the clone learns recoveries; "applied": the noisy one).
@@ -202,14 +205,30 @@ def write_target_demos(out: Path, source: str, target: str, s: ProtocolSettings,
     return {"target": str(out), "target_expert_success": f"{summary['successful']}/{summary['rollouts']}"}
 
 
-def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
-    """Training data without the target order, and the target's demos, as two LeRobotDatasets."""
+def training_root(s: ProtocolSettings, target: str) -> Path:
+    """Where the stages that train for `target` live: beside its other stages, or with `train_once` in one
+    folder shared by the targets, named after them (so that a run with other targets never reuses it)."""
+    return s.out / s.source / ("without_" + "_".join(s.targets) if s.train_once else target)
 
-    def compute(stage: Path) -> dict:
-        start = time.perf_counter()
-        train = write_training_data(stage / "train", s.source, [target], s)
-        demos = write_target_demos(stage / "target", s.source, target, s, s.target_episodes)
-        return {**train, **demos, "wall_s": time.perf_counter() - start}
+
+def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
+    """Training data without the target order (without every target, with `train_once`), and the target's
+    demos, as two LeRobotDatasets."""
+    excluded = list(s.targets) if s.train_once else [target]
+
+    def timed(*writers: Callable[[Path], dict]) -> Callable[[Path], dict]:
+        def compute(stage: Path) -> dict:
+            start = time.perf_counter()
+            written = [write(stage) for write in writers]
+            return {k: v for part in written for k, v in part.items()} | {"wall_s": time.perf_counter() - start}
+
+        return compute
+
+    def training(stage: Path) -> dict:
+        return write_training_data(stage / "train", s.source, excluded, s)
+
+    def demos(stage: Path) -> dict:
+        return write_target_demos(stage / "target", s.source, target, s, s.target_episodes)
 
     inputs = {
         "source": s.source,
@@ -228,7 +247,11 @@ def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
             }
         ),
     }
-    return run_stage(root / "data", compute, inputs)
+    if not s.train_once:
+        return run_stage(root / "data", timed(training, demos), inputs)
+    shared = {k: v for k, v in inputs.items() if k not in ("target", "target_episodes")}
+    train = run_stage(training_root(s, target) / "data", timed(training), {**shared, "excluded": excluded})
+    return {**train, **run_stage(root / "data", timed(demos), {**inputs, "train_once": True})}
 
 
 # lerobot-train flags the protocol decides itself (its own options set them): an override may not.
@@ -409,7 +432,7 @@ def run_target(s: ProtocolSettings, target: str) -> dict:
     print(f"[{s.source} {target}] data", flush=True)
     data = stage_data(s, target, root)
     print(f"[{s.source} {target}] train ({s.train_steps} steps)", flush=True)
-    train = stage_train(s, root, data)
+    train = stage_train(s, training_root(s, target), data)
     print(f"[{s.source} {target}] adapt on {s.adapt_demos} demo(s)", flush=True)
     adapted = stage_adapt(s, root, data, train)
     evals = {}
@@ -456,6 +479,8 @@ def command_line(s: ProtocolSettings) -> str:
     ):
         if getattr(s, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(s, name)}")
+    if s.train_once:
+        args.append("--train-once")
     if s.switching != defaults.switching:
         args.append(f"--switching {','.join(s.switching)}")
     args += [f"--policy-override={x}" for x in s.policy_overrides]
@@ -547,6 +572,7 @@ def parse_settings(argv: Sequence[str] | None = None) -> ProtocolSettings:
     p.add_argument("--out", type=Path, default=d["out"].default)
     p.add_argument("--demos", type=Path, default=None, help="human demos directory")
     ints = (*POSITIVE_SETTINGS, "seed")
+    p.add_argument("--train-once", action="store_true", help="one training run for every target, none of them in it")
     for name in ints:
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--action-noise", type=float, default=d["action_noise"].default)
@@ -567,6 +593,7 @@ def parse_settings(argv: Sequence[str] | None = None) -> ProtocolSettings:
         train_config=a.train_config,
         switching=tuple(x.strip() for x in a.switching.split(",") if x.strip()),
         policy_overrides=tuple(a.policy_override),
+        train_once=a.train_once,
         **{k: getattr(a, k) for k in ints},
     )
 

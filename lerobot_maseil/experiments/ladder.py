@@ -74,6 +74,7 @@ from lerobot_maseil.experiments.kitchen_protocol import (
     run_target,
     score_summary,
     stage_data,
+    training_root,
 )
 from lerobot_maseil.experiments.stages import (
     last_train_log,
@@ -203,6 +204,7 @@ class LadderSettings:
     n_eval_episodes: int = 10
     episode_length: int = 280
     play_orders: int = 40
+    train_once: bool = False  # one training run per seed for every target (kitchen_protocol.ProtocolSettings)
     target_episodes: int = 10  # scripted: rollouts of the target (the first adapt_demos adapt)
     primitive_features: str = "robot"  # the measured best of the protocol table (0.67 / 1.70 / 1.33)
     # The oracle skill-conditioned MLP.
@@ -249,6 +251,7 @@ class LadderSettings:
             targets=self.targets,
             out=self.out / source / f"seed{seed}" / f"maseil_{state_features}",
             play_orders=self.play_orders,
+            train_once=self.train_once,
             target_episodes=self.target_episodes,
             episode_length=self.episode_length,
             state_features=state_features,
@@ -311,7 +314,7 @@ def row_oracle_skill_bc(s: ProtocolSettings, target: str, root: Path, ladder: La
     from lerobot_maseil.kitchen.dataset import read_kitchen_episodes, write_kitchen_dataset
 
     data = stage_data(s, target, root)
-    oracle = root / "oracle_skill_bc"
+    oracle = training_root(s, target) / "oracle_skill_bc"  # its data and training; the evaluation is the target's
     labelled = run_stage(
         oracle / "data",
         lambda stage: {
@@ -346,7 +349,7 @@ def row_oracle_skill_bc(s: ProtocolSettings, target: str, root: Path, ladder: La
     )
     told = ["--env.goal=current_subtask"]
     evaluation = run_stage(
-        oracle / "eval",
+        root / "oracle_skill_bc" / "eval",
         lambda stage: evaluate_on_target(s, stage, train["checkpoint"], target, env_args=told),
         {
             "checkpoint": train["checkpoint"],
@@ -405,7 +408,7 @@ def stage_labelled_train(s: ProtocolSettings, target: str, root: Path) -> dict:
         }
 
     inputs = {"args": args, "steps": s.train_steps, "batch_size": s.batch_size, "seed": s.seed}
-    return run_stage(root / "labelled" / "train", compute, inputs)
+    return run_stage(training_root(s, target) / "labelled" / "train", compute, inputs)
 
 
 def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict | None, ladder: LadderSettings) -> dict:
@@ -519,6 +522,8 @@ def command_line(ladder: LadderSettings) -> str:
     for name in (*INT_SETTINGS, "primitive_features"):
         if getattr(ladder, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(ladder, name)}")
+    if ladder.train_once:
+        args.append("--train-once")
     args += [f"--policy-override={x}" for x in ladder.extra_policy_overrides]
     return "python -m lerobot_maseil.experiments.ladder " + " ".join(args)
 
@@ -587,6 +592,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for name in (*INT_SETTINGS, "threads"):
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--primitive-features", default=d["primitive_features"].default)
+    p.add_argument("--train-once", action="store_true", help="one training run per seed, shared by the targets")
     p.add_argument("--policy-override", action="append", default=[], help="extra lerobot-train argument of MASEIL")
     p.add_argument("--report-only", action="store_true", help="rebuild the report from the finished stages")
     a = p.parse_args(argv)
@@ -599,6 +605,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         out=a.out,
         results=a.results,
         primitive_features=a.primitive_features,
+        train_once=a.train_once,
         extra_policy_overrides=tuple(a.policy_override),
         **{k: getattr(a, k) for k in (*INT_SETTINGS, "threads")},
     )

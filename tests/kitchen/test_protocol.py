@@ -10,6 +10,7 @@ from lerobot_maseil.experiments import kitchen_protocol as protocol
 from lerobot_maseil.experiments import stages
 from lerobot_maseil.experiments.kitchen_protocol import ProtocolSettings, score_summary
 from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
+from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
 from tests.recorded_eval import assert_scores_are_the_recorded_rollouts
 
 
@@ -129,3 +130,22 @@ def test_a_tiny_scripted_protocol_runs_every_stage_and_resumes(tmp_path, monkeyp
     again = protocol.main(args)
     assert log.stat().st_mtime_ns == before
     assert again["targets"]["MBLS"]["eval"] == target["eval"]
+
+
+@pytest.mark.slow
+def test_train_once_gives_every_target_one_training_set_without_any_of_them(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
+    s = ProtocolSettings(
+        source="scripted", targets=("MBLS", "MKSH"), out=tmp_path / "p", play_orders=2, target_episodes=1
+    )
+    shared = ProtocolSettings(**{**vars(s), "train_once": True})
+    assert protocol.training_root(s, "MBLS") == s.out / "scripted" / "MBLS"
+    assert protocol.training_root(shared, "MBLS") == protocol.training_root(shared, "MKSH") != s.out / "scripted"
+    data = {t: protocol.stage_data(shared, t, shared.out / "scripted" / t) for t in shared.targets}
+    assert data["MBLS"]["train"] == data["MKSH"]["train"]  # written once, by the first target's call
+    assert data["MBLS"]["target"] != data["MKSH"]["target"]
+    played = set(map(tuple, data["MBLS"]["train_orders"]))
+    assert len(played) == 2 and not played & {NAMED_TASK_ORDERS["MBLS"], NAMED_TASK_ORDERS["MKSH"]}
+    # Another set of targets is another training set: never the first one reused for data it did not exclude.
+    other = ProtocolSettings(**{**vars(shared), "targets": ("MBLS",)})
+    assert protocol.training_root(other, "MBLS") != protocol.training_root(shared, "MBLS")
