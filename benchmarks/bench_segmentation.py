@@ -17,6 +17,9 @@ with no threshold or minimum length. Variants: the default config, the same conf
 backbone and prior at their initial values), the segmenter on the robot state only, hazard 1/200, and 4x
 the training steps. Writes benchmarks/results/segmentation.{json,md}.
 
+Each (variant, target, seed) run is a stage of the experiments' stage runner under --run-dir: an interrupted
+run resumes at the first unfinished one, and a run with other seeds or variants reuses the finished ones.
+
     .venv/bin/python benchmarks/bench_segmentation.py [--steps 250] [--seeds 0,1] [--out benchmarks/results]
 """
 
@@ -26,6 +29,7 @@ import argparse
 import json
 import math
 import platform
+import re
 import time
 from pathlib import Path
 
@@ -36,8 +40,8 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import segmentation
 from lerobot_maseil.experiments.kitchen_protocol import DEFAULT_TRAIN_CONFIG
+from lerobot_maseil.experiments.stages import run_stage, write_report_files
 from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY, true_boundaries
-from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 from lerobot_maseil.kitchen.dataset import KITCHEN_FEATURES, episode_frames, load_human_demos, select_orders
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, estep
@@ -176,6 +180,15 @@ def score_target(policy, preprocessor, episodes: list[dict], truths: list[list[i
     return result | held_out_evidence(policy, preprocessor, episodes, with_map)
 
 
+def train_and_score(overrides: dict, steps: int, seed: int, with_map: bool, episodes: tuple) -> dict:
+    """One run: the E-step trained alone on the training episodes, then scored on the held-out ones."""
+    began = time.perf_counter()
+    train, held_out, truths = episodes
+    policy, preprocessor, e_nll = train_e_step(kitchen_config(**overrides), train, steps, seed)
+    run = score_target(policy, preprocessor, held_out, truths, with_map)
+    return run | {"seed": seed, "e_nll": e_nll, "wall_s": time.perf_counter() - began}
+
+
 def markdown(results: dict) -> str:
     a = results["args"]
     lines = [
@@ -186,7 +199,7 @@ def markdown(results: dict) -> str:
         f"{a['steps']} training steps of batch 8 (x4 for '4x steps', none for 'untrained') on the other orders' demos; every demo of "
         f"the target segmented by the configured rule (smoothed, threshold 0.97, min length 15); boundary F1 "
         f"within +-{TOLERANCE} steps against the subtask completions; mean over seeds {a['seeds']}. "
-        f"Wall time {results['wall_s'] / 60:.1f} min ({results['machine']}).",
+        f"Compute {results['wall_s'] / 60:.1f} min, the runs' wall times summed ({results['machine']}).",
         "",
         "| variant | target | F1 +-10 (P / R) | F1 +-20 | cuts per demo (true) | MAP segments per demo | nearest cut - completion 1 / 2 / 3 (median steps) | held-out E-NLL per step |",
         "|---|---|---|---|---|---|---|---|",
@@ -217,6 +230,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="0,1")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    parser.add_argument("--run-dir", type=Path, default=Path("outputs/bench_segmentation"), help="the runs' stages")
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     variants = args.variants.split(",")
@@ -225,7 +239,6 @@ def main() -> None:
         parser.error(
             f"--variants: unknown {unknown} (known: {list(VARIANTS)})" if unknown else "--steps: expected >= 1"
         )
-    began = time.perf_counter()
     demos = load_human_demos(args.demos)
     results = {
         "args": {"steps": args.steps, "seeds": seeds},
@@ -239,19 +252,20 @@ def main() -> None:
             held_out = [episode_frames(ep) for ep in select_orders(demos, [target])]
             truths = [true_boundaries(ep[SUBTASK_BOUNDARY]) for ep in held_out]
             for seed in seeds:
-                config = kitchen_config(**overrides)
-                policy, preprocessor, e_nll = train_e_step(config, train, args.steps * multiplier, seed)
-                run = score_target(policy, preprocessor, held_out, truths, with_map=variant in ("default", "untrained"))
-                run |= {"seed": seed, "e_nll": e_nll}
+                with_map, steps = variant in ("default", "untrained"), args.steps * multiplier
+                work = (overrides, steps, seed, with_map, (train, held_out, truths))
+                inputs = {"overrides": overrides, "steps": steps, "seed": seed, "with_map": with_map}
+                stage = args.run_dir / re.sub(r"[^A-Za-z0-9]+", "_", variant) / target / f"seed{seed}"
+                run = run_stage(stage, lambda _, w=work: train_and_score(*w), {**inputs, "demos": str(args.demos)})
                 results["variants"].setdefault(variant, {}).setdefault(target, []).append(run)
                 print(
                     f"{variant} {target} seed {seed}: F1 {run['f1']:.3f} cuts/demo {run['cuts_per_demo']:.1f}",
                     flush=True,
                 )
-    results["wall_s"] = time.perf_counter() - began
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(args.out / "segmentation.json", results)
-    write_text_atomic(args.out / "segmentation.md", markdown(results))
+    results["wall_s"] = sum(
+        r["wall_s"] for by_target in results["variants"].values() for runs in by_target.values() for r in runs
+    )
+    write_report_files(args.out / "segmentation", results, markdown(results))
     print(markdown(results))
 
 
