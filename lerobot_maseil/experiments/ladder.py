@@ -557,11 +557,57 @@ def finished_cells(ladder: LadderSettings) -> dict:
     return results
 
 
+def demo_pace(ladder: LadderSettings) -> dict:
+    """{source: {target: {"lengths": [...], "within_horizon": share}}}: the lengths of the adaptation demos
+    (the first `adapt_demos` target demos of every cell's data stage on disk), against the evaluation's
+    horizon. A plan that keeps its demo's pace (fixed r_max) cannot finish the order in time when its demo
+    did not, so this bounds the demo-paced rows whatever the skills."""
+    from lerobot_maseil.experiments.stages import stage_result
+    from lerobot_maseil.policy.adapt_checkpoint import dataset_metadata
+
+    pace: dict = {}
+    for source in ladder.sources:
+        for features in ladder.state_features:
+            for target in ladder.targets:
+                for data in (ladder.out / source).glob(f"seed*/maseil_{features}/{source}/{target}/data"):
+                    if (result := stage_result(data)) is None:
+                        continue
+                    episodes = dataset_metadata(result["target"]).episodes
+                    lengths = [int(episodes[i]["length"]) for i in range(min(ladder.adapt_demos, len(episodes)))]
+                    pace.setdefault(source, {}).setdefault(target, {"lengths": []})["lengths"] += lengths
+    for by_target in pace.values():
+        for cell in by_target.values():
+            cell["within_horizon"] = float(np.mean([n <= ladder.episode_length for n in cell["lengths"]]))
+    return pace
+
+
+def pace_markdown(ladder: LadderSettings, pace: dict) -> str:
+    if not pace:
+        return ""
+    lines = [
+        f"## The adaptation demos' pace against the {ladder.episode_length}-step horizon",
+        "",
+        "The first adapt_demos target demos of every cell above (all seeds and features pooled): a plan that keeps "
+        "its demo's pace (fixed r_max) cannot finish the order within the horizon when its demo did not.",
+        "",
+        "| source | target | demos | median length | longest | within the horizon |",
+        "|---|---|---|---|---|---|",
+    ]
+    for source, by_target in pace.items():
+        for target, cell in by_target.items():
+            n = cell["lengths"]
+            lines.append(
+                f"| {source} | {target} | {len(n)} | {np.median(n):.0f} | {max(n)} | {cell['within_horizon']:.0%} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
 def write_report(ladder: LadderSettings) -> dict:
     table = collect(ladder, finished_cells(ladder))
-    record = {"settings": settings_record(ladder), "command": command_line(ladder), "table": table}
+    pace = demo_pace(ladder)
+    record = {"settings": settings_record(ladder), "command": command_line(ladder), "table": table, "demo_pace": pace}
     report = relative_paths(record, ladder.out)
-    write_report_files(ladder.results, report, markdown(ladder, table))
+    write_report_files(ladder.results, report, markdown(ladder, table) + pace_markdown(ladder, pace))
     return report
 
 

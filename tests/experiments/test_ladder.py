@@ -12,12 +12,14 @@ from lerobot_maseil.experiments.ladder import (
     ROW_TITLES,
     LadderSettings,
     collect,
+    demo_pace,
     finished_cells,
     markdown,
     row_expert,
     write_report,
 )
 from lerobot_maseil.experiments.stages import finish_stage
+from lerobot_maseil.recording import write_episodes
 
 
 @pytest.mark.parametrize(
@@ -77,6 +79,22 @@ def test_the_report_pools_every_finished_seed_on_disk(tmp_path):
     report = write_report(ladder)
     assert json.loads((tmp_path / "ladder.json").read_text()) == json.loads(json.dumps(report))
     assert (tmp_path / "ladder.md").read_text() == text
+
+
+def test_the_report_sets_the_adaptation_demos_pace_against_the_horizon(tmp_path):
+    ladder = LadderSettings(out=tmp_path / "runs", results=tmp_path / "ladder", targets=("MBLS",), adapt_demos=3)
+    features = {"observation.state": {"dtype": "float32", "shape": (2,), "names": None}}
+    for seed, lengths in ((0, (200, 300, 280, 100)), (1, (290,))):  # the 4th demo of seed 0 adapts nothing
+        root = ladder.out / "scripted" / f"seed{seed}" / "maseil_joints" / "scripted" / "MBLS"
+        demos = [{"observation.state": np.zeros((n, 2), np.float32)} for n in lengths]
+        written = write_episodes(root / "data" / "target", "target demos", features, demos, fps=10, task="MBLS")
+        finish_stage(root / "data", {"target": str(written)})
+
+    pace = demo_pace(ladder)["scripted"]["MBLS"]
+    assert sorted(pace["lengths"]) == [200, 280, 290, 300] and pace["within_horizon"] == 0.5  # 280 steps: in time
+    report = write_report(ladder)
+    assert report["demo_pace"]["scripted"]["MBLS"] == pace
+    assert "| scripted | MBLS | 4 | 285 | 300 | 50% |" in (tmp_path / "ladder.md").read_text()
 
 
 @pytest.mark.slow
