@@ -4,7 +4,10 @@ A stage is a directory. It is done when it holds `result.json`; `run_stage` then
 without running anything, so an interrupted experiment resumes at the first unfinished stage. A stage that
 fails leaves no result and runs again next time. A stage given `inputs` (what its result depends on: the
 command it runs, the settings it reads) records them in `inputs.json`, and runs again, from an empty
-directory, when they change, so that a resumed run never mixes results of two settings.
+directory, when they change, so that a resumed run never mixes results of two settings. A stage that reads
+another stage's output (an input path inside a finished stage's directory: a checkpoint, a dataset) is tied
+to that stage's run: when the other stage runs again (its inputs changed, same path, new content), this one
+runs again too, rather than keep a result computed from what is no longer there.
 
 The tools run as subprocesses (`run_cli`: hub offline, wandb off, a fixed thread count, output to a log),
 exactly as a user runs them; `run_adapt` and `run_segment` are the two MASEIL tools as stages.
@@ -19,7 +22,8 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+import uuid
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -29,6 +33,7 @@ from lerobot_maseil.io_utils import write_json_atomic, write_text_atomic
 BIN = Path(sys.executable).parent  # console scripts of this environment (lerobot-train, lerobot-eval, ...)
 RESULT = "result.json"  # what a finished stage leaves in its directory
 INPUTS = "inputs.json"  # what it was computed from, when the stage says
+RUN_ID = "run_id"  # one id per finished run of a stage, which the stages reading its output record
 
 
 def run_cli(args: list[str], log: Path, threads: int) -> float:
@@ -52,15 +57,50 @@ def stage_result(stage_dir: Path) -> dict | None:
 
 
 def finish_stage(stage_dir: Path, result: dict) -> dict:
+    write_text_atomic(stage_dir / RUN_ID, uuid.uuid4().hex)  # first: a result never lacks its run's id
     write_json_atomic(stage_dir / RESULT, result)
     return result
 
 
+def _strings(value) -> Iterator[str]:
+    if isinstance(value, str):
+        yield value
+    elif isinstance(value, Mapping):
+        for v in value.values():
+            yield from _strings(v)
+    elif isinstance(value, (list, tuple)):
+        for v in value:
+            yield from _strings(v)
+
+
+def upstream_runs(inputs: Mapping[str, Any], stage_dir: Path) -> list[str]:
+    """The run ids of the finished stages other than `stage_dir` whose directories hold a path of `inputs`
+    (a value, or the value of a `--flag=path` argument), sorted. Stages finished before run ids were recorded
+    give none."""
+    own = stage_dir.resolve()
+    ids = set()
+    for text in _strings(inputs):
+        text = text.split("=", 1)[1] if text.startswith("--") and "=" in text else text
+        if not text.startswith(os.sep):
+            continue
+        for folder in (path := Path(text), *path.parents):
+            if (folder / RESULT).is_file():
+                folder = folder.resolve()
+                if folder != own and own not in folder.parents and folder not in own.parents:
+                    if (run := folder / RUN_ID).is_file():
+                        ids.add(run.read_text().strip())
+                break
+    return sorted(ids)
+
+
 def run_stage(stage_dir: Path, compute: Callable[[Path], dict], inputs: Mapping[str, Any] | None = None) -> dict:
-    """The stage's result: the recorded one when the stage is finished (with the same `inputs`, when given),
-    else `compute(stage_dir)`, recorded. Changed inputs empty the directory before computing again."""
+    """The stage's result: the recorded one when the stage is finished (with the same `inputs`, when given,
+    and the same runs of the stages whose outputs they name), else `compute(stage_dir)`, recorded. Changed
+    inputs empty the directory before computing again."""
     if inputs is not None:
         inputs = json.loads(json.dumps(inputs, default=str))  # as it reads back from inputs.json
+        if upstream := upstream_runs(inputs, stage_dir):
+            inputs["upstream_runs"] = upstream
         recorded = stage_dir / INPUTS
         if stage_dir.exists() and (not recorded.is_file() or json.loads(recorded.read_text()) != inputs):
             shutil.rmtree(stage_dir)

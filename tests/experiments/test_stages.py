@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import pytest
 
-from lerobot_maseil.experiments.stages import RESULT, relative_paths, run_cli, run_stage, stage_result
+from lerobot_maseil.experiments.stages import RESULT, RUN_ID, relative_paths, run_cli, run_stage, stage_result
 
 
 def test_a_finished_stage_is_not_run_again(tmp_path):
@@ -51,6 +52,49 @@ def test_changed_inputs_run_the_stage_again_from_an_empty_directory(tmp_path):
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / RESULT).write_text('{"n": 0}')
     assert run_stage(tmp_path / "old", compute, {"steps": 20}) == {"n": 3}
+
+
+def test_a_stage_reading_another_stages_output_runs_again_when_that_stage_does(tmp_path):
+    made = []
+
+    def data(stage):
+        (stage / "rows.txt").write_text(f"rows {len(made)}")
+        made.append("data")
+        return {"path": str(stage / "rows.txt")}
+
+    def train(stage, path):
+        made.append("train")
+        (stage / "checkpoint").write_text(Path(path).read_text())
+        return {"checkpoint": str(stage / "checkpoint")}
+
+    rows = run_stage(tmp_path / "data", data, {"n": 1})
+    trained = run_stage(
+        tmp_path / "train", lambda s: train(s, rows["path"]), {"args": [f"--dataset.root={rows['path']}"]}
+    )
+    again = run_stage(
+        tmp_path / "train", lambda s: train(s, rows["path"]), {"args": [f"--dataset.root={rows['path']}"]}
+    )
+    assert made == ["data", "train"] and again == trained  # nothing changed: resumed
+    # The data stage runs again at the same path: the training that read it is stale, though its inputs read the same.
+    rows = run_stage(tmp_path / "data", data, {"n": 2})
+    run_stage(tmp_path / "train", lambda s: train(s, rows["path"]), {"args": [f"--dataset.root={rows['path']}"]})
+    assert made == ["data", "train", "data", "train"] and (tmp_path / "train" / "checkpoint").read_text() == "rows 2"
+    recorded = json.loads((tmp_path / "train" / "inputs.json").read_text())
+    assert recorded["upstream_runs"] == [(tmp_path / "data" / RUN_ID).read_text()]
+
+
+def test_a_stage_naming_its_own_output_or_an_old_stage_is_tied_to_nothing(tmp_path):
+    def compute(stage):
+        (stage / "out.txt").write_text("x")
+        return {"n": 1}
+
+    own = {"out": str(tmp_path / "s" / "out.txt")}
+    run_stage(tmp_path / "s", compute, own)
+    assert run_stage(tmp_path / "s", lambda stage: {"n": 2}, own) == {"n": 1}  # not tied to itself: resumed
+    (tmp_path / "old").mkdir()  # a stage finished before run ids were recorded
+    (tmp_path / "old" / RESULT).write_text("{}")
+    run_stage(tmp_path / "t", compute, {"data": str(tmp_path / "old" / "rows")})
+    assert json.loads((tmp_path / "t" / "inputs.json").read_text()) == {"data": str(tmp_path / "old" / "rows")}
 
 
 def test_report_paths_are_relative_to_the_run_and_the_rest_unchanged(tmp_path):
