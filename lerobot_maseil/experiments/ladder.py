@@ -38,6 +38,11 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          once the object dimension its demo segment moved last reaches its demo end value;
                          time-out 2 x r_max). No labels. The labelled_effect and maseil_true_segments_effect
                          rows (DIAGNOSTIC) do the same on true segments.
+    maseil_modal, maseil_modal_effect
+                         the same checkpoint adapted with plan_demos="modal": when the target demos' segment
+                         counts differ, the demos of the most common count make the plan (majority skills,
+                         mean r_max, their segments condition the heads) instead of the first demo alone;
+                         fixed and effect switching. No labels. Not run unless asked (--rows).
     maseil_fixed_demos{1,3,10}, maseil_aligned_demos{1,3,10}
                          the same checkpoint adapted on the first 1, 3 or 10 target demos (default and aligned
                          head conditioning), fixed r_max: the score against the number of demos (with 5, the
@@ -115,6 +120,8 @@ ADAPTATIONS |= {
     "effect": (EFFECT, None, "method"),
     "labelled_effect_segments": ((EFFECT_SEGMENTS, *EFFECT), None, "labelled"),
     "effect_segments": ((EFFECT_SEGMENTS, *EFFECT), None, "method"),
+    "modal": (("--policy.plan_demos=modal",), None, "method"),
+    "modal_effect": (("--policy.plan_demos=modal", *EFFECT), None, "method"),
 }
 ENV_COMPLETION = ("--env.goal=current_subtask",)  # what the env_progress switching reads
 READAPTED_ROWS = {
@@ -129,6 +136,8 @@ READAPTED_ROWS = {
     "maseil_effect": ("effect", "effect", ()),
     "maseil_effect_segments": ("effect_segments", "effect", ()),
     "maseil_aligned": ("aligned", "fixed", ()),
+    "maseil_modal": ("modal", "fixed", ()),
+    "maseil_modal_effect": ("modal_effect", "effect", ()),
     **{f"maseil_fixed_demos{n}": (f"demos{n}", "fixed", ()) for n in DEMO_COUNTS},
     **{f"maseil_aligned_demos{n}": (f"aligned_demos{n}", "fixed", ()) for n in DEMO_COUNTS},
 }
@@ -150,7 +159,8 @@ DEFAULT_ROWS = (
     "maseil_effect_segments",
 )
 DEMO_COUNT_ROWS = tuple(r for n in DEMO_COUNTS for r in (f"maseil_fixed_demos{n}", f"maseil_aligned_demos{n}"))
-ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS  # every row there is; a run asks for DEFAULT_ROWS unless told
+# Every row there is; a run asks for DEFAULT_ROWS unless told (the others re-adapt the method's checkpoint).
+ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS + ("maseil_modal", "maseil_modal_effect")
 DIAGNOSTIC_ROWS = ROWS[:10]
 ROW_TITLES = {
     "expert": "1. scripted expert (DIAGNOSTIC: harness check)",
@@ -170,6 +180,9 @@ ROW_TITLES = {
     "maseil_fixed": "6. MASEIL: E-step segments, PCOC skills, fixed r_max",
     "maseil_closed_loop": "6'. MASEIL: the same, closed-loop switching",
     "maseil_effect": "6e. MASEIL: the same, effect switching (a skill ends when its object reaches its demo end value)",
+    "maseil_modal": "6m. MASEIL planned from the demos of the most common segment count (plan_demos=modal), "
+    "fixed r_max",
+    "maseil_modal_effect": "6me. the same, effect switching",
     "maseil_effect_segments": "6s. MASEIL adapted on the effect rule's segments (cut where the moving object "
     "stops), effect switching",
     **{

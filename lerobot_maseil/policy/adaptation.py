@@ -98,6 +98,23 @@ def _effect(change: Tensor, min_change: float) -> Tensor:
 
 
 @torch.no_grad()
+def _plan_demos(per_demo: Tensor, rule: str, aligned: bool) -> Tensor:
+    """(B,) bool: the demos whose segments make the plan, from their segment counts per_demo (B,). All of them
+    when the counts agree (under "aligned", which warps every demo onto the first, the first alone); when they
+    differ, the first demo alone (rule "first") or the demos of the most common count, ties going to the
+    count of the earliest of them (rule "modal"), so that more demos shape the plan."""
+    first = torch.arange(per_demo.shape[0], device=per_demo.device) == 0
+    if aligned:
+        return first
+    if bool((per_demo == per_demo[0]).all()):
+        return torch.ones_like(first)
+    if rule == "first":
+        return first
+    values, freq = per_demo.unique(return_counts=True)
+    modal = torch.isin(per_demo, values[freq == freq.max()])  # (B,) demos of a most common count
+    return per_demo == per_demo[modal][0]
+
+
 def adapt(
     policy: MaseilPolicy,
     observations: Demo | list[Demo],
@@ -113,7 +130,8 @@ def adapt(
     split into pieces of at most that length that keep its skill (each piece is then a "segment" below). The plan: when all demos have the
     same number K of segments, step k's skill is the majority over the demos of their k-th skill (ties: the
     first demo's), r_max_k the rounded mean of their k-th segment lengths and the end state the mean of their
-    k-th end states; otherwise the first demo's segments. With `head_conditioning="aligned"` the plan is always
+    k-th end states; otherwise the same over the demos `config.plan_demos` picks (the first alone, or those of
+    the most common segment count). With `head_conditioning="aligned"` the plan is always
     the first demo's segments, every other demo is time-warped onto the first (DTW on the normalised robot +
     object state) and its steps go to the plan step they are aligned with; r_max_k is the rounded mean over
     the demos of the steps aligned with step k. Each step's head is the prior of its skill conditioned by one
@@ -161,20 +179,17 @@ def adapt(
     per_demo = torch.bincount(segments.window, minlength=n_demos)  # (B,)
     first = per_demo.cumsum(0) - per_demo
     position = torch.arange(n_segments, device=skills.device) - first[segments.window]  # (S,)
-    n_steps = int(per_demo[0])
-    if bool((per_demo == n_steps).all()) and cfg.head_conditioning != "aligned":
-        by_demo = skills.view(n_demos, n_steps)  # (B, K)
-        votes = nn.functional.one_hot(by_demo, cfg.n_skills).sum(0)  # (K, N)
-        first_votes = votes.gather(1, by_demo[:1].T)[:, 0]  # votes for the first demo's skill, (K,)
-        plan_skills = torch.where(first_votes == votes.max(-1).values, by_demo[0], votes.argmax(-1))
-        r_max = segments.lengths.view(n_demos, n_steps).to(end_state.dtype).mean(0).round().long()
-        plan_end = end_state.view(n_demos, n_steps, -1).mean(0)
-        plan_change = late_change.view(n_demos, n_steps, -1).mean(0)
-        step_of_segment = position
-    else:
-        plan_skills, r_max, plan_end = skills[:n_steps], segments.lengths[:n_steps], end_state[:n_steps]
-        plan_change = late_change[:n_steps]
-        step_of_segment = torch.where(segments.window == 0, position, torch.full_like(position, -1))
+    planned = _plan_demos(per_demo, cfg.plan_demos, aligned=cfg.head_conditioning == "aligned")  # (B,)
+    planned_segments = planned[segments.window]  # (S,)
+    n_steps, n_planned = int(per_demo[planned][0]), int(planned.sum())
+    by_demo = skills[planned_segments].view(n_planned, n_steps)  # (B', K) of the planned demos
+    votes = nn.functional.one_hot(by_demo, cfg.n_skills).sum(0)  # (K, N)
+    first_votes = votes.gather(1, by_demo[:1].T)[:, 0]  # votes for the first planned demo's skill, (K,)
+    plan_skills = torch.where(first_votes == votes.max(-1).values, by_demo[0], votes.argmax(-1))
+    r_max = segments.lengths[planned_segments].view(n_planned, n_steps).to(end_state.dtype).mean(0).round().long()
+    plan_end = end_state[planned_segments].view(n_planned, n_steps, -1).mean(0)
+    plan_change = late_change[planned_segments].view(n_planned, n_steps, -1).mean(0)
+    step_of_segment = torch.where(planned_segments, position, torch.full_like(position, -1))
 
     # Which demo steps condition the head of each plan step, (K, n_points).
     point_segment, point_offset = torch.nonzero(segments.mask).unbind(-1)  # (n_points,) each

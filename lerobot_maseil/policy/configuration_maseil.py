@@ -14,6 +14,7 @@ SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
 SEGMENTATION_RULES = ("smoothed", "filtered", "map_drop", "k_segments", "effect")
 SWITCHING_RULES = ("fixed", "closed_loop", "effect", "env_progress")
 HEAD_CONDITIONING_RULES = ("segment", "skill", "aligned")
+PLAN_DEMOS_RULES = ("first", "modal")
 SKILL_POSTERIORS = ("pcoc", "exact")
 SWITCH_FEATURES = ("robot+objects", "robot")
 MAX_ADAPT_DEMOS = 10
@@ -122,6 +123,11 @@ class MaseilConfig(PreTrainedConfig):
             share one conditioned head) or "aligned" (the first demo's segments make the plan; every demo is
             time-warped onto it by DTW and its steps condition the plan step they are aligned with, so that
             all demos count even when their segment counts differ).
+        plan_demos: Which demos make the plan when their segment counts differ (with "segment" or "skill"
+            conditioning; "aligned" always plans from the first): "first" (the first demo alone: its segments
+            are the steps and, under "segment", condition their heads) or "modal" (the demos with the most
+            common count, ties going to the earliest of them: step k's skill is their majority, r_max_k their
+            mean, and their k-th segments condition step k, as when every demo agrees).
         max_plan_step_length: At adaptation, split every demo segment longer than this many steps into the
             fewest near-equal pieces of at most that length (0: no split). Each piece becomes a plan step of the
             whole segment's skill (PCOC classifies the segment, not the piece), with that skill's prior
@@ -233,6 +239,7 @@ class MaseilConfig(PreTrainedConfig):
 
     # Test time: switching between the skills of the adapted plan.
     head_conditioning: str = "segment"
+    plan_demos: str = "first"
     max_plan_step_length: int = 0
     switching: str = "fixed"
     switch_threshold: float = 0.3
@@ -315,6 +322,13 @@ class MaseilConfig(PreTrainedConfig):
         if self.head_conditioning not in HEAD_CONDITIONING_RULES:
             raise ValueError(
                 f"head_conditioning: expected one of {HEAD_CONDITIONING_RULES}, got {self.head_conditioning!r}"
+            )
+        if self.plan_demos not in PLAN_DEMOS_RULES:
+            raise ValueError(f"plan_demos: expected one of {PLAN_DEMOS_RULES}, got {self.plan_demos!r}")
+        if self.plan_demos != "first" and self.head_conditioning == "aligned":
+            raise ValueError(
+                f"plan_demos={self.plan_demos!r} with head_conditioning='aligned': the aligned plan is always the "
+                "first demo's (every other demo is warped onto it)"
             )
         if self.switching not in SWITCHING_RULES:
             raise ValueError(f"switching: expected one of {SWITCHING_RULES}, got {self.switching!r}")

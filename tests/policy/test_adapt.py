@@ -156,6 +156,35 @@ def test_majority_vote_tie_break_and_demos_of_different_segment_counts(monkeypat
     assert plan.skills.tolist() == [2, 1, 0] and plan.r_max.tolist() == [e - s for s, e, _ in ref]
 
 
+def test_modal_plan_demos_plan_from_the_demos_of_the_most_common_segment_count():
+    policy = make_policy(plan_demos="modal")
+    long_demo = make_demo(1, 24)  # 3 segments (k_segments)
+    short = [make_demo(seed, 7) for seed in (4, 5)]  # 7 steps: 2 segments each (7 // min_segment_length)
+    demos = [long_demo, *short]
+    plan = adapt(policy, [o for o, _ in demos], [a for _, a in demos])
+    refs = [reference_segments(policy, o, a) for o, a in short]
+    assert [len(r) for r in refs] == [2, 2] and len(reference_segments(policy, *long_demo)) == 3
+    assert len(plan.skills) == 2  # the two short demos make the plan; the first demo is left out
+    for k in range(2):
+        labels = [r[k][2] for r in refs]
+        expected = labels[0] if labels.count(labels[0]) >= labels.count(labels[1]) else labels[1]
+        assert int(plan.skills[k]) == expected
+        assert int(plan.r_max[k]) == round(sum(r[k][1] - r[k][0] for r in refs) / 2)
+        stats = conditioned(policy, expected, [(o, a, r[k][0], r[k][1]) for (o, a), r in zip(short, refs)])
+        torch.testing.assert_close(plan.natural_mean[k], stats.natural_mean, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(plan.cov[k], stats.cov, rtol=1e-4, atol=1e-4)
+    # A tie between counts goes to the earliest demo's: the same plan as "first".
+    pair = [long_demo, short[0]]
+    tied = adapt(policy, [o for o, _ in pair], [a for _, a in pair])
+    first = adapt(make_policy(), [o for o, _ in pair], [a for _, a in pair])
+    for name in ("skills", "r_max", "natural_mean", "cov"):
+        torch.testing.assert_close(getattr(tied, name), getattr(first, name))
+    with pytest.raises(ValueError, match="plan_demos"):
+        make_policy(plan_demos="modal", head_conditioning="aligned")
+    with pytest.raises(ValueError, match="plan_demos: expected one of"):
+        make_policy(plan_demos="median")
+
+
 def test_demo_count_and_shape_errors():
     policy = make_policy()
     obs, action = make_demo(1, 24)
