@@ -78,7 +78,9 @@ from lerobot_maseil.experiments.kitchen_protocol import (
     evaluate_on_target,
     run_target,
     score_summary,
+    stage_adapt,
     stage_data,
+    stage_evaluate,
     training_root,
 )
 from lerobot_maseil.experiments.stages import (
@@ -218,6 +220,9 @@ class LadderSettings:
     episode_length: int = 280
     play_orders: int = 40
     train_once: bool = False  # one training run per seed for every target (kitchen_protocol.ProtocolSettings)
+    # Row 6 again at these earlier steps of the same training (its checkpoints: train with
+    # --policy-override=--save_freq=N for a divisor N of each): how the score moves as the method trains.
+    curve_steps: tuple[int, ...] = ()
     target_episodes: int = 10  # scripted: rollouts of the target (the first adapt_demos adapt)
     primitive_features: str = "robot"  # the measured best of the protocol table (0.67 / 1.70 / 1.33)
     # The oracle skill-conditioned MLP.
@@ -240,6 +245,11 @@ class LadderSettings:
         for t in self.targets:
             resolve_task_order(t)
         self.seeds = tuple(int(s) for s in self.seeds)
+        self.curve_steps = tuple(sorted(int(s) for s in self.curve_steps))
+        if any(not 1 <= s < self.train_steps for s in self.curve_steps):
+            raise ValueError(
+                f"curve_steps: expected steps in [1, train_steps = {self.train_steps}), got {self.curve_steps}"
+            )
         self.extra_policy_overrides = tuple(self.extra_policy_overrides)
         positive = (
             "train_steps",
@@ -396,9 +406,38 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
                 "train_wall_s": method["train"]["wall_s"],
                 "boundary_f1": method["segment"]["f1"],
             }
+    if ladder.curve_steps:
+        method = method or run_target(s, target)
+        rows.update(rows_curve(s, target, root, method, ladder.curve_steps))
     if set(READAPTED_ROWS) & set(ladder.rows):
         print(f"{tag} adapted again ({', '.join(r for r in READAPTED_ROWS if r in ladder.rows)})", flush=True)
         rows.update(rows_readapted(s, target, root, method, ladder))
+    return rows
+
+
+CURVE_ROW = "maseil_fixed_at_"  # + the step count: row 6 at an earlier checkpoint of its training
+
+
+def curve_dir(root: Path, step: int) -> Path:
+    return root / f"ckpt{step:06d}"  # LeRobot's name for the checkpoint it adapts
+
+
+def rows_curve(s: ProtocolSettings, target: str, root: Path, method: dict, steps: Sequence[int]) -> dict:
+    """Row 6 (the protocol's adaptation and fixed-r_max evaluation) of the checkpoints the method's training
+    saved at `steps`, each in its own folder beside the target's stages."""
+    saved = Path(method["train"]["checkpoint"]).parents[1]  # run/checkpoints
+    checkpoints = {step: saved / f"{step:06d}" / "pretrained_model" for step in steps}
+    for step, checkpoint in checkpoints.items():  # every one checked before any stage runs
+        if not checkpoint.is_dir():
+            raise FileNotFoundError(
+                f"curve step {step}: the training saved no checkpoint there ({checkpoint}); train with "
+                f"--policy-override=--save_freq=N for an N that divides {step}"
+            )
+    data = stage_data(s, target, root)
+    rows = {}
+    for step, checkpoint in checkpoints.items():
+        adapted = stage_adapt(s, curve_dir(root, step), data, {"checkpoint": str(checkpoint)})
+        rows[f"{CURVE_ROW}{step}"] = stage_evaluate(s, target, curve_dir(root, step), adapted, "fixed")
     return rows
 
 
@@ -514,14 +553,7 @@ def markdown(ladder: LadderSettings, table: dict) -> str:
                 cells = rows.get(row, {}).get(features)
                 if not cells:
                     continue
-                means = [cells[t]["mean"] for t in ladder.targets if t in cells]
-                text = [
-                    f"{cells[t]['mean']:.2f} ({cells[t]['std']:.2f}, {len(cells[t]['seeds'])})" if t in cells else "-"
-                    for t in ladder.targets
-                ]
-                seeds = sorted({seed for t in cells for seed in cells[t]["seeds"]})
-                mean = f"{np.mean(means):.2f}" if len(means) == len(ladder.targets) else "-"
-                lines.append(f"| {ROW_TITLES[row]} | {features} | " + " | ".join(text) + f" | {mean} | {seeds} |")
+                lines.append(f"| {ROW_TITLES[row]} | {features} | " + " | ".join(_cells(ladder, cells)))
         lines.append("")
     return "\n".join(lines)
 
@@ -537,6 +569,8 @@ def command_line(ladder: LadderSettings) -> str:
             args.append(f"--{name.replace('_', '-')} {getattr(ladder, name)}")
     if ladder.train_once:
         args.append("--train-once")
+    if ladder.curve_steps:
+        args.append(f"--curve-steps {','.join(map(str, ladder.curve_steps))}")
     args += [f"--policy-override={x}" for x in ladder.extra_policy_overrides]
     return "python -m lerobot_maseil.experiments.ladder " + " ".join(args)
 
@@ -564,10 +598,48 @@ def finished_cells(ladder: LadderSettings) -> dict:
                     for row in READAPTED_ROWS:
                         if (r := stage_result(root / f"eval_{row}")) is not None:
                             rows[row] = r
-                    rows = {k: v for k, v in rows.items() if k in ladder.rows}
+                    for step in ladder.curve_steps:
+                        if (r := stage_result(curve_dir(root, step) / "eval_fixed")) is not None:
+                            rows[f"{CURVE_ROW}{step}"] = r
+                    rows = {k: v for k, v in rows.items() if k in ladder.rows or k.startswith(CURVE_ROW)}
                     if rows:
                         results[(source, seed, features, target)] = rows
     return results
+
+
+def curve_markdown(ladder: LadderSettings, table: dict) -> str:
+    """Row 6 against the training steps: the curve steps' rows, then the finished training's own row."""
+    lines = []
+    for source, rows in table.items():
+        steps = [s for s in ladder.curve_steps if f"{CURVE_ROW}{s}" in rows]
+        if not steps:
+            continue
+        lines += [
+            f"## Row 6 against training steps ({source} demos)",
+            "",
+            "The same training's saved checkpoints, each adapted and evaluated as row 6 (fixed r_max).",
+            "",
+            "| steps | features | " + " | ".join(ladder.targets) + " | mean | seeds |",
+            "|---|---|" + "---|" * (len(ladder.targets) + 2),
+        ]
+        keyed = [(str(s), f"{CURVE_ROW}{s}") for s in steps] + [(str(ladder.train_steps), "maseil_fixed")]
+        for label, row in keyed:
+            for features, cells in rows.get(row, {}).items():
+                lines.append(f"| {label} | {features} | " + " | ".join(_cells(ladder, cells)))
+        lines.append("")
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
+def _cells(ladder: LadderSettings, cells: dict) -> list[str]:
+    """A table row's cells after its label: each target's mean (std, seeds), the mean over targets, the seeds."""
+    means = [cells[t]["mean"] for t in ladder.targets if t in cells]
+    text = [
+        f"{cells[t]['mean']:.2f} ({cells[t]['std']:.2f}, {len(cells[t]['seeds'])})" if t in cells else "-"
+        for t in ladder.targets
+    ]
+    seeds = sorted({seed for t in cells for seed in cells[t]["seeds"]})
+    mean = f"{np.mean(means):.2f}" if len(means) == len(ladder.targets) else "-"
+    return [*text, mean, f"{seeds} |"]
 
 
 def demo_pace(ladder: LadderSettings) -> dict:
@@ -620,7 +692,8 @@ def write_report(ladder: LadderSettings) -> dict:
     pace = demo_pace(ladder)
     record = {"settings": settings_record(ladder), "command": command_line(ladder), "table": table, "demo_pace": pace}
     report = relative_paths(record, ladder.out)
-    write_report_files(ladder.results, report, markdown(ladder, table) + pace_markdown(ladder, pace))
+    text = markdown(ladder, table) + curve_markdown(ladder, table) + pace_markdown(ladder, pace)
+    write_report_files(ladder.results, report, text)
     return report
 
 
@@ -652,6 +725,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--primitive-features", default=d["primitive_features"].default)
     p.add_argument("--train-once", action="store_true", help="one training run per seed, shared by the targets")
+    p.add_argument("--curve-steps", default="", help="row 6 at these saved steps of the training, e.g. 2000,4000")
     p.add_argument("--policy-override", action="append", default=[], help="extra lerobot-train argument of MASEIL")
     p.add_argument("--report-only", action="store_true", help="rebuild the report from the finished stages")
     a = p.parse_args(argv)
@@ -665,6 +739,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         results=a.results,
         primitive_features=a.primitive_features,
         train_once=a.train_once,
+        curve_steps=tuple(int(x) for x in _csv(a.curve_steps)),
         extra_policy_overrides=tuple(a.policy_override),
         **{k: getattr(a, k) for k in (*INT_SETTINGS, "threads")},
     )

@@ -16,6 +16,7 @@ from lerobot_maseil.experiments.ladder import (
     finished_cells,
     markdown,
     row_expert,
+    rows_curve,
     write_report,
 )
 from lerobot_maseil.experiments.stages import finish_stage
@@ -79,6 +80,34 @@ def test_the_report_pools_every_finished_seed_on_disk(tmp_path):
     report = write_report(ladder)
     assert json.loads((tmp_path / "ladder.json").read_text()) == json.loads(json.dumps(report))
     assert (tmp_path / "ladder.md").read_text() == text
+
+
+def test_the_curve_rows_report_row_6_at_each_saved_step_beside_the_finished_training(tmp_path):
+    ladder = LadderSettings(
+        out=tmp_path / "runs", results=tmp_path / "ladder", targets=("MBLS",), train_steps=100, curve_steps=(50, 20)
+    )
+    root = ladder.out / "scripted" / "seed0" / "maseil_joints" / "scripted" / "MBLS"
+    finish_stage(root / "ckpt000020" / "eval_fixed", score_summary([1.0, 1.0]))
+    finish_stage(root / "ckpt000050" / "eval_fixed", score_summary([2.0, 3.0]))
+    finish_stage(root / "eval_fixed", score_summary([4.0, 3.0]))
+    write_report(ladder)
+    text = (tmp_path / "ladder.md").read_text()
+    curve = text[text.index("## Row 6 against training steps (scripted demos)") :].splitlines()
+    assert [line for line in curve if line.startswith("| ") and "steps" not in line] == [
+        "| 20 | joints | 1.00 (0.00, 1) | 1.00 | [0] |",
+        "| 50 | joints | 2.50 (0.00, 1) | 2.50 | [0] |",
+        "| 100 | joints | 3.50 (0.00, 1) | 3.50 | [0] |",
+    ]
+    with pytest.raises(ValueError, match="curve_steps"):
+        LadderSettings(train_steps=100, curve_steps=(100,))
+    # A step the training saved no checkpoint at is named, with the flag that saves one, before any stage runs.
+    saved = tmp_path / "train" / "run" / "checkpoints"
+    (saved / "000050" / "pretrained_model").mkdir(parents=True)
+    method = {"train": {"checkpoint": str(saved / "last" / "pretrained_model")}}
+    s = ladder.protocol("scripted", 0, "joints")
+    with pytest.raises(FileNotFoundError, match="curve step 20: .*--save_freq=N for an N that divides 20"):
+        rows_curve(s, "MBLS", tmp_path / "cell", method, [50, 20])
+    assert not (tmp_path / "cell").exists()
 
 
 def test_the_report_sets_the_adaptation_demos_pace_against_the_horizon(tmp_path):
