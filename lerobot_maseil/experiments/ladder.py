@@ -43,6 +43,10 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          counts differ, the demos of the most common count make the plan (majority skills,
                          mean r_max, their segments condition the heads) instead of the first demo alone;
                          fixed and effect switching. No labels. Not run unless asked (--rows).
+    maseil_tempered{2,4,8}
+                         the same checkpoint adapted with adaptation_temperature = T: each target demo step
+                         weighs 1/T of an observation in the heads' conjugate update, keeping each
+                         conditioned head nearer its prior; fixed r_max. No labels. Not run unless asked.
     maseil_fixed_demos{1,3,10}, maseil_aligned_demos{1,3,10}
                          the same checkpoint adapted on the first 1, 3 or 10 target demos (default and aligned
                          head conditioning), fixed r_max: the score against the number of demos (with 5, the
@@ -116,6 +120,11 @@ ADAPTATIONS = {
 # again with it; a step whose object is slow gets up to twice its demo length.
 EFFECT = ("--policy.switching=effect", "--policy.switch_timeout=2.0")
 EFFECT_SEGMENTS = "--policy.segmentation_rule=effect"  # cut where the moving object dimension stops
+TEMPERATURES = (
+    2,
+    4,
+    8,
+)  # the tempered rows: each demo step weighs 1/T in the heads' conjugate update  # what the env_progress switching reads
 ADAPTATIONS |= {
     "labelled_true_skills_effect": ((TRUE_SEGMENTS, TRUE_SKILLS, *EFFECT), None, "labelled"),
     "true_segments_effect": ((TRUE_SEGMENTS, *EFFECT), None, "method"),
@@ -124,8 +133,9 @@ ADAPTATIONS |= {
     "effect_segments": ((EFFECT_SEGMENTS, *EFFECT), None, "method"),
     "modal": (("--policy.plan_demos=modal",), None, "method"),
     "modal_effect": (("--policy.plan_demos=modal", *EFFECT), None, "method"),
+    **{f"tempered{x}": ((f"--policy.adaptation_temperature={x}",), None, "method") for x in TEMPERATURES},
 }
-ENV_COMPLETION = ("--env.goal=current_subtask",)  # what the env_progress switching reads
+ENV_COMPLETION = ("--env.goal=current_subtask",)
 READAPTED_ROWS = {
     "labelled_env_progress": ("labelled_true_skills", "env_progress", ENV_COMPLETION),
     "labelled_effect": ("labelled_true_skills_effect", "effect", ()),
@@ -140,6 +150,7 @@ READAPTED_ROWS = {
     "maseil_aligned": ("aligned", "fixed", ()),
     "maseil_modal": ("modal", "fixed", ()),
     "maseil_modal_effect": ("modal_effect", "effect", ()),
+    **{f"maseil_tempered{x}": (f"tempered{x}", "fixed", ()) for x in TEMPERATURES},
     **{f"maseil_fixed_demos{n}": (f"demos{n}", "fixed", ()) for n in DEMO_COUNTS},
     **{f"maseil_aligned_demos{n}": (f"aligned_demos{n}", "fixed", ()) for n in DEMO_COUNTS},
 }
@@ -162,7 +173,8 @@ DEFAULT_ROWS = (
 )
 DEMO_COUNT_ROWS = tuple(r for n in DEMO_COUNTS for r in (f"maseil_fixed_demos{n}", f"maseil_aligned_demos{n}"))
 # Every row there is; a run asks for DEFAULT_ROWS unless told (the others re-adapt the method's checkpoint).
-ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS + ("maseil_modal", "maseil_modal_effect")
+TEMPERED_ROWS = tuple(f"maseil_tempered{x}" for x in TEMPERATURES)
+ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS + ("maseil_modal", "maseil_modal_effect") + TEMPERED_ROWS
 DIAGNOSTIC_ROWS = ROWS[:10]
 ROW_TITLES = {
     "expert": "1. scripted expert (DIAGNOSTIC: harness check)",
@@ -185,6 +197,11 @@ ROW_TITLES = {
     "maseil_modal": "6m. MASEIL planned from the demos of the most common segment count (plan_demos=modal), "
     "fixed r_max",
     "maseil_modal_effect": "6me. the same, effect switching",
+    **{
+        f"maseil_tempered{x}": f"6t (T = {x}). MASEIL adapted with each demo step weighing 1/{x} "
+        "(adaptation_temperature), fixed r_max"
+        for x in TEMPERATURES
+    },
     "maseil_effect_segments": "6s. MASEIL adapted on the effect rule's segments (cut where the moving object "
     "stops), effect switching",
     **{

@@ -211,6 +211,9 @@ def adapt(
             uses = step_of_segment[None, :] == steps_k[:, None]
         point_mask = uses[:, point_segment]
     heads = model.primitive_prior().head(plan_skills)  # the prior of each step's skill, (K, ...)
+    # A tempered posterior: scaling a point by T^-1/2 scales its Phi^T Phi and Phi^T Y terms by 1/T.
+    weight = cfg.adaptation_temperature**-0.5
+    phi, y = phi * weight, y * weight
     stats = alpaca.batch_posterior(heads, phi.expand(n_steps, *phi.shape), y.expand(n_steps, *y.shape), point_mask)
     effect = _effect(plan_change, cfg.effect_min_change)
     fields = (plan_skills, stats.cov, stats.natural_mean, heads.noise_var, r_max, plan_end, effect)

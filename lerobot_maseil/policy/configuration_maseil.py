@@ -128,6 +128,10 @@ class MaseilConfig(PreTrainedConfig):
             are the steps and, under "segment", condition their heads) or "modal" (the demos with the most
             common count, ties going to the earliest of them: step k's skill is their majority, r_max_k their
             mean, and their k-th segments condition step k, as when every demo agrees).
+        adaptation_temperature: Each demo step weighs 1/T of an observation in the conjugate update of its
+            plan step's head (a tempered posterior): 1 is the exact posterior; T > 1 keeps the conditioned
+            head nearer its skill's prior, where the few demo steps would otherwise pull it onto a fit that
+            only holds along the demo.
         max_plan_step_length: At adaptation, split every demo segment longer than this many steps into the
             fewest near-equal pieces of at most that length (0: no split). Each piece becomes a plan step of the
             whole segment's skill (PCOC classifies the segment, not the piece), with that skill's prior
@@ -240,6 +244,7 @@ class MaseilConfig(PreTrainedConfig):
     # Test time: switching between the skills of the adapted plan.
     head_conditioning: str = "segment"
     plan_demos: str = "first"
+    adaptation_temperature: float = 1.0
     max_plan_step_length: int = 0
     switching: str = "fixed"
     switch_threshold: float = 0.3
@@ -323,6 +328,8 @@ class MaseilConfig(PreTrainedConfig):
             raise ValueError(
                 f"head_conditioning: expected one of {HEAD_CONDITIONING_RULES}, got {self.head_conditioning!r}"
             )
+        if not self.adaptation_temperature > 0:
+            raise ValueError(f"adaptation_temperature: expected > 0, got {self.adaptation_temperature}")
         if self.plan_demos not in PLAN_DEMOS_RULES:
             raise ValueError(f"plan_demos: expected one of {PLAN_DEMOS_RULES}, got {self.plan_demos!r}")
         if self.plan_demos != "first" and self.head_conditioning == "aligned":

@@ -185,6 +185,32 @@ def test_modal_plan_demos_plan_from_the_demos_of_the_most_common_segment_count()
         make_policy(plan_demos="median")
 
 
+def test_a_tempered_adaptation_counts_each_demo_step_as_one_over_t_of_an_observation():
+    """Lambda_T - Lambda0 = (Lambda_1 - Lambda0) / T and Q_T - Q0 = (Q_1 - Q0) / T, per plan step."""
+    demos = [make_demo(seed, 24) for seed in (1, 2)]
+    plans = {}
+    for temperature in (1.0, 4.0):
+        policy = make_policy(adaptation_temperature=temperature)
+        plans[temperature] = adapt(policy, [o for o, _ in demos], [a for _, a in demos])
+    exact, tempered = plans[1.0], plans[4.0]
+    assert exact.skills.tolist() == tempered.skills.tolist() and exact.r_max.tolist() == tempered.r_max.tolist()
+    prior = alpaca.prior_stats(make_policy().model.primitive_prior().head(exact.skills))
+    precision0 = torch.linalg.inv(prior.cov.double())
+    for k in range(len(exact.skills)):
+        gained = torch.linalg.inv(exact.cov[k].double()) - precision0[k]
+        torch.testing.assert_close(
+            torch.linalg.inv(tempered.cov[k].double()) - precision0[k], gained / 4, rtol=1e-3, atol=1e-3
+        )
+        torch.testing.assert_close(
+            tempered.natural_mean[k] - prior.natural_mean[k],
+            (exact.natural_mean[k] - prior.natural_mean[k]) / 4,
+            rtol=1e-4,
+            atol=1e-4,
+        )
+    with pytest.raises(ValueError, match="adaptation_temperature"):
+        make_policy(adaptation_temperature=0.0)
+
+
 def test_demo_count_and_shape_errors():
     policy = make_policy()
     obs, action = make_demo(1, 24)
