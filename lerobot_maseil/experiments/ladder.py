@@ -709,7 +709,8 @@ def write_report(ladder: LadderSettings) -> dict:
     pace = demo_pace(ladder)
     record = {"settings": settings_record(ladder), "command": command_line(ladder), "table": table, "demo_pace": pace}
     report = relative_paths(record, ladder.out)
-    text = markdown(ladder, table) + curve_markdown(ladder, table) + pace_markdown(ladder, pace)
+    sections = (markdown(ladder, table), curve_markdown(ladder, table), pace_markdown(ladder, pace))
+    text = "\n".join(section for section in sections if section)  # a blank line between two
     write_report_files(ladder.results, report, text)
     return report
 
