@@ -97,7 +97,6 @@ def _effect(change: Tensor, min_change: float) -> Tensor:
     return torch.where((size >= min_change)[:, None], effect, torch.zeros_like(effect))
 
 
-@torch.no_grad()
 def _plan_demos(per_demo: Tensor, rule: str, aligned: bool) -> Tensor:
     """(B,) bool: the demos whose segments make the plan, from their segment counts per_demo (B,). All of them
     when the counts agree (under "aligned", which warps every demo onto the first, the first alone); when they
@@ -115,6 +114,7 @@ def _plan_demos(per_demo: Tensor, rule: str, aligned: bool) -> Tensor:
     return per_demo == per_demo[modal][0]
 
 
+@torch.no_grad()
 def adapt(
     policy: MaseilPolicy,
     observations: Demo | list[Demo],
