@@ -96,6 +96,7 @@ from lerobot_maseil.experiments.stages import (
     run_lerobot_train,
     run_stage,
     settings_record,
+    stage_result,
     write_report_files,
 )
 from lerobot_maseil.kitchen.kinematics import STATE_FEATURES
@@ -120,11 +121,8 @@ ADAPTATIONS = {
 # again with it; a step whose object is slow gets up to twice its demo length.
 EFFECT = ("--policy.switching=effect", "--policy.switch_timeout=2.0")
 EFFECT_SEGMENTS = "--policy.segmentation_rule=effect"  # cut where the moving object dimension stops
-TEMPERATURES = (
-    2,
-    4,
-    8,
-)  # the tempered rows: each demo step weighs 1/T in the heads' conjugate update  # what the env_progress switching reads
+# The tempered rows' T: each demo step weighs 1/T in the heads' conjugate update.
+TEMPERATURES = (2, 4, 8)
 ADAPTATIONS |= {
     "labelled_true_skills_effect": ((TRUE_SEGMENTS, TRUE_SKILLS, *EFFECT), None, "labelled"),
     "true_segments_effect": ((TRUE_SEGMENTS, *EFFECT), None, "method"),
@@ -135,7 +133,7 @@ ADAPTATIONS |= {
     "modal_effect": (("--policy.plan_demos=modal", *EFFECT), None, "method"),
     **{f"tempered{x}": ((f"--policy.adaptation_temperature={x}",), None, "method") for x in TEMPERATURES},
 }
-ENV_COMPLETION = ("--env.goal=current_subtask",)
+ENV_COMPLETION = ("--env.goal=current_subtask",)  # what the env_progress switching reads
 READAPTED_ROWS = {
     "labelled_env_progress": ("labelled_true_skills", "env_progress", ENV_COMPLETION),
     "labelled_effect": ("labelled_true_skills_effect", "effect", ()),
@@ -450,10 +448,9 @@ def rows_curve(s: ProtocolSettings, target: str, root: Path, method: dict, steps
                 f"curve step {step}: the training saved no checkpoint there ({checkpoint}); train with "
                 f"--policy-override=--save_freq=N for an N that divides {step}"
             )
-    data = stage_data(s, target, root)
     rows = {}
     for step, checkpoint in checkpoints.items():
-        adapted = stage_adapt(s, curve_dir(root, step), data, {"checkpoint": str(checkpoint)})
+        adapted = stage_adapt(s, curve_dir(root, step), method["data"], {"checkpoint": str(checkpoint)})
         rows[f"{CURVE_ROW}{step}"] = stage_evaluate(s, target, curve_dir(root, step), adapted, "fixed")
     return rows
 
@@ -595,7 +592,6 @@ def command_line(ladder: LadderSettings) -> str:
 def finished_cells(ladder: LadderSettings) -> dict:
     """Every finished row on disk under `ladder.out` for the requested sources / targets / features, over all
     seeds found there (so that runs of other --seeds into the same --out join the report)."""
-    from lerobot_maseil.experiments.stages import stage_result
 
     results = {}
     for source in ladder.sources:
@@ -664,8 +660,7 @@ def demo_pace(ladder: LadderSettings) -> dict:
     (the first `adapt_demos` target demos of every cell's data stage on disk), against the evaluation's
     horizon. A plan that keeps its demo's pace (fixed r_max) cannot finish the order in time when its demo
     did not, so this bounds the demo-paced rows whatever the skills."""
-    from lerobot_maseil.experiments.stages import stage_result
-    from lerobot_maseil.policy.adapt_checkpoint import dataset_metadata
+    from lerobot_maseil.policy.adapt_checkpoint import dataset_metadata  # here: it imports torch and lerobot (~9 s)
 
     pace: dict = {}
     for source in ladder.sources:
