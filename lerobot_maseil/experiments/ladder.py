@@ -25,6 +25,11 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          true subtask segments with their true ids (experiments/labelled_training.py, the
                          protocol's training data and step count), adapted on the target demos' true segments
                          with their true ids (`--skills_column=subtask_index`), switched on env completion.
+    labelled_prior_env_progress
+                         DIAGNOSTIC (row 3p): row 3 with each step's head left at its skill's prior
+                         (`--policy.head_conditioning=prior`): what the labelled skill library does without
+                         the demo steps' conditioning. Not run unless asked (--rows), nor its method twin
+                         maseil_prior (row 6p, no labels).
     labelled_fixed       DIAGNOSTIC (row 4): the same plan with the method's fixed r_max switching.
     labelled_pcoc_fixed  DIAGNOSTIC (row 5): the same checkpoint and true segments, each segment's skill from
                          PCOC, fixed r_max.
@@ -117,6 +122,7 @@ ADAPTATIONS = {
     "labelled_true_skills": ((TRUE_SEGMENTS, TRUE_SKILLS), None, "labelled"),
     "labelled_pcoc": ((TRUE_SEGMENTS,), None, "labelled"),
 }
+PRIOR_HEADS = "--policy.head_conditioning=prior"  # each plan step's head is its skill's prior, unconditioned
 # The "effect" switching rule reads what adaptation records (each step's object dimension), so its rows adapt
 # again with it; a step whose object is slow gets up to twice its demo length.
 EFFECT = ("--policy.switching=effect", "--policy.switch_timeout=2.0")
@@ -132,6 +138,8 @@ ADAPTATIONS |= {
     "modal": (("--policy.plan_demos=modal",), None, "method"),
     "modal_effect": (("--policy.plan_demos=modal", *EFFECT), None, "method"),
     **{f"tempered{x}": ((f"--policy.adaptation_temperature={x}",), None, "method") for x in TEMPERATURES},
+    "labelled_prior": ((TRUE_SEGMENTS, TRUE_SKILLS, PRIOR_HEADS), None, "labelled"),
+    "prior": ((PRIOR_HEADS,), None, "method"),
 }
 ENV_COMPLETION = ("--env.goal=current_subtask",)  # what the env_progress switching reads
 READAPTED_ROWS = {
@@ -139,6 +147,7 @@ READAPTED_ROWS = {
     "labelled_effect": ("labelled_true_skills_effect", "effect", ()),
     "labelled_effect_segments": ("labelled_effect_segments", "effect", ()),
     "labelled_fixed": ("labelled_true_skills", "fixed", ()),
+    "labelled_prior_env_progress": ("labelled_prior", "env_progress", ENV_COMPLETION),
     "labelled_pcoc_fixed": ("labelled_pcoc", "fixed", ()),
     "maseil_true_segments_env_progress": ("true_segments", "env_progress", ENV_COMPLETION),
     "maseil_true_segments_effect": ("true_segments_effect", "effect", ()),
@@ -148,6 +157,7 @@ READAPTED_ROWS = {
     "maseil_aligned": ("aligned", "fixed", ()),
     "maseil_modal": ("modal", "fixed", ()),
     "maseil_modal_effect": ("modal_effect", "effect", ()),
+    "maseil_prior": ("prior", "fixed", ()),
     **{f"maseil_tempered{x}": (f"tempered{x}", "fixed", ()) for x in TEMPERATURES},
     **{f"maseil_fixed_demos{n}": (f"demos{n}", "fixed", ()) for n in DEMO_COUNTS},
     **{f"maseil_aligned_demos{n}": (f"aligned_demos{n}", "fixed", ()) for n in DEMO_COUNTS},
@@ -172,8 +182,8 @@ DEFAULT_ROWS = (
 DEMO_COUNT_ROWS = tuple(r for n in DEMO_COUNTS for r in (f"maseil_fixed_demos{n}", f"maseil_aligned_demos{n}"))
 # Every row there is; a run asks for DEFAULT_ROWS unless told (the others re-adapt the method's checkpoint).
 TEMPERED_ROWS = tuple(f"maseil_tempered{x}" for x in TEMPERATURES)
-ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS + ("maseil_modal", "maseil_modal_effect") + TEMPERED_ROWS
-DIAGNOSTIC_ROWS = ROWS[:10]
+PRIOR_ROWS = ("labelled_prior_env_progress", "maseil_prior")
+ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS + ("maseil_modal", "maseil_modal_effect") + TEMPERED_ROWS + PRIOR_ROWS
 ROW_TITLES = {
     "expert": "1. scripted expert (DIAGNOSTIC: harness check)",
     "oracle_skill_bc": "2. skill-conditioned MLP told the true subtask, switched on env completion (DIAGNOSTIC)",
@@ -182,6 +192,8 @@ ROW_TITLES = {
     "labelled_effect": "3e. the same, switched by the effect rule (no labels in the switching; DIAGNOSTIC)",
     "labelled_effect_segments": "3s. the same heads (DIAGNOSTIC), adapted on the effect rule's segments with "
     "PCOC's ids, effect switching: no label at test time",
+    "labelled_prior_env_progress": "3p. the same plan, each step's head its skill's prior with no demo "
+    "conditioning (head_conditioning=prior), switched on env completion (DIAGNOSTIC)",
     "labelled_fixed": "4. the same, fixed r_max (DIAGNOSTIC)",
     "labelled_pcoc_fixed": "5. the same, skill ids from PCOC on the true segments, fixed r_max (DIAGNOSTIC)",
     "maseil_true_segments_env_progress": "4'. MASEIL adapted on the demos' true segments, switched on env "
@@ -195,6 +207,8 @@ ROW_TITLES = {
     "maseil_modal": "6m. MASEIL planned from the demos of the most common segment count (plan_demos=modal), "
     "fixed r_max",
     "maseil_modal_effect": "6me. the same, effect switching",
+    "maseil_prior": "6p. MASEIL with each plan step's head its skill's prior, no demo conditioning "
+    "(head_conditioning=prior), fixed r_max",
     **{
         f"maseil_tempered{x}": f"6t (T = {x}). MASEIL adapted with each demo step weighing 1/{x} "
         "(adaptation_temperature), fixed r_max"
@@ -562,7 +576,7 @@ def markdown(ladder: LadderSettings, table: dict) -> str:
     for source, rows in table.items():
         lines += [f"## {source} demos", "", "| row | features | " + " | ".join(ladder.targets) + " | mean | seeds |"]
         lines.append("|---|---|" + "---|" * (len(ladder.targets) + 2))
-        for row in ROWS:
+        for row in ROW_TITLES:  # the ladder's order, each variant beside the row it varies
             for features in STATE_FEATURES:
                 cells = rows.get(row, {}).get(features)
                 if not cells:

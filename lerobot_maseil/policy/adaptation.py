@@ -136,7 +136,7 @@ def adapt(
     object state) and its steps go to the plan step they are aligned with; r_max_k is the rounded mean over
     the demos of the steps aligned with step k. Each step's head is the prior of its skill conditioned by one
     conjugate update Lambda = Lambda0 + Phi^T Phi, Q = Q0 + Phi^T A over the demo steps
-    `config.head_conditioning` assigns to it.
+    `config.head_conditioning` assigns to it (none under "prior": the skill's prior itself).
 
     changepoints: (T,) bool per demo (True where a segment starts) to cut the demos with instead of the
     segmenter; a diagnostic (e.g. the kitchen's ground-truth subtask boundaries, to measure what segmentation
@@ -207,6 +207,8 @@ def adapt(
     else:
         if cfg.head_conditioning == "skill":
             uses = skills[None, :] == plan_skills[:, None]  # (K, S)
+        elif cfg.head_conditioning == "prior":
+            uses = torch.zeros(n_steps, n_segments, dtype=torch.bool, device=skills.device)
         else:
             uses = step_of_segment[None, :] == steps_k[:, None]
         point_mask = uses[:, point_segment]

@@ -13,7 +13,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
 SEGMENTATION_RULES = ("smoothed", "filtered", "map_drop", "k_segments", "effect")
 SWITCHING_RULES = ("fixed", "closed_loop", "effect", "env_progress")
-HEAD_CONDITIONING_RULES = ("segment", "skill", "aligned")
+HEAD_CONDITIONING_RULES = ("segment", "skill", "aligned", "prior")
 PLAN_DEMOS_RULES = ("first", "modal")
 SKILL_POSTERIORS = ("pcoc", "exact")
 SWITCH_FEATURES = ("robot+objects", "robot")
@@ -122,7 +122,9 @@ class MaseilConfig(PreTrainedConfig):
             every demo classified as step k's skill: one conjugate update over their union, so repeated skills
             share one conditioned head) or "aligned" (the first demo's segments make the plan; every demo is
             time-warped onto it by DTW and its steps condition the plan step they are aligned with, so that
-            all demos count even when their segment counts differ).
+            all demos count even when their segment counts differ) or "prior" (no conditioning: each step's
+            head is its skill's prior; the demos set only the plan's skills, lengths and end states, which tells
+            what the skill library knows on its own from what the few demo steps add).
         plan_demos: Which demos make the plan when their segment counts differ (with "segment" or "skill"
             conditioning; "aligned" always plans from the first): "first" (the first demo alone: its segments
             are the steps and, under "segment", condition their heads) or "modal" (the demos with the most

@@ -9,7 +9,9 @@ import pytest
 
 from lerobot_maseil.experiments.kitchen_protocol import score_summary
 from lerobot_maseil.experiments.ladder import (
+    READAPTED_ROWS,
     ROW_TITLES,
+    ROWS,
     LadderSettings,
     collect,
     demo_pace,
@@ -205,3 +207,10 @@ def test_the_expert_row_holds_the_expert_to_the_evaluation_horizon(tmp_path):
     s = LadderSettings(out=tmp_path, n_eval_episodes=1, episode_length=60).protocol("scripted", 0, "joints")
     result = row_expert(s, "MBLS", tmp_path / "cell")
     assert result["mean"] < 4.0 and result["mean_steps"] <= 60
+
+
+def test_every_row_has_a_title_and_every_title_a_row():
+    """The report lists rows in ROW_TITLES' order: a row without a title would never be printed."""
+    assert set(ROW_TITLES) == set(ROWS)
+    assert set(READAPTED_ROWS) <= set(ROWS)
+

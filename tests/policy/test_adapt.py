@@ -120,6 +120,22 @@ def test_multi_demo_plan_matches_a_per_demo_loop(conditioning):
         torch.testing.assert_close(plan.cov[k], stats.cov, rtol=1e-4, atol=1e-4)
 
 
+def test_prior_conditioning_keeps_each_steps_skill_prior_and_the_same_plan():
+    """head_conditioning="prior": the plan (skills, lengths, end states) is the one "segment" conditioning
+    makes, and each step's head is exactly its skill's prior, untouched by the demo steps."""
+    demos = [make_demo(seed, length) for seed, length in ((1, 24), (2, 30))]
+    observations, actions = [o for o, _ in demos], [a for _, a in demos]
+    conditioned = adapt(make_policy(head_conditioning="segment"), observations, actions)
+    policy = make_policy(head_conditioning="prior")
+    plan = adapt(policy, observations, actions)
+    for name in ("skills", "r_max", "end_state"):
+        torch.testing.assert_close(getattr(plan, name), getattr(conditioned, name))
+    prior = alpaca.prior_stats(policy.model.primitive_prior().head(plan.skills))
+    torch.testing.assert_close(plan.cov, prior.cov, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(plan.natural_mean, prior.natural_mean, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(conditioned.natural_mean, plan.natural_mean)
+
+
 def test_aligned_conditioning_pools_each_demos_time_warped_copy_of_a_step():
     """A second demo that is the first played at half speed (every step twice): DTW aligns each copy with
     its original, so step k's head is conditioned on segment k of the first demo and both copies of it."""
