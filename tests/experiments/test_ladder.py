@@ -213,4 +213,3 @@ def test_every_row_has_a_title_and_every_title_a_row():
     """The report lists rows in ROW_TITLES' order: a row without a title would never be printed."""
     assert set(ROW_TITLES) == set(ROWS)
     assert set(READAPTED_ROWS) <= set(ROWS)
-
