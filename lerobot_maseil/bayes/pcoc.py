@@ -135,14 +135,19 @@ def update(stats: PcocStats, noise_var: Tensor, phi: Tensor, labels: Tensor) -> 
     )
 
 
-def log_joint(stats: PcocStats, noise_var: Tensor, phi: Tensor) -> Tensor:
-    """log p(z = j, phi | eta) for every class: phi (..., d) -> (..., J)."""
+def log_likelihood(stats: PcocStats, noise_var: Tensor, phi: Tensor) -> Tensor:
+    """log p(phi | z = j, eta) = log N(phi; q_j / Lambda_j, 1 / Lambda_j + Sigma_j) for every class: phi (..., d)
+    -> (..., J)."""
     _check(stats, noise_var, phi)
     var = 1.0 / stats.precision + noise_var  # predictive variance 1/Lambda_j + Sigma_j, (J, d)
     diff = phi[..., None, :] - stats.mean  # (..., J, d)
-    log_density = -0.5 * (LOG_2PI + var.log() + diff.square() / var).sum(-1)
+    return -0.5 * (LOG_2PI + var.log() + diff.square() / var).sum(-1)
+
+
+def log_joint(stats: PcocStats, noise_var: Tensor, phi: Tensor) -> Tensor:
+    """log p(z = j, phi | eta) for every class: phi (..., d) -> (..., J)."""
     log_prior = stats.concentration.log() - stats.concentration.sum(-1, keepdim=True).log()
-    return log_prior + log_density
+    return log_prior + log_likelihood(stats, noise_var, phi)
 
 
 def class_log_posterior(stats: PcocStats, noise_var: Tensor, phi: Tensor) -> Tensor:

@@ -93,6 +93,12 @@ class MaseilConfig(PreTrainedConfig):
             mean_j H(q_j) over the segments of a batch (0: the paper's NELBO alone). The NELBO's KL(q || Uniform)
             pulls every q_j to uniform while the reconstruction rewards the best head for every segment: heads
             collapse to one (measured: usage entropy 0-0.64 nats of log 7 on human demos).
+        skill_effect_weight: Weight w_e of the segment's effect in its skill likelihood (0: the actions alone).
+            With w_e > 0 a skill also generates what its segment does to the objects, e_j = o_end - o_start
+            (the object part of the environment state, normalised), from a diagonal Gaussian of its own
+            (a PCOC class-conditional: mean and variance learnt per skill): log p(segment_j | z) =
+            log pi_a(actions_j | states_j, z) + w_e log N(e_j; mu_z, Sigma_z). The actions alone do not tell
+            skills apart in the kitchen (one head takes every segment), while the object a segment moves does.
         hazard: Prior changepoint probability per step lambda of MOCA.
         learn_hazard: Learn the hazard (its logit is a parameter) instead of keeping it fixed.
         max_run_length: Number R of run-length hypotheses of MOCA (the last one absorbs longer runs).
@@ -221,6 +227,7 @@ class MaseilConfig(PreTrainedConfig):
     pcoc_init_std: float = 1.0
     skill_posterior: str = "exact"
     skill_information_weight: float = 0.0
+    skill_effect_weight: float = 0.0
 
     # E-step: MOCA run-length filter.
     hazard: float = 1.0 / 60.0
@@ -379,6 +386,10 @@ class MaseilConfig(PreTrainedConfig):
             raise ValueError(f"skill_posterior: expected one of {SKILL_POSTERIORS}, got {self.skill_posterior!r}")
         if not self.skill_information_weight >= 0:
             raise ValueError(f"skill_information_weight: expected >= 0, got {self.skill_information_weight}")
+        if not self.skill_effect_weight >= 0:
+            raise ValueError(f"skill_effect_weight: expected >= 0, got {self.skill_effect_weight}")
+        if self.skill_effect_weight and self.n_object_dims == 0:
+            raise ValueError("skill_effect_weight > 0 needs object state: n_object_dims > 0")
         if self.optimizer_weight_decay < 0 or self.optimizer_grad_clip_norm < 0:
             raise ValueError("optimizer_weight_decay, optimizer_grad_clip_norm: expected >= 0")
 
@@ -435,6 +446,8 @@ class MaseilConfig(PreTrainedConfig):
             )
         if self.segmentation_rule == "effect" and self.n_object_dims == 0:
             raise ValueError("segmentation_rule='effect' needs object state: n_object_dims > 0")
+        if self.skill_effect_weight and self.n_object_dims == 0:
+            raise ValueError("skill_effect_weight > 0 needs object state: n_object_dims > 0")
 
     @property
     def env_state_dim(self) -> int:

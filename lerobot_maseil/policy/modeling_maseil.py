@@ -119,6 +119,14 @@ class Maseil(nn.Module):
         self.lstm = nn.LSTM(config.hierarchy_input_dim, config.lstm_hidden_dim, config.lstm_n_layers, batch_first=True)
         self.projection = nn.Linear(config.lstm_hidden_dim, config.embedding_dim)
         self.pcoc = pcoc.PcocPrior(config.n_skills, config.embedding_dim, mean_init_std=config.pcoc_init_std)
+        # What each skill does to the objects: one diagonal Gaussian per skill over a segment's object change,
+        # only with skill_effect_weight (older checkpoints hold no such weights).
+        if config.skill_effect_weight:
+            self.effect_model = pcoc.PcocPrior(
+                config.n_skills, config.n_object_dims, mean_init_std=config.pcoc_init_std
+            )
+            # Only the class-conditional densities are read: the skills' prior p(z) is the NELBO's uniform.
+            self.effect_model.log_concentration.requires_grad_(False)
 
     # --- inputs -------------------------------------------------------------------------------------
     def select_features(self, rule: str, state: Tensor, env_state: Tensor) -> Tensor:
@@ -188,14 +196,27 @@ class Maseil(nn.Module):
         stats = self.pcoc()
         return pcoc.class_log_posterior(stats, self.pcoc.noise_var, self.embed(segments))
 
+    def effect_log_likelihood(self, hier: Segments) -> Tensor:
+        """log N(e_j; mu_z, Sigma_z) of each segment's object change e_j = o_end - o_start under every skill's
+        effect model, (S, N), from the hierarchy's input segments (robot state, object state, action)."""
+        n_robot = self.config.robot_state_feature.shape[0]
+        objects = hier.values[..., n_robot : n_robot + self.config.n_object_dims]  # (S, L, n_obj)
+        last = (hier.lengths - 1).clamp(min=0)  # (S,)
+        change = objects[torch.arange(objects.shape[0], device=objects.device), last] - objects[:, 0]  # (S, n_obj)
+        return pcoc.log_likelihood(self.effect_model(), self.effect_model.noise_var, change)
+
     def score_segments(
         self, state: Tensor, env_state: Tensor, action: Tensor, changepoints: Tensor, mask: Tensor
     ) -> tuple[Segments, Tensor, Tensor]:
         """The M-step's view of windows cut at changepoints (B, T): (the segments, log pi_a(segment_j | z) (S, N)
-        with every segment scored under every head in one call, log q(z | h_j) (S, N))."""
+        with every segment scored under every head in one call, plus skill_effect_weight x the log-likelihood of
+        its object change under each skill's effect model, log q(z | h_j) (S, N))."""
         segments, seg_phi, seg_action, hier = self.gather(state, env_state, action, changepoints, mask)
         seg_stats = alpaca.segment_statistics(seg_phi, seg_action, segments.mask)
-        return segments, alpaca.score_heads(self.primitive_prior(), seg_stats), self.skill_log_posterior(hier)
+        log_lik = alpaca.score_heads(self.primitive_prior(), seg_stats)  # (S, N)
+        if self.config.skill_effect_weight:
+            log_lik = log_lik + self.config.skill_effect_weight * self.effect_log_likelihood(hier)
+        return segments, log_lik, self.skill_log_posterior(hier)
 
     def forward(self, state: Tensor, env_state: Tensor, action: Tensor, mask: Tensor) -> tuple[Tensor, dict]:
         """Loss of a batch of windows: state (B, T, ds), env_state (B, T, de), action (B, T, da), mask (B, T)."""

@@ -70,11 +70,13 @@ def test_log_joint_is_dirichlet_predictive_times_gaussian_predictive():
     stats = pcoc.update(stats0, noise_var, *_samples(10))
     query = torch.tensor([0.5, -0.2, 1.0, 0.0], dtype=torch.float64)
     got = pcoc.log_joint(stats, noise_var, query)
+    likelihood = pcoc.log_likelihood(stats, noise_var, query)
     for j in range(3):
         var = 1.0 / stats.precision[j] + noise_var[j]  # Lambda^{-1} + Sigma (not + Sigma^{-1})
         density = torch.distributions.Normal(stats.mean[j], var.sqrt()).log_prob(query).sum()
         prior = math.log(float(stats.concentration[j] / stats.concentration.sum()))
         assert torch.allclose(got[j], density + prior, atol=1e-12)
+        assert torch.allclose(likelihood[j], density, atol=1e-12)
 
 
 @settings(max_examples=30, deadline=None)

@@ -112,6 +112,12 @@ def segment_by_segment(policy: MaseilPolicy, batch: dict) -> tuple[torch.Tensor,
             a = batch[ACTION][b, s:e]
             phi = model.primitive_backbone(x)
             log_lik = torch.stack([alpaca.segment_log_evidence(prior.head(z), phi, a) for z in range(n_skills)])
+            if policy.config.skill_effect_weight:  # the object change's density under each skill, as a Normal
+                change = batch[OBS_ENV_STATE][b, e - 1, :21] - batch[OBS_ENV_STATE][b, s, :21]
+                effect = model.effect_model()
+                std = (1.0 / effect.precision + model.effect_model.noise_var).sqrt()
+                density = torch.distributions.Normal(effect.mean, std).log_prob(change).sum(-1)  # (N,)
+                log_lik = log_lik + policy.config.skill_effect_weight * density
             _, (h, _) = model.lstm(
                 torch.cat([batch[OBS_STATE][b, s:e], batch[OBS_ENV_STATE][b, s:e, :21], a], -1)[None]
             )
@@ -162,11 +168,13 @@ def test_loss_is_e_nll_plus_nelbo_by_exact_enumeration(information_weight, rule)
     assert info["e_nll"] == pytest.approx(float(e_nll.detach()), rel=1e-5)
 
 
-def test_the_exact_skill_posterior_is_the_nelbo_at_its_minimum_and_pcoc_learns_it():
+@pytest.mark.parametrize("effect_weight", [0.0, 0.5])
+def test_the_exact_skill_posterior_is_the_nelbo_at_its_minimum_and_pcoc_learns_it(effect_weight):
     """skill_posterior="exact": per segment, -log mean_z pi_a(segment | z) (the NELBO at q = p(z | segment)) plus
     KL(p(z | segment) || q(z | h)) for PCOC, against a loop over segments; no q on the simplex gives a lower
-    NELBO than the posterior; the heads' gradient does not depend on PCOC, and PCOC's comes from the KL alone."""
-    policy = make_policy()  # the default
+    NELBO than the posterior; the heads' gradient does not depend on PCOC, and PCOC's comes from the KL alone.
+    With skill_effect_weight, pi_a(segment | z) also holds w_e log N(object change; skill z's effect model)."""
+    policy = make_policy(skill_effect_weight=effect_weight)  # the default, with or without the effect term
     assert policy.config.skill_posterior == "exact"
     batch = make_batch(pad_from={0: 20})
     loss, info = policy.forward(batch)
@@ -398,6 +406,31 @@ def test_adapt_then_select_action_runs_each_conditioned_skill_for_r_max_steps(ph
             policy.model.primitive_features(obs[OBS_STATE], obs[OBS_ENV_STATE])
 
 
+def test_the_effect_model_learns_and_tells_skills_apart_where_the_heads_cannot():
+    """skill_effect_weight: the effect model gets a gradient, and two segments with the same actions but
+    different object changes get different skill posteriors only through it."""
+    policy = make_policy(skill_effect_weight=1.0)
+    loss, _ = policy.forward(make_batch(pad_from={0: 20}))
+    loss.backward()
+    trained = [p for p in policy.model.effect_model.parameters() if p.requires_grad]
+    assert len(trained) == 3 and all(bool(p.grad.abs().sum() > 0) for p in trained)
+    with torch.no_grad():
+        policy.model.effect_model.prior_mean.zero_()
+        policy.model.effect_model.prior_mean[1, 4] = 3.0  # skill 1 moves object dimension 4 by +3
+    batch = make_batch()
+    state, env, action = batch[OBS_STATE][:1], batch[OBS_ENV_STATE][:1].clone(), batch[ACTION][:1]
+    cut = torch.zeros(1, T, dtype=torch.bool)
+    cut[0, 12] = True
+    env[0, :, :21] = 0.0
+    env[0, 12:, 4] = torch.linspace(0.0, 3.0, T - 12)  # the second segment moves dimension 4 by +3
+    mask = torch.ones(1, T, dtype=torch.bool)
+    with torch.no_grad():
+        _, log_lik, _ = policy.model.score_segments(state, env, action, cut, mask)
+        heads_only = make_policy(skill_effect_weight=0.0).model.score_segments(state, env, action, cut, mask)[1]
+    change = log_lik - heads_only  # w_e log N(e_j; mu_z, Sigma_z), (2, N)
+    assert int(change[1].argmax()) == 1 and int(change[0].argmax()) != 1
+
+
 def test_save_and_reload_gives_the_same_loss(tmp_path):
     policy = make_policy()
     batch = make_batch()
@@ -471,3 +504,20 @@ def test_the_one_e_step_is_the_composition_it_replaces(rule, monkeypatch):
     plain = estep.e_step(model, batch[OBS_STATE], batch[OBS_ENV_STATE], batch[ACTION], mask)
     assert (plain.smoothed is None) == (rule != "smoothed")  # the smoothed rule computes it anyway
     assert torch.equal(plain.changepoints, result.changepoints)
+
+
+def test_save_and_reload_keeps_the_effect_model(tmp_path):
+    policy = make_policy(skill_effect_weight=0.5)
+    batch = make_batch()
+    policy.save_pretrained(tmp_path)
+    reloaded = MaseilPolicy.from_pretrained(tmp_path)
+    assert reloaded.config.skill_effect_weight == 0.5
+    policy.eval(), reloaded.eval()
+    torch.testing.assert_close(reloaded.model.effect_model.prior_mean, policy.model.effect_model.prior_mean)
+    torch.testing.assert_close(reloaded.forward(batch)[0], policy.forward(batch)[0])
+
+
+@pytest.mark.parametrize("overrides", [{"skill_effect_weight": -1.0}, {"skill_effect_weight": 1.0, "n_object_dims": 0}])
+def test_the_effect_weight_is_checked(overrides):
+    with pytest.raises(ValueError, match="skill_effect_weight"):
+        make_config(**overrides)
