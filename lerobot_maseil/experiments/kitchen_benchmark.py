@@ -25,8 +25,9 @@ For every data source (human demos, scripted expert), target order (MBLS, MKSH, 
     segment    human targets: `lerobot-maseil-segment` of the MASEIL seed-0 checkpoint on all target demos,
                once per segmentation rule: boundary F1 within +-10 steps.
 
-Stages write `result.json` and are skipped when it exists: an interrupted run resumes. Independent stages
-run `jobs` at a time. The report (`kitchen.json`, `kitchen.md`, `kitchen_scores.png` and one run-length plot
+Every stage runs on the stage runner (experiments/stages.py): it writes `result.json` and is skipped when it
+exists, so an interrupted run resumes; it records its inputs (command, settings, the paths it reads) and runs
+again when they change, and so does every stage that read its output. Independent stages run `jobs` at a time. The report (`kitchen.json`, `kitchen.md`, `kitchen_scores.png` and one run-length plot
 per order) is built from the stage results only.
 """
 
@@ -60,13 +61,12 @@ from lerobot_maseil.experiments.kitchen_protocol import (
 from lerobot_maseil.experiments.peers import ACT_SMALL, DIFFUSION_SMALL
 from lerobot_maseil.experiments.stages import (
     RESULT,
-    finish_stage,
     relative_paths,
     run_adapt,
     run_lerobot_train,
     run_segment,
+    run_stage,
     settings_record,
-    stage_result,
     write_report_files,
 )
 from lerobot_maseil.io_utils import replaced_file, write_text_atomic
@@ -236,44 +236,59 @@ def pretrain_set(source: str, target: str) -> str:
     return "play" if source == "scripted" else f"without_{target}"
 
 
-def stage_data(b: BenchmarkSettings, source: str, name: str, make: Callable[[Path], dict]) -> dict:
-    stage = b.out / source / "data" / name
-    if (result := stage_result(stage)) is not None:
-        return result
-    start = time.perf_counter()
-    return finish_stage(stage, {**make(stage / "dataset"), "wall_s": time.perf_counter() - start})
+def data_inputs(b: BenchmarkSettings, source: str) -> dict:
+    """What a data stage of `source` reads from the settings (the rest is in its own inputs)."""
+    if source == "human":
+        return {"source": source, "demos_path": b.demos_path}
+    return {
+        "source": source,
+        "play_orders": b.play_orders,
+        "action_noise": b.action_noise,
+        "action_label": b.action_label,
+    }
+
+
+def stage_data(b: BenchmarkSettings, source: str, name: str, make: Callable[[Path], dict], inputs: dict) -> dict:
+    """A dataset written by `make(<stage>/dataset)`; runs again when `inputs` (what `make` reads) change."""
+
+    def compute(stage: Path) -> dict:
+        start = time.perf_counter()
+        return {**make(stage / "dataset"), "wall_s": time.perf_counter() - start}
+
+    return run_stage(b.out / source / "data" / name, compute, {**data_inputs(b, source), **inputs})
 
 
 def prepare_target(b: BenchmarkSettings, source: str, target: str) -> dict:
     """The target's demos, then the adaptation / held-out split (LeRobot's split_dataset, own stats each)."""
     s = b.data_settings()
     demos = stage_data(
-        b, source, f"target_{target}", lambda out: write_target_demos(out, source, target, s, b.target_episodes)
+        b,
+        source,
+        f"target_{target}",
+        lambda out: write_target_demos(out, source, target, s, b.target_episodes),
+        {"target": target, "target_episodes": b.target_episodes},
     )
-    stage = b.out / source / "data" / f"split_{target}"
-    if (result := stage_result(stage)) is not None:
-        return {**demos, **result}
-    from lerobot.datasets import dataset_tools
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    dataset = LeRobotDataset(f"local/{target}", root=demos["target"])
-    n = dataset.meta.total_episodes
-    if n <= b.adapt_demos:
-        raise RuntimeError(f"{source} {target}: {n} demos, need more than adapt_demos = {b.adapt_demos}")
-    splits_dir = stage / "splits"
-    if splits_dir.exists():
-        shutil.rmtree(splits_dir)
-    dataset_tools.split_dataset(
-        dataset, {"adapt": list(range(b.adapt_demos)), "heldout": list(range(b.adapt_demos, n))}, output_dir=splits_dir
-    )
-    split = {"adapt": str(splits_dir / "adapt"), "heldout": str(splits_dir / "heldout"), "n_target_demos": n}
-    return {**demos, **finish_stage(stage, split)}
+    def split(stage: Path) -> dict:
+        from lerobot.datasets import dataset_tools
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        dataset = LeRobotDataset(f"local/{target}", root=demos["target"])
+        n = dataset.meta.total_episodes
+        if n <= b.adapt_demos:
+            raise RuntimeError(f"{source} {target}: {n} demos, need more than adapt_demos = {b.adapt_demos}")
+        splits_dir = stage / "splits"
+        if splits_dir.exists():
+            shutil.rmtree(splits_dir)
+        episodes = {"adapt": list(range(b.adapt_demos)), "heldout": list(range(b.adapt_demos, n))}
+        dataset_tools.split_dataset(dataset, episodes, output_dir=splits_dir)
+        return {"adapt": str(splits_dir / "adapt"), "heldout": str(splits_dir / "heldout"), "n_target_demos": n}
+
+    inputs = {"demos": demos["target"], "adapt_demos": b.adapt_demos}
+    return {**demos, **run_stage(b.out / source / "data" / f"split_{target}", split, inputs)}
 
 
 def stage_pretrain(b: BenchmarkSettings, source: str, trainset: str, data: str, system: System, seed: int) -> dict:
-    stage = b.out / source / "pretrain" / trainset / system.name / f"seed{seed}"
-    if (result := stage_result(stage)) is not None:
-        return result
     args = [
         *system.train_args,
         "--policy.device=cpu",
@@ -282,8 +297,10 @@ def stage_pretrain(b: BenchmarkSettings, source: str, trainset: str, data: str, 
         f"--dataset.root={data}",
         "--wandb.enable=false",
     ]
-    return finish_stage(
-        stage, run_lerobot_train(stage, args, system.pretrain_steps, system.batch_size, seed, threads=1)
+    return run_stage(
+        b.out / source / "pretrain" / trainset / system.name / f"seed{seed}",
+        lambda stage: run_lerobot_train(stage, args, system.pretrain_steps, system.batch_size, seed, threads=1),
+        {"args": args, "steps": system.pretrain_steps, "batch_size": system.batch_size, "seed": seed},
     )
 
 
@@ -293,11 +310,8 @@ def cell_dir(b: BenchmarkSettings, source: str, target: str, system: System, see
 
 def stage_adapt(b: BenchmarkSettings, root: Path, target: dict, system: System, pretrained: dict, seed: int) -> dict:
     """Baselines: gradient fine-tuning on the adaptation demos. MASEIL: conjugate adaptation to them."""
-    stage = root / "adapt"
-    if (result := stage_result(stage)) is not None:
-        return result
     if system.is_maseil:
-        return maseil_adapt(b, stage, target, pretrained)
+        return maseil_adapt(b, root / "adapt", target, pretrained)
     args = [
         f"--policy.path={pretrained['checkpoint']}",
         "--policy.device=cpu",
@@ -306,37 +320,46 @@ def stage_adapt(b: BenchmarkSettings, root: Path, target: dict, system: System, 
         f"--dataset.root={target['adapt']}",
         "--wandb.enable=false",
     ]
-    run = run_lerobot_train(
-        stage, args, system.finetune_steps, system.batch_size, seed, threads=1, log_name="finetune.log"
-    )
-    return finish_stage(
-        stage,
-        {
+
+    def finetune(stage: Path) -> dict:
+        run = run_lerobot_train(
+            stage, args, system.finetune_steps, system.batch_size, seed, threads=1, log_name="finetune.log"
+        )
+        return {
             "checkpoint": run["checkpoint"],
             "kind": "finetune",
             "steps": run["steps"],
             "adapt_s": run["wall_s"],
             "last_log": run["last_log"],
-        },
-    )
+        }
+
+    inputs = {"args": args, "steps": system.finetune_steps, "batch_size": system.batch_size, "seed": seed}
+    return run_stage(root / "adapt", finetune, inputs)
 
 
 def maseil_adapt(
     b: BenchmarkSettings, stage: Path, target: dict, pretrained: dict, extra_args: Sequence[str] = ()
 ) -> dict:
     """`lerobot-maseil-adapt` on the adaptation demos into `stage/checkpoint`."""
-    record = run_adapt(stage, pretrained["checkpoint"], target["adapt"], b.adapt_demos, 1, extra_args)
-    return finish_stage(
-        stage,
-        {
+
+    def conjugate(stage: Path) -> dict:
+        record = run_adapt(stage, pretrained["checkpoint"], target["adapt"], b.adapt_demos, 1, extra_args)
+        return {
             "checkpoint": record["checkpoint"],
             "kind": "conjugate",
             "cli_wall_s": record["cli_wall_s"],
             "adapt_s": record["adaptation_wall_time_s"],
             "plan_skills": record["plan_skills"],
             "plan_r_max": record["plan_r_max"],
-        },
-    )
+        }
+
+    inputs = {
+        "checkpoint": pretrained["checkpoint"],
+        "demos": target["adapt"],
+        "n_demos": b.adapt_demos,
+        "args": list(extra_args),
+    }
+    return run_stage(stage, conjugate, inputs)
 
 
 def stage_oracle(
@@ -373,9 +396,7 @@ def stage_readapt(
 ) -> dict:
     """A MASEIL cell's checkpoint adapted again with extra `lerobot-maseil-adapt` arguments into
     `root/adapt_stage`, then evaluated with fixed switching into `root/eval_stage`: {"adapt", "eval"}."""
-    stage = root / adapt_stage
-    if (adapted := stage_result(stage)) is None:
-        adapted = maseil_adapt(b, stage, demos, pretrained, extra_args)
+    adapted = maseil_adapt(b, root / adapt_stage, demos, pretrained, extra_args)
     return {"adapt": adapted, "eval": stage_evaluate(b, root, source, target, adapted, seed, "fixed", eval_stage)}
 
 
@@ -389,41 +410,51 @@ def stage_evaluate(
     switching: str | None,
     name: str | None = None,
 ) -> dict:
-    stage = root / (name or f"eval_{switching or 'policy'}")
-    if (result := stage_result(stage)) is not None:
-        return result
     policy_args = switching_args(switching, ProtocolSettings().closed_loop_args) if switching else []
-    result = run_kitchen_eval(
-        stage,
-        adapted["checkpoint"],
-        policy_args,
-        target,
-        b.init_state(source),
-        b.episode_length,
-        b.n_eval_episodes,
-        b.n_eval_episodes,  # one batch of envs (stages.run_lerobot_eval)
-        seed,
-        threads=1,
-    )
-    return finish_stage(stage, {"switching": switching, **result})
+
+    def evaluate(stage: Path) -> dict:
+        result = run_kitchen_eval(
+            stage,
+            adapted["checkpoint"],
+            policy_args,
+            target,
+            b.init_state(source),
+            b.episode_length,
+            b.n_eval_episodes,
+            b.n_eval_episodes,  # one batch of envs (stages.run_lerobot_eval)
+            seed,
+            threads=1,
+        )
+        return {"switching": switching, **result}
+
+    inputs = {
+        "checkpoint": adapted["checkpoint"],
+        "policy_args": policy_args,
+        "target": target,
+        "init_state": b.init_state(source),
+        "episode_length": b.episode_length,
+        "n_episodes": b.n_eval_episodes,
+        "seed": seed,
+    }
+    return run_stage(root / (name or f"eval_{switching or 'policy'}"), evaluate, inputs)
 
 
 def stage_segment(b: BenchmarkSettings, target: str, demos: dict, checkpoint: str, rule: str) -> dict:
-    stage = b.out / "human" / "segmentation" / target / rule
-    if (result := stage_result(stage)) is not None:
-        return result
-    run = run_segment(stage, checkpoint, demos["target"], 1, [*SEGMENTATION_RULES[rule], "--plots=1"])
-    summary = run["summary"]
-    return finish_stage(
-        stage,
-        {
+    args = [*SEGMENTATION_RULES[rule], "--plots=1"]
+
+    def segment(stage: Path) -> dict:
+        run = run_segment(stage, checkpoint, demos["target"], 1, args)
+        summary = run["summary"]
+        return {
             **summary["boundary_score"],
             "rule": summary["segmentation"],
             "episodes": summary["n_episodes"],
             "plots": run["plots"],
             "wall_s": run["wall_s"],
-        },
-    )
+        }
+
+    inputs = {"checkpoint": checkpoint, "demos": demos["target"], "args": args}
+    return run_stage(b.out / "human" / "segmentation" / target / rule, segment, inputs)
 
 
 # --- measurements (in process, one at a time) ------------------------------------------------------------
@@ -520,20 +551,27 @@ def adaptation_time_long_demo(checkpoint: str, demos: Sequence[dict], steps: int
 def stage_measure(
     b: BenchmarkSettings, root: Path, target: dict, system: System, pretrained: dict, adapted: dict
 ) -> dict:
-    stage = root / "measure"
-    if (result := stage_result(stage)) is not None:
-        return result
-    start = time.perf_counter()
-    policy, preprocessor = load_policy(adapted["checkpoint"])
-    heldout = normalised_demos(preprocessor, target["heldout"])
-    result = {
-        "latency": select_action_latency(policy, heldout[0]),
-        "parameters": int(sum(p.numel() for p in policy.parameters())),
+
+    def measure(stage: Path) -> dict:
+        start = time.perf_counter()
+        policy, preprocessor = load_policy(adapted["checkpoint"])
+        heldout = normalised_demos(preprocessor, target["heldout"])
+        result = {
+            "latency": select_action_latency(policy, heldout[0]),
+            "parameters": int(sum(p.numel() for p in policy.parameters())),
+        }
+        if system.bayesian:
+            result["calibration"] = action_calibration(policy, heldout)
+            result["long_demo_adaptation"] = adaptation_time_long_demo(pretrained["checkpoint"], heldout)
+        return {**result, "wall_s": time.perf_counter() - start}
+
+    inputs = {
+        "checkpoint": adapted["checkpoint"],
+        "pretrained": pretrained["checkpoint"],
+        "heldout": target["heldout"],
+        "bayesian": system.bayesian,
     }
-    if system.bayesian:
-        result["calibration"] = action_calibration(policy, heldout)
-        result["long_demo_adaptation"] = adaptation_time_long_demo(pretrained["checkpoint"], heldout)
-    return finish_stage(stage, {**result, "wall_s": time.perf_counter() - start})
+    return run_stage(root / "measure", measure, inputs)
 
 
 # --- orchestration -------------------------------------------------------------------------------------------
@@ -568,7 +606,11 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
             excluded = list(b.targets) if trainset == "play" else [trainset.removeprefix("without_")]
             data_tasks.append(
                 lambda source=source, trainset=trainset, excluded=excluded: stage_data(
-                    b, source, f"train_{trainset}", lambda out: write_training_data(out, source, excluded, s)
+                    b,
+                    source,
+                    f"train_{trainset}",
+                    lambda out: write_training_data(out, source, excluded, s),
+                    {"excluded": excluded},
                 )
             )
             keys.append(("train", source, trainset))

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from lerobot_maseil.experiments import kitchen_benchmark as benchmark
 from lerobot_maseil.experiments.kitchen_benchmark import BenchmarkSettings, calibration_metrics
 from lerobot_maseil.experiments.kitchen_protocol import score_summary
+from lerobot_maseil.experiments.stages import INPUTS, RUN_ID
 from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
 from tests.recorded_eval import assert_scores_are_the_recorded_rollouts
 
@@ -146,6 +147,16 @@ def test_a_tiny_benchmark_of_bc_and_maseil_writes_a_consistent_report(tmp_path, 
     # The adaptation split holds the first demos only, and no stage reads the held-out ones for training.
     split = report["data"]["target/human/MBLS"]
     assert split["adapt"].endswith("adapt") and split["heldout"].endswith("heldout")
+
+    # Every stage records what it ran on, and the same command again finds every stage finished: no stage's
+    # recorded inputs hold anything that changes from run to run.
+    runs = {path.parent: path.read_text() for path in out.rglob(RUN_ID)}
+    assert all((stage / INPUTS).is_file() for stage in runs), [str(p) for p in runs if not (p / INPUTS).is_file()]
+    evaluation = json.loads((out / "human/MBLS/maseil/seed0/eval_fixed" / INPUTS).read_text())
+    assert evaluation["episode_length"] == 12 and evaluation["checkpoint"].endswith("adapt/checkpoint")
+    assert evaluation["upstream_runs"] == [runs[out / "human/MBLS/maseil/seed0/adapt"]]
+    benchmark.main(args)
+    assert {path.parent: path.read_text() for path in out.rglob(RUN_ID)} == runs
 
 
 def test_readme_block_is_replaced_by_the_reports_command_and_table(tmp_path):
