@@ -29,7 +29,9 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          DIAGNOSTIC (row 3p): row 3 with each step's head left at its skill's prior
                          (`--policy.head_conditioning=prior`): what the labelled skill library does without
                          the demo steps' conditioning. Not run unless asked (--rows), nor its method twin
-                         maseil_prior (row 6p, no labels).
+                         maseil_prior (row 6p, no labels), nor row 3 tempered (labelled_tempered{2,4,8}_
+                         env_progress: each demo step weighs 1/T) or adapted on 10 demos
+                         (labelled_demos10_env_progress).
     labelled_fixed       DIAGNOSTIC (row 4): the same plan with the method's fixed r_max switching.
     labelled_pcoc_fixed  DIAGNOSTIC (row 5): the same checkpoint and true segments, each segment's skill from
                          PCOC, fixed r_max.
@@ -139,6 +141,15 @@ ADAPTATIONS |= {
     "modal_effect": (("--policy.plan_demos=modal", *EFFECT), None, "method"),
     **{f"tempered{x}": ((f"--policy.adaptation_temperature={x}",), None, "method") for x in TEMPERATURES},
     "labelled_prior": ((TRUE_SEGMENTS, TRUE_SKILLS, PRIOR_HEADS), None, "labelled"),
+    **{
+        f"labelled_tempered{x}": (
+            (TRUE_SEGMENTS, TRUE_SKILLS, f"--policy.adaptation_temperature={x}"),
+            None,
+            "labelled",
+        )
+        for x in TEMPERATURES
+    },
+    "labelled_demos10": ((TRUE_SEGMENTS, TRUE_SKILLS), 10, "labelled"),
     "prior": ((PRIOR_HEADS,), None, "method"),
 }
 ENV_COMPLETION = ("--env.goal=current_subtask",)  # what the env_progress switching reads
@@ -148,6 +159,11 @@ READAPTED_ROWS = {
     "labelled_effect_segments": ("labelled_effect_segments", "effect", ()),
     "labelled_fixed": ("labelled_true_skills", "fixed", ()),
     "labelled_prior_env_progress": ("labelled_prior", "env_progress", ENV_COMPLETION),
+    **{
+        f"labelled_tempered{x}_env_progress": (f"labelled_tempered{x}", "env_progress", ENV_COMPLETION)
+        for x in TEMPERATURES
+    },
+    "labelled_demos10_env_progress": ("labelled_demos10", "env_progress", ENV_COMPLETION),
     "labelled_pcoc_fixed": ("labelled_pcoc", "fixed", ()),
     "maseil_true_segments_env_progress": ("true_segments", "env_progress", ENV_COMPLETION),
     "maseil_true_segments_effect": ("true_segments_effect", "effect", ()),
@@ -182,7 +198,14 @@ DEFAULT_ROWS = (
 DEMO_COUNT_ROWS = tuple(r for n in DEMO_COUNTS for r in (f"maseil_fixed_demos{n}", f"maseil_aligned_demos{n}"))
 # Every row there is; a run asks for DEFAULT_ROWS unless told (the others re-adapt the method's checkpoint).
 TEMPERED_ROWS = tuple(f"maseil_tempered{x}" for x in TEMPERATURES)
-PRIOR_ROWS = ("labelled_prior_env_progress", "maseil_prior")
+# Row 3 with its heads conditioned less (tempered, down to not at all) or on more demos: what the labelled skill
+# library's priors and its demo conditioning each carry.
+PRIOR_ROWS = (
+    "labelled_prior_env_progress",
+    *(f"labelled_tempered{x}_env_progress" for x in TEMPERATURES),
+    "labelled_demos10_env_progress",
+    "maseil_prior",
+)
 ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS + ("maseil_modal", "maseil_modal_effect") + TEMPERED_ROWS + PRIOR_ROWS
 ROW_TITLES = {
     "expert": "1. scripted expert (DIAGNOSTIC: harness check)",
@@ -192,8 +215,14 @@ ROW_TITLES = {
     "labelled_effect": "3e. the same, switched by the effect rule (no labels in the switching; DIAGNOSTIC)",
     "labelled_effect_segments": "3s. the same heads (DIAGNOSTIC), adapted on the effect rule's segments with "
     "PCOC's ids, effect switching: no label at test time",
+    **{
+        f"labelled_tempered{x}_env_progress": f"3t (T = {x}). row 3 with each demo step weighing 1/{x} in the "
+        "heads' conditioning (adaptation_temperature) (DIAGNOSTIC)"
+        for x in TEMPERATURES
+    },
     "labelled_prior_env_progress": "3p. the same plan, each step's head its skill's prior with no demo "
     "conditioning (head_conditioning=prior), switched on env completion (DIAGNOSTIC)",
+    "labelled_demos10_env_progress": "3 (10 demos). row 3 adapted on 10 target demos (DIAGNOSTIC)",
     "labelled_fixed": "4. the same, fixed r_max (DIAGNOSTIC)",
     "labelled_pcoc_fixed": "5. the same, skill ids from PCOC on the true segments, fixed r_max (DIAGNOSTIC)",
     "maseil_true_segments_env_progress": "4'. MASEIL adapted on the demos' true segments, switched on env "
