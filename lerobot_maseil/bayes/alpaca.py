@@ -309,6 +309,28 @@ def segment_log_evidence(prior: Prior, phi: Tensor, y: Tensor, mask: Tensor | No
     return log_evidence(prior, segment_statistics(phi, y, mask))
 
 
+def score_heads_prior_predictive(prior: Prior, phi: Tensor, y: Tensor, mask: Tensor) -> Tensor:
+    """sum_t log N(y_t; K0^T phi_t, (1 + phi_t^T P0 phi_t) Sigma_eps) of every segment under every head's prior
+    alone, each step predicted with no step of its segment seen: (S, N) from a multi-head prior (N, ...) and
+    segments phi (S, L, n_phi), y (S, L, n_y), mask (S, L) bool.
+
+    The evidence of a segment, sum_t log p(y_t | y_<t), sees its own earlier steps: a broad P0 lets the
+    conditioning fit each segment while K0 itself need not act. This term asks K0 to."""
+    n_phi, n_y = _check_prior(prior)
+    _check_xy(phi, y, n_phi, n_y, min_ndim=3)
+    if prior.mean.ndim != 3:
+        raise ValueError(f"prior.mean: expected a multi-head prior (N, n_phi, n_y), got {tuple(prior.mean.shape)}")
+    mask = check_mask("mask", mask, phi.shape[:-1])
+    mean = torch.einsum("slp,npy->snly", phi, prior.mean)  # K0^T phi, (S, N, L, n_y)
+    if prior.cov.ndim == 3:
+        quad = torch.einsum("slp,npq,slq->snl", phi, prior.cov, phi)  # phi^T P0 phi, (S, N, L)
+    else:
+        quad = ((phi @ prior.cov) * phi).sum(-1)[:, None]  # one P0 for every head, (S, 1, L)
+    var = (1.0 + quad)[..., None] * prior.noise_var[None, :, None, :]  # (S, N, L, n_y)
+    per_step = gaussian_log_prob(y[:, None], mean, var)  # (S, N, L)
+    return (per_step * mask[:, None]).sum(-1)
+
+
 def score_heads(prior: Prior, seg: SegmentStats) -> Tensor:
     """Log evidence of every segment (S,) under every head (N,) of a multi-head prior: (S, N).
 

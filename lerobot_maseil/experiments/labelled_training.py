@@ -73,19 +73,24 @@ def labelled_loss(model: Maseil, state: Tensor, env_state: Tensor, action: Tenso
     state, env_state, action = zero_padding(mask, state, env_state, action)
     changepoints = torch.zeros_like(mask)
     changepoints[:, 1:] = (label[:, 1:] != label[:, :-1]) & mask[:, 1:]
-    segments, log_lik, log_q = model.score_segments(state, env_state, action, changepoints, mask)  # (S, N) each
+    segments, log_lik, log_q, prior_fit = model.score_segments(state, env_state, action, changepoints, mask)
     skill = label[segments.window, segments.start]  # (S,)
     n_steps = mask.sum().clamp(min=1).to(action.dtype)
     reconstruction = -log_lik.gather(1, skill[:, None]).sum() / n_steps
     classification = -log_q.gather(1, skill[:, None]).mean()
     accuracy = (log_q.argmax(-1) == skill).float().mean()
     loss = reconstruction + classification
-    return loss, {
+    info = {
         "reconstruction": reconstruction.item(),
         "classification": classification.item(),
         "skill_accuracy": accuracy.item(),
         "segments_per_window": skill.shape[0] / mask.shape[0],
     }
+    if prior_fit is not None:  # skill_prior_weight: each labelled segment's own skill prior, acting alone
+        prior_nll = -prior_fit.gather(1, skill[:, None]).sum() / n_steps
+        loss = loss + model.config.skill_prior_weight * prior_nll
+        info["prior_nll"] = prior_nll.item()
+    return loss, info
 
 
 def train(cfg, labels_column: str = SUBTASK_INDEX) -> None:

@@ -99,6 +99,11 @@ class MaseilConfig(PreTrainedConfig):
             (a PCOC class-conditional: mean and variance learnt per skill): log p(segment_j | z) =
             log pi_a(actions_j | states_j, z) + w_e log N(e_j; mu_z, Sigma_z). The actions alone do not tell
             skills apart in the kitchen (one head takes every segment), while the object a segment moves does.
+        skill_prior_weight: Weight w_p of the skills' priors acting alone in the M-step loss (0: the evidence
+            alone): - w_p sum_j sum_z q(z | j) sum_t log N(a_t; K0_z^T phi_t, (1 + phi_t^T P0_z phi_t) sigma_z^2)
+            per step, with q the M-step's skill weights (the exact posterior, PCOC's, or the label). The
+            evidence lets a broad P0 leave the acting to the demo's conditioning: heads trained on the kitchen's
+            labelled subtasks scored 4.0 on MBLS conditioned and 0.0 at their priors.
         hazard: Prior changepoint probability per step lambda of MOCA.
         learn_hazard: Learn the hazard (its logit is a parameter) instead of keeping it fixed.
         max_run_length: Number R of run-length hypotheses of MOCA (the last one absorbs longer runs).
@@ -228,6 +233,7 @@ class MaseilConfig(PreTrainedConfig):
     skill_posterior: str = "exact"
     skill_information_weight: float = 0.0
     skill_effect_weight: float = 0.0
+    skill_prior_weight: float = 0.0
 
     # E-step: MOCA run-length filter.
     hazard: float = 1.0 / 60.0
@@ -388,6 +394,8 @@ class MaseilConfig(PreTrainedConfig):
             raise ValueError(f"skill_information_weight: expected >= 0, got {self.skill_information_weight}")
         if not self.skill_effect_weight >= 0:
             raise ValueError(f"skill_effect_weight: expected >= 0, got {self.skill_effect_weight}")
+        if not self.skill_prior_weight >= 0:
+            raise ValueError(f"skill_prior_weight: expected >= 0, got {self.skill_prior_weight}")
         if self.skill_effect_weight and self.n_object_dims == 0:
             raise ValueError("skill_effect_weight > 0 needs object state: n_object_dims > 0")
         if self.optimizer_weight_decay < 0 or self.optimizer_grad_clip_norm < 0:

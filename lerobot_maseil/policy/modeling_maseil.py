@@ -207,16 +207,21 @@ class Maseil(nn.Module):
 
     def score_segments(
         self, state: Tensor, env_state: Tensor, action: Tensor, changepoints: Tensor, mask: Tensor
-    ) -> tuple[Segments, Tensor, Tensor]:
+    ) -> tuple[Segments, Tensor, Tensor, Tensor | None]:
         """The M-step's view of windows cut at changepoints (B, T): (the segments, log pi_a(segment_j | z) (S, N)
         with every segment scored under every head in one call, plus skill_effect_weight x the log-likelihood of
-        its object change under each skill's effect model, log q(z | h_j) (S, N))."""
+        its object change under each skill's effect model, log q(z | h_j) (S, N), and with skill_prior_weight
+        each segment's log-likelihood under each head's prior alone (S, N), else None)."""
         segments, seg_phi, seg_action, hier = self.gather(state, env_state, action, changepoints, mask)
         seg_stats = alpaca.segment_statistics(seg_phi, seg_action, segments.mask)
-        log_lik = alpaca.score_heads(self.primitive_prior(), seg_stats)  # (S, N)
+        prior = self.primitive_prior()
+        log_lik = alpaca.score_heads(prior, seg_stats)  # (S, N)
         if self.config.skill_effect_weight:
             log_lik = log_lik + self.config.skill_effect_weight * self.effect_log_likelihood(hier)
-        return segments, log_lik, self.skill_log_posterior(hier)
+        prior_fit = None
+        if self.config.skill_prior_weight:
+            prior_fit = alpaca.score_heads_prior_predictive(prior, seg_phi, seg_action, segments.mask)
+        return segments, log_lik, self.skill_log_posterior(hier), prior_fit
 
     def forward(self, state: Tensor, env_state: Tensor, action: Tensor, mask: Tensor) -> tuple[Tensor, dict]:
         """Loss of a batch of windows: state (B, T, ds), env_state (B, T, de), action (B, T, da), mask (B, T)."""
@@ -229,9 +234,10 @@ class Maseil(nn.Module):
         changepoints = cuts.changepoints
 
         # M-step: segments gathered once, every segment scored under every head in one call.
-        _, log_lik, log_q = self.score_segments(state, env_state, action, changepoints, mask)  # (S, N) each
+        _, log_lik, log_q, prior_fit = self.score_segments(state, env_state, action, changepoints, mask)  # (S, N)
         q = log_q.exp()
         n_skills = log_q.shape[-1]
+        skill_weights = q  # how much each segment counts for each skill's prior term
         if self.config.skill_posterior == "exact":
             # q* = p(z | segment_j), (S, N), minimises the NELBO over q: the NELBO is then
             # -log sum_z p(z) pi_a(segment_j | z), whose gradient weights each head by its responsibility q*.
@@ -244,6 +250,7 @@ class Maseil(nn.Module):
             # PCOC learns to predict q* from the LSTM embedding (amortised inference; no gradient to the heads).
             classifier_kl = (target * (log_target - log_q)).sum()
             loss = e_nll + (nelbo + classifier_kl) / n_steps
+            skill_weights = target
         else:
             reconstruction = -(q * log_lik).sum()
             kl = (q * (log_q + math.log(n_skills))).sum()
@@ -257,6 +264,11 @@ class Maseil(nn.Module):
         if self.config.skill_information_weight:
             loss = loss + self.config.skill_information_weight * (math.log(n_skills) - information)
 
+        prior_nll = None
+        if prior_fit is not None:
+            prior_nll = -(skill_weights * prior_fit).sum() / n_steps
+            loss = loss + self.config.skill_prior_weight * prior_nll
+
         info = {
             "e_nll": e_nll.item(),
             "reconstruction": (reconstruction / n_steps).item(),
@@ -266,6 +278,8 @@ class Maseil(nn.Module):
             "skill_usage_entropy": usage_entropy.item(),
             "skill_information": information.item(),
         }
+        if prior_nll is not None:
+            info["prior_nll"] = prior_nll.item()
         return loss, info
 
 

@@ -123,6 +123,29 @@ def test_multi_head_scores_every_segment_under_every_head_in_one_call():
             assert torch.allclose(scores[s, z], expected, atol=1e-10)
 
 
+@pytest.mark.parametrize("shared", [False, True])
+def test_prior_predictive_scores_each_step_under_each_heads_prior_alone(shared):
+    """score_heads_prior_predictive against a loop over segments, heads and steps, each step a torch Normal
+    N(K0^T phi, (1 + phi^T P0 phi) sigma^2) that sees no other step; padded steps count for nothing."""
+    prior = random_prior(3, 2, heads=4, seed=5)
+    if shared:
+        prior = alpaca.Prior(prior.mean, prior.cov[0], prior.noise_var)
+    phi, y = _data(7, 3, 2, batch=(5,))
+    mask = torch.ones(5, 7, dtype=torch.bool)
+    mask[1, 4:] = False
+    scores = alpaca.score_heads_prior_predictive(prior, phi, y, mask)
+    assert scores.shape == (5, 4)
+    for s in range(5):
+        for z in range(4):
+            head = prior.head(z)
+            expected = 0.0
+            for t in range(int(mask[s].sum())):
+                var = (1 + phi[s, t] @ head.cov @ phi[s, t]) * head.noise_var
+                normal = torch.distributions.Normal(phi[s, t] @ head.mean, var.sqrt())
+                expected = expected + normal.log_prob(y[s, t]).sum()
+            assert torch.allclose(scores[s, z], expected, atol=1e-10)
+
+
 def test_heads_sharing_one_covariance_score_as_heads_given_copies_of_it():
     """shared_cov: one P0 (n_phi, n_phi) beside N means; score_heads (which folds the heads into one solve per
     segment) equals the per-head form on the covariance copied to every head, values and gradients; head(k)

@@ -21,10 +21,12 @@ from lerobot_maseil.policy.adapt_checkpoint import adapt_checkpoint
 from tests.policy.test_adapt import DA, DE, DS, make_policy
 
 
-def test_the_loss_is_each_segments_evidence_under_its_own_head_and_pcocs_class_error():
+@pytest.mark.parametrize("prior_weight", [0.0, 0.4])
+def test_the_loss_is_each_segments_evidence_under_its_own_head_and_pcocs_class_error(prior_weight):
     """reconstruction = -sum over segments of the chain-rule predictive log-probability of its actions under
-    its labelled head, per real step; classification = the mean -log q(label | segment)."""
-    policy = make_policy()
+    its labelled head, per real step; classification = the mean -log q(label | segment); with
+    skill_prior_weight, prior_nll = the same with every step predicted from the head's prior alone."""
+    policy = make_policy(skill_prior_weight=prior_weight)
     model = policy.model
     g = torch.Generator().manual_seed(3)
     batch, steps = 2, 20
@@ -36,13 +38,14 @@ def test_the_loss_is_each_segments_evidence_under_its_own_head_and_pcocs_class_e
 
     pieces = [(0, 0, 6, 0), (0, 6, 15, 2), (0, 15, 20, 1), (1, 0, 4, 1), (1, 4, 15, 0)]  # (window, start, end, z)
     prior = model.primitive_prior()
-    total, wrong = 0.0, []
+    total, alone, wrong = 0.0, 0.0, []
     with torch.no_grad():
         for b, s, e, z in pieces:
             phi = model.primitive_features(state[b, s:e], env[b, s:e])
-            stats = alpaca.prior_stats(prior.head(z))
+            stats = prior_alone = alpaca.prior_stats(prior.head(z))
             for t in range(e - s):
                 total += float(alpaca.log_predictive_prob(stats, prior.noise_var[z], phi[t], action[b, s + t]))
+                alone += float(alpaca.log_predictive_prob(prior_alone, prior.noise_var[z], phi[t], action[b, s + t]))
                 stats = alpaca.recursive_update(stats, phi[t], action[b, s + t])
             seq = model.hierarchy_inputs(state[b, s:e], env[b, s:e], action[b, s:e])[None]
             out, _ = model.lstm(seq)
@@ -51,7 +54,10 @@ def test_the_loss_is_each_segments_evidence_under_its_own_head_and_pcocs_class_e
     assert info["reconstruction"] == pytest.approx(-total / 35, rel=1e-4)
     assert info["classification"] == pytest.approx(np.mean(wrong), rel=1e-4)
     assert info["segments_per_window"] == 2.5
-    assert loss.item() == pytest.approx(info["reconstruction"] + info["classification"], rel=1e-5)
+    prior_nll = -alone / 35 if prior_weight else 0.0
+    assert info.get("prior_nll", 0.0) == pytest.approx(prior_nll, rel=1e-4)
+    expected = info["reconstruction"] + info["classification"] + prior_weight * prior_nll
+    assert loss.item() == pytest.approx(expected, rel=1e-5)
     with pytest.raises(ValueError, match=r"labels: expected ids in \[0, n_skills=3\)"):
         labelled_loss(model, state, env, action, mask, label + 1)
 

@@ -90,16 +90,22 @@ def test_forward_is_finite_logs_its_parts_and_reaches_every_parameter():
         assert any(n.startswith(f"model.{module}") for n, _ in policy.named_parameters()), module
 
 
+def e_step_as_trained(policy: MaseilPolicy, batch: dict) -> tuple[moca.FilterOutput, torch.Tensor]:
+    """The E-step of `forward` on a batch: the run-length filter's output and the changepoints (B, T)."""
+    model, mask = policy.model, ~batch["action_is_pad"]
+    ll = model.segmenter.log_predictive(
+        model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask
+    )
+    filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
+    return filtered, model.segment(ll, filtered, mask)
+
+
 def segment_by_segment(policy: MaseilPolicy, batch: dict) -> tuple[torch.Tensor, int, list[tuple[torch.Tensor, ...]]]:
     """The M-step's inputs recomputed with a Python loop over windows and segments: (the E-step NLL per step,
     the number of real steps, (log pi_a(segment | z) (N,), log q(z | h) (N,)) of every segment)."""
     model = policy.model
     mask = ~batch["action_is_pad"]
-    ll = model.segmenter.log_predictive(
-        model.segmenter_inputs(batch[OBS_STATE], batch[OBS_ENV_STATE]), batch[ACTION], mask
-    )
-    filtered = moca.run_length_filter(ll, model.segmenter.hazard_logit, mask)
-    changepoints = model.segment(ll, filtered, mask)
+    filtered, changepoints = e_step_as_trained(policy, batch)
     n_steps = int(mask.sum())
     prior, pcoc_stats = model.primitive_prior(), model.pcoc()
     n_skills = policy.config.n_skills
@@ -425,10 +431,47 @@ def test_the_effect_model_learns_and_tells_skills_apart_where_the_heads_cannot()
     env[0, 12:, 4] = torch.linspace(0.0, 3.0, T - 12)  # the second segment moves dimension 4 by +3
     mask = torch.ones(1, T, dtype=torch.bool)
     with torch.no_grad():
-        _, log_lik, _ = policy.model.score_segments(state, env, action, cut, mask)
+        _, log_lik, _, _ = policy.model.score_segments(state, env, action, cut, mask)
         heads_only = make_policy(skill_effect_weight=0.0).model.score_segments(state, env, action, cut, mask)[1]
     change = log_lik - heads_only  # w_e log N(e_j; mu_z, Sigma_z), (2, N)
     assert int(change[1].argmax()) == 1 and int(change[0].argmax()) != 1
+
+
+@pytest.mark.parametrize("posterior", ["exact", "pcoc"])
+def test_the_prior_term_adds_each_segments_prior_predictive_weighted_by_its_skills(posterior):
+    """skill_prior_weight w_p: the loss gains -w_p sum_j sum_z q_jz sum_t log N(a_t; K0_z^T phi_t, ...) / n_steps,
+    q the exact posterior (from the heads' evidence) or PCOC's, recomputed with a loop over segments."""
+    weight = 0.3
+    batch = make_batch(pad_from={0: 20})
+    plain, _ = make_policy(skill_posterior=posterior).forward(batch)
+    policy = make_policy(skill_posterior=posterior, skill_prior_weight=weight)
+    loss, info = policy.forward(batch)
+    e_nll, n_steps, scores = segment_by_segment(policy, batch)
+    model, mask = policy.model, ~batch["action_is_pad"]
+    changepoints = e_step_as_trained(policy, batch)[1]
+    prior, expected, k = model.primitive_prior(), 0.0, 0
+    for b in range(B):
+        length = int(mask[b].sum())
+        cuts = [0] + [t for t in range(1, length) if changepoints[b, t]] + [length]
+        for s, e in zip(cuts[:-1], cuts[1:]):
+            phi = model.primitive_backbone(torch.cat([batch[OBS_STATE][b, s:e], batch[OBS_ENV_STATE][b, s:e]], -1))
+            fit = torch.stack(
+                [
+                    alpaca.gaussian_log_prob(
+                        batch[ACTION][b, s:e],
+                        phi @ prior.mean[z],
+                        (1 + ((phi @ prior.cov[z]) * phi).sum(-1, keepdim=True)) * prior.noise_var[z],
+                    ).sum()
+                    for z in range(3)
+                ]
+            )
+            log_lik, log_q = scores[k]
+            q = torch.softmax(log_lik, -1) if posterior == "exact" else log_q.exp()
+            expected = expected - (q * fit).sum() / n_steps
+            k += 1
+    assert k == len(scores) > B
+    assert info["prior_nll"] == pytest.approx(float(expected.detach()), rel=1e-4)
+    torch.testing.assert_close(loss - plain, weight * expected, rtol=1e-3, atol=1e-4)
 
 
 def test_save_and_reload_gives_the_same_loss(tmp_path):
@@ -517,7 +560,14 @@ def test_save_and_reload_keeps_the_effect_model(tmp_path):
     torch.testing.assert_close(reloaded.forward(batch)[0], policy.forward(batch)[0])
 
 
-@pytest.mark.parametrize("overrides", [{"skill_effect_weight": -1.0}, {"skill_effect_weight": 1.0, "n_object_dims": 0}])
-def test_the_effect_weight_is_checked(overrides):
-    with pytest.raises(ValueError, match="skill_effect_weight"):
+@pytest.mark.parametrize(
+    "overrides, field",
+    [
+        ({"skill_effect_weight": -1.0}, "skill_effect_weight"),
+        ({"skill_effect_weight": 1.0, "n_object_dims": 0}, "skill_effect_weight"),
+        ({"skill_prior_weight": -0.5}, "skill_prior_weight"),
+    ],
+)
+def test_the_skill_term_weights_are_checked(overrides, field):
+    with pytest.raises(ValueError, match=field):
         make_config(**overrides)
