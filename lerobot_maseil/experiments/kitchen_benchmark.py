@@ -40,7 +40,6 @@ import re
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -64,6 +63,7 @@ from lerobot_maseil.experiments.stages import (
     relative_paths,
     run_adapt,
     run_lerobot_train,
+    run_parallel,
     run_segment,
     run_stage,
     settings_record,
@@ -575,23 +575,6 @@ def stage_measure(
 
 
 # --- orchestration -------------------------------------------------------------------------------------------
-def run_parallel(b: BenchmarkSettings, tasks: list[Callable[[], object]]) -> list:
-    """Run independent stage chains `jobs` at a time; the first failure is raised after the others finish."""
-    if b.jobs == 1:  # in this thread, with the same rule: the other chains still run
-        results, failure = [], None
-        for task in tasks:
-            try:
-                results.append(task())
-            except Exception as e:  # noqa: BLE001  (re-raised below, after the rest)
-                failure = failure or e
-        if failure is not None:
-            raise failure
-        return results
-    with ThreadPoolExecutor(max_workers=b.jobs) as pool:
-        futures = [pool.submit(task) for task in tasks]
-        return [f.result() for f in futures]
-
-
 def run_benchmark(b: BenchmarkSettings) -> dict:
     import torch
 
@@ -638,7 +621,7 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
         zip(
             pre_keys,
             run_parallel(
-                b,
+                b.jobs,
                 [
                     lambda k=k: stage_pretrain(
                         b, k[0], k[1], data[("train", k[0], k[1])]["train"], b.system(k[2]), k[3]
@@ -682,7 +665,7 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
         return {"pretrain": pretrained, "adapt": adapted, "eval": evals}
 
     print(f"[bench] adapt + lerobot-eval: {len(cells)} cells", flush=True)
-    results = dict(zip(cells, run_parallel(b, [lambda c=c: adapt_and_evaluate(*c) for c in cells])))
+    results = dict(zip(cells, run_parallel(b.jobs, [lambda c=c: adapt_and_evaluate(*c) for c in cells])))
 
     oracle_cells = [c for c in cells if c[2].name == "maseil"]
     print(
@@ -690,7 +673,7 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
         flush=True,
     )
     oracle = run_parallel(
-        b,
+        b.jobs,
         [
             lambda c=c: stage_oracle(
                 b, cell_dir(b, *c), c[0], c[1], data[("target", c[0], c[1])], results[c]["pretrain"], c[3]
@@ -706,7 +689,7 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
         seg_keys = [(t, rule) for t in b.targets for rule in SEGMENTATION_RULES]
         print(f"[bench] segmentation rules: {len(seg_keys)} runs", flush=True)
         seg = run_parallel(
-            b,
+            b.jobs,
             [
                 lambda t=t, rule=rule: stage_segment(
                     b,

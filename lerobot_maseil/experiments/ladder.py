@@ -101,6 +101,7 @@ from lerobot_maseil.experiments.stages import (
     run_adapt,
     run_cli,
     run_lerobot_train,
+    run_parallel,
     run_stage,
     settings_record,
     stage_result,
@@ -290,6 +291,9 @@ class LadderSettings:
     # LeRobot's 64 single-frame reads, so on 229 orders two workers about halve its wall (0: none).
     oracle_num_workers: int = 0
     threads: int = 1
+    # Stage chains of one cell run at once (the oracle's beside the method's, the re-adapted rows' side by side),
+    # each its own subprocess with `threads` threads: 2 on two cores about halves a cell's wall.
+    jobs: int = 1
     extra_policy_overrides: tuple[str, ...] = field(default_factory=tuple)
 
     def __post_init__(self):
@@ -317,7 +321,7 @@ class LadderSettings:
             "oracle_steps",
             "oracle_batch_size",
         )
-        for name in (*positive, "threads"):
+        for name in (*positive, "threads", "jobs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if self.oracle_num_workers < 0:
@@ -451,13 +455,20 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
     if "expert" in ladder.rows and source == "scripted" and state_features == ladder.state_features[0]:
         print(f"{tag} expert", flush=True)
         rows["expert"] = row_expert(s, target, root)
+    chains = {}
     if "oracle_skill_bc" in ladder.rows:
         print(f"{tag} oracle skill-conditioned MLP", flush=True)
-        rows["oracle_skill_bc"] = row_oracle_skill_bc(s, target, root, ladder)
-    method = None
-    if set(METHOD_ROWS) & set(ladder.rows):
+        chains["oracle"] = lambda: row_oracle_skill_bc(s, target, root, ladder)
+    if set(METHOD_ROWS) & set(ladder.rows) or ladder.curve_steps:
         print(f"{tag} MASEIL (the protocol's stages)", flush=True)
-        method = run_target(s, target)
+        chains["method"] = lambda: run_target(s, target)
+    if chains or set(READAPTED_ROWS) & set(ladder.rows):
+        stage_data(s, target, root)  # first: the chains all read it, and no two may run one stage
+    done = dict(zip(chains, run_parallel(ladder.jobs, list(chains.values()))))
+    if "oracle" in done:
+        rows["oracle_skill_bc"] = done["oracle"]
+    method = done.get("method")
+    if set(METHOD_ROWS) & set(ladder.rows):
         for switching, result in method["eval"].items():
             rows[f"maseil_{switching}"] = {
                 **result,
@@ -465,7 +476,6 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
                 "boundary_f1": method["segment"]["f1"],
             }
     if ladder.curve_steps:
-        method = method or run_target(s, target)
         rows.update(rows_curve(s, target, root, method, ladder.curve_steps))
     if set(READAPTED_ROWS) & set(ladder.rows):
         print(f"{tag} adapted again ({', '.join(r for r in READAPTED_ROWS if r in ladder.rows)})", flush=True)
@@ -533,6 +543,8 @@ def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict | 
             checkpoints[kind] = trained["checkpoint"]
         return checkpoints[kind]
 
+    for kind in dict.fromkeys(ADAPTATIONS[READAPTED_ROWS[row][0]][2] for row in READAPTED_ROWS if row in ladder.rows):
+        checkpoint_of(kind)  # trained before the chains below, which share it
     available = json.loads((Path(demos) / "meta" / "info.json").read_text())["total_episodes"]
     n_demos = {name: count or s.adapt_demos for name, (_, count, _) in ADAPTATIONS.items()}  # None: the protocol's
     wanted = []
@@ -542,31 +554,38 @@ def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict | 
             print(f"[{s.source} {target}] {row}: skipped, {n} demos asked and {available} exist", flush=True)
         else:
             wanted.append(row)
-    adapted = {}
-    for name in dict.fromkeys(READAPTED_ROWS[row][0] for row in wanted):
+
+    def adapt_then_evaluate(name: str) -> dict:
+        """One adaptation and the evaluations of every wanted row that reads it: {row: result}."""
         extra, n = ADAPTATIONS[name][0], n_demos[name]
         checkpoint = checkpoint_of(ADAPTATIONS[name][2])
-        adapted[name] = run_stage(
+        adapted = run_stage(
             root / f"adapt_{name}",
-            lambda stage, c=checkpoint, e=extra, k=n: run_adapt(stage, c, demos, k, s.threads, e),
+            lambda stage: run_adapt(stage, checkpoint, demos, n, s.threads, extra),
             {"checkpoint": checkpoint, "demos": demos, "n_demos": n, "args": list(extra)},
         )
-    rows = {}
-    for row in wanted:
-        name, switching, env_extra = READAPTED_ROWS[row]
-        plan = adapted[name]["checkpoint"]
-        policy_args = [f"--policy.switching={switching}"]
-        rows[row] = run_stage(
-            root / f"eval_{row}",
-            lambda stage, c=plan, p=policy_args, e=env_extra: evaluate_on_target(s, stage, c, target, p, e),
-            {
-                "checkpoint": plan,
-                "policy_args": policy_args,
-                "env_args": [f"--env.state_features={s.state_features}", *env_extra],
-                "seed": s.seed,
-            },
-        )
-    return rows
+        rows = {}
+        for row in (row for row in wanted if READAPTED_ROWS[row][0] == name):
+            _, switching, env_extra = READAPTED_ROWS[row]
+            policy_args = [f"--policy.switching={switching}"]
+            rows[row] = run_stage(
+                root / f"eval_{row}",
+                lambda stage, p=policy_args, e=env_extra: evaluate_on_target(
+                    s, stage, adapted["checkpoint"], target, p, e
+                ),
+                {
+                    "checkpoint": adapted["checkpoint"],
+                    "policy_args": policy_args,
+                    "env_args": [f"--env.state_features={s.state_features}", *env_extra],
+                    "seed": s.seed,
+                },
+            )
+        return rows
+
+    names = list(dict.fromkeys(READAPTED_ROWS[row][0] for row in wanted))
+    chains = run_parallel(ladder.jobs, [lambda name=name: adapt_then_evaluate(name) for name in names])
+    by_row = {row: result for chain in chains for row, result in chain.items()}
+    return {row: by_row[row] for row in wanted}  # the rows' own order
 
 
 # --- report -------------------------------------------------------------------------------------------------
@@ -742,12 +761,67 @@ def pace_markdown(ladder: LadderSettings, pace: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def segment_scores(ladder: LadderSettings) -> dict:
+    """{source: {features: {target: {"f1": [...], "nmi": [...], "seeds": [...]}}}}: the protocol's segment stage
+    of every cell on disk (the method's checkpoint segmenting all target demos, scored against the labels):
+    boundary F1 within +-10 steps and the normalised mutual information of the frames' skill ids with their
+    subtasks (DIAGNOSTIC: what row 6's segments and skills mean)."""
+    scores: dict = {}
+    for source in ladder.sources:
+        for features in ladder.state_features:
+            for target in ladder.targets:
+                for seed_dir in sorted((ladder.out / source).glob("seed*")):
+                    result = stage_result(seed_dir / f"maseil_{features}" / source / target / "segment")
+                    if result is None or result.get("skill_subtask_nmi") is None:
+                        continue
+                    cell = scores.setdefault(source, {}).setdefault(features, {}).setdefault(target, {})
+                    cell.setdefault("seeds", []).append(int(seed_dir.name.removeprefix("seed")))
+                    cell.setdefault("f1", []).append(result["f1"])
+                    cell.setdefault("nmi", []).append(result["skill_subtask_nmi"])
+    return scores
+
+
+def segments_markdown(ladder: LadderSettings, scores: dict) -> str:
+    lines = []
+    for source, by_features in scores.items():
+        lines += [
+            f"## Row 6's segments and skills against the labels ({source} demos, DIAGNOSTIC)",
+            "",
+            "The method's checkpoint segments every target demo (E-step and its rule) and PCOC names each segment's "
+            "skill: boundary F1 within +-10 steps, and the normalised mutual information between the frames' skill "
+            "ids and their true subtasks (1: the skills are the subtasks; the issue asks >= 0.8). Mean over seeds.",
+            "",
+            "| features | target | boundary F1 | skill-subtask NMI | seeds |",
+            "|---|---|---|---|---|",
+        ]
+        for features, by_target in by_features.items():
+            for target, cell in by_target.items():
+                lines.append(
+                    f"| {features} | {target} | {np.mean(cell['f1']):.2f} | {np.mean(cell['nmi']):.2f} | "
+                    f"{sorted(cell['seeds'])} |"
+                )
+        lines.append("")
+    return "\n".join(lines)
+
+
 def write_report(ladder: LadderSettings) -> dict:
     table = collect(ladder, finished_cells(ladder))
     pace = demo_pace(ladder)
-    record = {"settings": settings_record(ladder), "command": command_line(ladder), "table": table, "demo_pace": pace}
+    segments = segment_scores(ladder)
+    record = {
+        "settings": settings_record(ladder),
+        "command": command_line(ladder),
+        "table": table,
+        "segments": segments,
+        "demo_pace": pace,
+    }
     report = relative_paths(record, ladder.out)
-    sections = (markdown(ladder, table), curve_markdown(ladder, table), pace_markdown(ladder, pace))
+    sections = (
+        markdown(ladder, table),
+        curve_markdown(ladder, table),
+        segments_markdown(ladder, segments),
+        pace_markdown(ladder, pace),
+    )
     text = "\n".join(section for section in sections if section)  # a blank line between two
     write_report_files(ladder.results, report, text)
     return report
@@ -777,7 +851,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--rows", default=",".join(DEFAULT_ROWS), help=f"a subset of {','.join(ROWS)}")
     p.add_argument("--out", type=Path, default=d["out"].default)
     p.add_argument("--results", type=Path, default=d["results"].default, help="report path without suffix")
-    for name in (*INT_SETTINGS, "threads"):
+    for name in (*INT_SETTINGS, "threads", "jobs"):
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--primitive-features", default=d["primitive_features"].default)
     p.add_argument("--train-once", action="store_true", help="one training run per seed, shared by the targets")
@@ -797,7 +871,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         train_once=a.train_once,
         curve_steps=tuple(int(x) for x in _csv(a.curve_steps)),
         extra_policy_overrides=tuple(a.policy_override),
-        **{k: getattr(a, k) for k in (*INT_SETTINGS, "threads")},
+        **{k: getattr(a, k) for k in (*INT_SETTINGS, "threads", "jobs")},
     )
     report = write_report(ladder) if a.report_only else run_ladder(ladder)
     print(markdown(ladder, report["table"]))

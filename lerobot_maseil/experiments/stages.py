@@ -24,6 +24,7 @@ import sys
 import time
 import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,26 @@ def run_cli(args: list[str], log: Path, threads: int) -> float:
         tail = log.read_text()[-3000:]
         raise RuntimeError(f"{Path(args[0]).name} failed (exit {code}); log {log}:\n{tail}")
     return wall
+
+
+def run_parallel(jobs: int, tasks: Sequence[Callable[[], Any]]) -> list:
+    """Run independent stage chains (each a function of no argument) `jobs` at a time in threads, since each
+    stage's work is a subprocess; their results in order. The first failure is raised after the other chains
+    finish, so that one failing chain does not leave the rest half done. The chains must not share a stage."""
+    if jobs == 1:  # in this thread, with the same rule: the other chains still run
+        results, failure = [], None
+        for task in tasks:
+            try:
+                results.append(task())
+            except Exception as e:  # noqa: BLE001  (re-raised below, after the rest)
+                failure = failure or e
+        if failure is not None:
+            raise failure
+        return results
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures = [pool.submit(task) for task in tasks]
+        wait(futures)
+        return [f.result() for f in futures]
 
 
 def stage_result(stage_dir: Path) -> dict | None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -84,6 +85,21 @@ def test_the_report_pools_every_finished_seed_on_disk(tmp_path):
     assert (tmp_path / "ladder.md").read_text() == text
 
 
+def test_the_report_gives_row_6s_boundary_f1_and_skill_nmi_over_the_seeds(tmp_path):
+    ladder = LadderSettings(out=tmp_path / "runs", results=tmp_path / "ladder", targets=("MBLS", "MKSH"))
+    root = ladder.out / "scripted" / "seed{}" / "maseil_kinematic" / "scripted"
+    finish_stage(Path(str(root).format(0)) / "MBLS" / "segment", {"f1": 0.2, "skill_subtask_nmi": 0.5})
+    finish_stage(Path(str(root).format(1)) / "MBLS" / "segment", {"f1": 0.4, "skill_subtask_nmi": 0.7})
+    finish_stage(Path(str(root).format(0)) / "MKSH" / "segment", {"f1": 0.9})  # measured before the NMI was
+    finish_stage(Path(str(root).format(0)) / "MBLS" / "eval_fixed", score_summary([1.0, 1.0]))
+    write_report(ladder)
+    text = (tmp_path / "ladder.md").read_text()
+    section = text[text.index("## Row 6's segments and skills against the labels (scripted demos") :]
+    assert "| kinematic | MBLS | 0.30 | 0.60 | [0, 1] |" in section and "MKSH" not in section
+    saved = json.loads((tmp_path / "ladder.json").read_text())["segments"]["scripted"]["kinematic"]
+    assert saved == {"MBLS": {"seeds": [0, 1], "f1": [0.2, 0.4], "nmi": [0.5, 0.7]}}
+
+
 def test_the_curve_rows_report_row_6_at_each_saved_step_beside_the_finished_training(tmp_path):
     ladder = LadderSettings(
         out=tmp_path / "runs", results=tmp_path / "ladder", targets=("MBLS",), train_steps=100, curve_steps=(50, 20)
@@ -153,6 +169,7 @@ def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resume
         "--episode-length=12",
         "--policy-override=--policy.chunk_size=40",
         "--policy-override=--policy.max_run_length=20",
+        "--jobs=2",  # the oracle's chain beside the method's, the re-adapted rows two at a time
     ]
     report = ladder_module.main(args)
     cells = report["table"]["scripted"]

@@ -8,7 +8,15 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_maseil.experiments.stages import RESULT, RUN_ID, relative_paths, run_cli, run_stage, stage_result
+from lerobot_maseil.experiments.stages import (
+    RESULT,
+    RUN_ID,
+    relative_paths,
+    run_cli,
+    run_parallel,
+    run_stage,
+    stage_result,
+)
 
 
 def test_a_finished_stage_is_not_run_again(tmp_path):
@@ -125,3 +133,22 @@ def test_an_eval_in_several_batches_is_refused_before_lerobot_eval_starts(tmp_pa
     with pytest.raises(ValueError, match="batch size must cover every episode"):
         run_lerobot_eval(tmp_path / "eval", "no/checkpoint", ["--env.type=pusht"], 20, 10, 0, 1)
     assert not (tmp_path / "eval").exists()
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_parallel_stages_return_in_order_and_a_failure_is_raised_after_the_others_finish(jobs):
+    import threading
+
+    assert run_parallel(jobs, [lambda i=i: i * i for i in range(5)]) == [0, 1, 4, 9, 16]
+    finished = threading.Event()
+
+    def fail():
+        raise RuntimeError("stage failed")
+
+    def slow():
+        finished.wait(0.2)
+        finished.set()
+
+    with pytest.raises(RuntimeError, match="stage failed"):
+        run_parallel(jobs, [fail, slow])
+    assert finished.is_set()  # the other stage ran to its end, its result on disk for the next run

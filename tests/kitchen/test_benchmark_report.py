@@ -131,23 +131,3 @@ def test_the_score_plot_draws_each_rows_mean_with_its_seed_spread(cells, tmp_pat
     )
     benchmark.plot_scores(tmp_path / "scores.png", settings, benchmark.aggregate(cells, settings))
     assert drawn == [[[2.0, 0.0], [1.0, 0.0]]]  # maseil (fixed), bc; MKSH has no cell: drawn as 0
-
-
-@pytest.mark.parametrize("jobs", [1, 2])
-def test_parallel_stages_return_in_order_and_a_failure_is_raised_after_the_others_finish(jobs):
-    import threading
-
-    settings = BenchmarkSettings(jobs=jobs)
-    assert benchmark.run_parallel(settings, [lambda i=i: i * i for i in range(5)]) == [0, 1, 4, 9, 16]
-    finished = threading.Event()
-
-    def fail():
-        raise RuntimeError("stage failed")
-
-    def slow():
-        finished.wait(0.2)
-        finished.set()
-
-    with pytest.raises(RuntimeError, match="stage failed"):
-        benchmark.run_parallel(settings, [fail, slow])
-    assert finished.is_set()  # the other stage ran to its end, its result on disk for the next run
