@@ -682,6 +682,11 @@ def finished_cells(ladder: LadderSettings) -> dict:
     return results
 
 
+def section_head(title: str, text: str, columns: Sequence[str]) -> list[str]:
+    """The first lines of a report section: its title, a paragraph, and the header of its table."""
+    return [f"## {title}", "", text, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+
+
 def curve_markdown(ladder: LadderSettings, table: dict) -> str:
     """Row 6 against the training steps: the curve steps' rows, then the finished training's own row."""
     lines = []
@@ -689,14 +694,11 @@ def curve_markdown(ladder: LadderSettings, table: dict) -> str:
         steps = [s for s in ladder.curve_steps if f"{CURVE_ROW}{s}" in rows]
         if not steps:
             continue
-        lines += [
-            f"## Row 6 against training steps ({source} demos)",
-            "",
+        lines += section_head(
+            f"Row 6 against training steps ({source} demos)",
             "The same training's saved checkpoints, each adapted and evaluated as row 6 (fixed r_max).",
-            "",
-            "| steps | features | " + " | ".join(ladder.targets) + " | mean | seeds |",
-            "|---|---|" + "---|" * (len(ladder.targets) + 2),
-        ]
+            ["steps", "features", *ladder.targets, "mean", "seeds"],
+        )
         keyed = [(str(s), f"{CURVE_ROW}{s}") for s in steps] + [(str(ladder.train_steps), "maseil_fixed")]
         for label, row in keyed:
             for features, cells in rows.get(row, {}).items():
@@ -743,15 +745,12 @@ def demo_pace(ladder: LadderSettings) -> dict:
 def pace_markdown(ladder: LadderSettings, pace: dict) -> str:
     if not pace:
         return ""
-    lines = [
-        f"## The adaptation demos' pace against the {ladder.episode_length}-step horizon",
-        "",
+    lines = section_head(
+        f"The adaptation demos' pace against the {ladder.episode_length}-step horizon",
         "The first adapt_demos target demos of every cell above (all seeds and features pooled): a plan that keeps "
         "its demo's pace (fixed r_max) cannot finish the order within the horizon when its demo did not.",
-        "",
-        "| source | target | demos | median length | longest | within the horizon |",
-        "|---|---|---|---|---|---|",
-    ]
+        ["source", "target", "demos", "median length", "longest", "within the horizon"],
+    )
     for source, by_target in pace.items():
         for target, cell in by_target.items():
             n = cell["lengths"]
@@ -784,16 +783,13 @@ def segment_scores(ladder: LadderSettings) -> dict:
 def segments_markdown(ladder: LadderSettings, scores: dict) -> str:
     lines = []
     for source, by_features in scores.items():
-        lines += [
-            f"## Row 6's segments and skills against the labels ({source} demos, DIAGNOSTIC)",
-            "",
+        lines += section_head(
+            f"Row 6's segments and skills against the labels ({source} demos, DIAGNOSTIC)",
             "The method's checkpoint segments every target demo (E-step and its rule) and PCOC names each segment's "
             "skill: boundary F1 within +-10 steps, and the normalised mutual information between the frames' skill "
             "ids and their true subtasks (1: the skills are the subtasks; the issue asks >= 0.8). Mean over seeds.",
-            "",
-            "| features | target | boundary F1 | skill-subtask NMI | seeds |",
-            "|---|---|---|---|---|",
-        ]
+            ["features", "target", "boundary F1", "skill-subtask NMI", "seeds"],
+        )
         for features, by_target in by_features.items():
             for target, cell in by_target.items():
                 lines.append(
