@@ -367,8 +367,7 @@ class MaseilConfig(PreTrainedConfig):
             raise ValueError(f"effect_min_motion: expected an integer >= 1, got {self.effect_min_motion!r}")
         if not isinstance(self.effect_max_pause, int) or self.effect_max_pause < 0:
             raise ValueError(f"effect_max_pause: expected an integer >= 0, got {self.effect_max_pause!r}")
-        if self.segmentation_rule == "effect" and self.n_object_dims == 0:
-            raise ValueError("segmentation_rule='effect' needs object state: n_object_dims > 0")
+        self._check_object_state_users()
         if not self.effect_tolerance >= 0:
             raise ValueError(f"effect_tolerance: expected >= 0, got {self.effect_tolerance}")
         if not self.effect_min_change > 0:
@@ -396,8 +395,6 @@ class MaseilConfig(PreTrainedConfig):
             raise ValueError(f"skill_effect_weight: expected >= 0, got {self.skill_effect_weight}")
         if not self.skill_prior_weight >= 0:
             raise ValueError(f"skill_prior_weight: expected >= 0, got {self.skill_prior_weight}")
-        if self.skill_effect_weight and self.n_object_dims == 0:
-            raise ValueError("skill_effect_weight > 0 needs object state: n_object_dims > 0")
         if self.optimizer_weight_decay < 0 or self.optimizer_grad_clip_norm < 0:
             raise ValueError("optimizer_weight_decay, optimizer_grad_clip_norm: expected >= 0")
 
@@ -452,9 +449,15 @@ class MaseilConfig(PreTrainedConfig):
                 f"switching='env_progress' reads the goal part of {OBS_ENV_STATE}, and there is none "
                 f"(n_object_dims = {self.n_object_dims} of {self.env_state_dim} entries)"
             )
-        if self.segmentation_rule == "effect" and self.n_object_dims == 0:
+        self._check_object_state_users()
+
+    def _check_object_state_users(self) -> None:
+        """The options that read object state, once n_object_dims is known (given, or read off the dataset)."""
+        if self.n_object_dims != 0:
+            return
+        if self.segmentation_rule == "effect":
             raise ValueError("segmentation_rule='effect' needs object state: n_object_dims > 0")
-        if self.skill_effect_weight and self.n_object_dims == 0:
+        if self.skill_effect_weight:
             raise ValueError("skill_effect_weight > 0 needs object state: n_object_dims > 0")
 
     @property
