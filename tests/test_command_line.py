@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 
 from lerobot_maseil.command_line import run_command
@@ -41,6 +43,9 @@ def test_an_error_is_one_line_and_status_1_and_debug_raises(capsys, monkeypatch)
         ),
         ("lerobot-maseil-segment", ["--policy.path={tmp}/none", "--dataset.root={tmp}", "--output_dir={tmp}/o"]),
         ("lerobot-maseil-kitchen-convert", ["--out", "{tmp}", "--demos", "{tmp}", "--overwrite"]),
+        ("lerobot-maseil-kitchen-record", ["--out", "{tmp}/o", "--task-orders", "hinge cabinet,slide cabinet"]),
+        ("lerobot-maseil-pusht-record", ["--out", "{tmp}/o", "--episodes", "0"]),
+        ("lerobot-maseil-toy-dataset", ["--out", "{tmp}/o", "--steps", "2"]),
     ],
 )
 def test_the_console_scripts_print_one_line_errors(tmp_path, script, args):
@@ -51,3 +56,26 @@ def test_the_console_scripts_print_one_line_errors(tmp_path, script, args):
     assert lines[-1].startswith(f"{script}: error: ") and "Traceback" not in result.stderr, result.stderr
     debug = run_cli([str(BIN / script), *args, "--debug"], tmp_path, ok=False)
     assert debug.returncode == 1 and "Traceback (most recent call last)" in debug.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "old_module, script, args",
+    [
+        (
+            "lerobot_maseil.kitchen.record_expert",
+            "lerobot-maseil-kitchen-record",
+            ["--out", "{tmp}/o", "--task-orders", "hinge cabinet,slide cabinet"],
+        ),
+        ("lerobot_maseil.pusht.dataset", "lerobot-maseil-pusht-record", ["--out", "{tmp}/o", "--episodes", "0"]),
+        ("lerobot_maseil.demos.toy_dataset", "lerobot-maseil-toy-dataset", ["--out", "{tmp}/o", "--steps", "2"]),
+    ],
+)
+def test_the_data_builders_old_python_m_names_run_their_new_commands(tmp_path, old_module, script, args):
+    """Renamed for one release (README, Architecture): `python -m <old name>` is the new command, errors included."""
+    args = [a.format(tmp=tmp_path) for a in args]
+    result = run_cli([sys.executable, "-m", old_module, *args], tmp_path, ok=False)
+    assert result.returncode == 1
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines[-1].startswith(f"{script}: error: "), result.stderr
+    assert not (tmp_path / "o").exists()  # refused before anything is written

@@ -42,11 +42,27 @@ LAYERS = {
 SHARED_LAYERS = (1, 4)  # layers whose units may import each other
 # Renamed for one release (README, Architecture): each imports its new module under the old name.
 ALIASES = {"kitchen/protocol.py", "kitchen/benchmark.py", "policy/adapt_command.py"}
+# Libraries whose `python -m` command moved to tools/ (README, Architecture): for one release the old
+# `python -m` name still runs the tool, from the library's `if __name__ == "__main__":` block alone.
+MAIN_ALIASES = {
+    "kitchen/record_expert.py": "lerobot_maseil.tools.kitchen_record",
+    "pusht/dataset.py": "lerobot_maseil.tools.pusht_record",
+    "demos/toy_dataset.py": "lerobot_maseil.tools.toy_dataset",
+}
 
 
 def _unit(module: str) -> str:
     parts = module.split(".")
     return parts[1] if len(parts) > 1 else ""
+
+
+def _main_block_lines(path: Path) -> set[int]:
+    """The lines of the module's top-level `if __name__ == "__main__":` blocks."""
+    lines = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, ast.If) and ast.unparse(node.test).replace("'", '"') == '__name__ == "__main__"':
+            lines.update(range(node.lineno, node.end_lineno + 1))
+    return lines
 
 
 def _imports(path: Path) -> list[tuple[int, str]]:
@@ -76,7 +92,13 @@ def test_every_import_runs_to_its_own_layer_or_below():
         parts = path.relative_to(PACKAGE).with_suffix("").parts
         source = _unit(".".join(("lerobot_maseil", *parts)).removesuffix(".__init__"))
         assert source in LAYERS, f"{name}: a unit with no layer; add it to LAYERS"
-        for line, target in _imports(path):
+        imports = _imports(path)
+        if name in MAIN_ALIASES:
+            main_block = _main_block_lines(path)
+            aliased = [target for line, target in imports if line in main_block]
+            assert aliased == [MAIN_ALIASES[name]], f"{name}: its __main__ block must run {MAIN_ALIASES[name]} alone"
+            imports = [(line, target) for line, target in imports if line not in main_block]
+        for line, target in imports:
             unit = _unit(target)
             assert unit in LAYERS, f"{name}:{line} imports {target}, a unit with no layer"
             here, there = LAYERS[source], LAYERS[unit]

@@ -10,13 +10,12 @@ the other" as well as a law does, and the skills come out as regions). The datas
 `subtask_index` (0, then 1) and `subtask_boundary` (true at the switch), which no MASEIL training or
 adaptation step reads: `lerobot-maseil-segment` scores its boundaries and skill ids against them.
 
-    python -m lerobot_maseil.demos.toy_dataset --out outputs/toy
+    lerobot-maseil-toy-dataset --out outputs/toy   (lerobot_maseil.tools.toy_dataset)
     lerobot-train --policy.type=maseil --dataset.repo_id=local/toy --dataset.root=outputs/toy ...
 """
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
@@ -74,16 +73,7 @@ def write_toy_dataset(
     return write_episodes(root, OUTPUT_KIND, toy_features(), data, fps, TASK, overwrite=overwrite)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--episodes", type=int, default=12)
-    parser.add_argument("--steps", type=int, default=120)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--overwrite", action="store_true")
-    a = parser.parse_args(argv)
-    print(write_toy_dataset(a.out, a.episodes, a.steps, seed=a.seed, overwrite=a.overwrite))
+if __name__ == "__main__":  # the old name of `lerobot-maseil-toy-dataset`, kept for one release
+    from lerobot_maseil.tools.toy_dataset import cli
 
-
-if __name__ == "__main__":
-    main()
+    cli()

@@ -1,7 +1,7 @@
 """Record scripted-expert demonstrations of Franka Kitchen task orders as a local LeRobotDataset.
 
-    python -m lerobot_maseil.kitchen.record_expert --out DIR --task-orders MBLS,MKSH --episodes-per-order 10
-    python -m lerobot_maseil.kitchen.record_expert --out DIR --random-orders 50 --seed 0 --action-noise 0.05
+    lerobot-maseil-kitchen-record --out DIR --task-orders MBLS,MKSH --episodes-per-order 10   (the command)
+    record(sample_feasible_orders(50, seed=0), out, action_noise=0.05)                          (the library)
 
 Only successful episodes (every subtask of the order credited, in order) are written; the returned summary
 (and the printout) says how many rollouts were tried and which failed. Orders the expert cannot do
@@ -10,7 +10,6 @@ Only successful episodes (every subtask of the order credited, in order) are wri
 
 from __future__ import annotations
 
-import argparse
 import json
 import warnings
 from collections.abc import Sequence
@@ -18,31 +17,17 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from lerobot_maseil.command_line import run_command
 from lerobot_maseil.io_utils import claim_output_dir
 from lerobot_maseil.kitchen.dataset import OUTPUT_KIND, write_kitchen_dataset
 from lerobot_maseil.kitchen.expert import (
-    ACTION_LABELS,
     infeasible_reason,
     make_env,
     rollout_expert,
-    sample_feasible_orders,
 )
-from lerobot_maseil.kitchen.kinematics import STATE_FEATURES, check_state_features
-from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, KitchenEpisode, resolve_task_order
+from lerobot_maseil.kitchen.kinematics import check_state_features
+from lerobot_maseil.kitchen.tasks import KitchenEpisode, resolve_task_order
 
 DEFAULT_MAX_STEPS = 600  # 4-subtask episodes take ~250-400 steps
-
-
-def parse_task_orders(spec: str) -> list[tuple[str, ...]]:
-    """'MBLS,MKSH' (named orders) or 'microwave,kettle;light switch,slide cabinet' (explicit, ';'-separated)."""
-    tokens = [t.strip() for t in spec.split(",") if t.strip()]
-    if tokens and all(t in NAMED_TASK_ORDERS for t in tokens):
-        return [NAMED_TASK_ORDERS[t] for t in tokens]
-    orders = [resolve_task_order(part) for part in spec.split(";") if part.strip()]
-    if not orders:
-        raise ValueError(f"--task-orders: no task order in {spec!r}")
-    return orders
 
 
 def record(
@@ -120,57 +105,7 @@ def record(
     return summary
 
 
-def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description="Record scripted Franka Kitchen demos as a LeRobotDataset.")
-    parser.add_argument("--out", type=Path, required=True)
-    src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--task-orders", type=str, help="named orders 'MBLS,MKSH' or 'a,b;c,d' explicit orders")
-    src.add_argument("--random-orders", type=int, help="number of random feasible 4-subtask orders")
-    parser.add_argument("--seed", type=int, default=0, help="order sampling and rollout seed")
-    parser.add_argument("--episodes-per-order", type=int, default=1)
-    parser.add_argument("--action-noise", type=float, default=0.05)
-    parser.add_argument(
-        "--action-label",
-        choices=ACTION_LABELS,
-        default="applied",
-        help="record the applied (noisy) action or the expert's clean one (DART)",
-    )
-    parser.add_argument("--max-steps", type=int, default=DEFAULT_MAX_STEPS)
-    parser.add_argument("--repo-id", type=str, default="local/kitchen_scripted")
-    parser.add_argument("--overwrite", action="store_true")
-    parser.add_argument(
-        "--state-features", choices=STATE_FEATURES, default="joints", help="observation.state (kinematics.py)"
-    )
-    args = parser.parse_args(argv)
-    if args.task_orders is not None:
-        orders = parse_task_orders(args.task_orders)
-    else:
-        orders = sample_feasible_orders(args.random_orders, args.seed)
-    summary = record(
-        orders,
-        args.out,
-        episodes_per_order=args.episodes_per_order,
-        action_noise=args.action_noise,
-        action_label=args.action_label,
-        seed=args.seed,
-        max_steps=args.max_steps,
-        repo_id=args.repo_id,
-        overwrite=args.overwrite,
-        state_features=args.state_features,
-    )
-    print(
-        f"{summary['successful']}/{summary['rollouts']} successful episodes"
-        + (f" written to {args.out}" if summary["written"] else " (nothing written)")
-    )
-    for f in summary["failed"]:
-        print(f"  failed: {f['order']} seed {f['seed']} score {f['score']} ({f['phase']})")
-    return summary
+if __name__ == "__main__":  # the old name of `lerobot-maseil-kitchen-record`, kept for one release
+    from lerobot_maseil.tools.kitchen_record import cli
 
-
-def cli() -> None:
-    """The console script: `main` with one-line errors (lerobot_maseil.command_line)."""
-    run_command(main, "lerobot-maseil-kitchen-record-expert")
-
-
-if __name__ == "__main__":
     cli()

@@ -86,6 +86,17 @@ def resolve_task_order(name_or_order: str | Sequence[str]) -> tuple[str, ...]:
     return validate_task_order(name_or_order)
 
 
+def parse_task_orders(spec: str) -> list[tuple[str, ...]]:
+    """'MBLS,MKSH' (named orders) or 'microwave,kettle;light switch,slide cabinet' (explicit, ';'-separated)."""
+    tokens = [t.strip() for t in spec.split(",") if t.strip()]
+    if tokens and all(t in NAMED_TASK_ORDERS for t in tokens):
+        return [NAMED_TASK_ORDERS[t] for t in tokens]
+    orders = [resolve_task_order(part) for part in spec.split(";") if part.strip()]
+    if not orders:
+        raise ValueError(f"--task-orders: no task order in {spec!r}")
+    return orders
+
+
 def goal_vector(task_order: Sequence[str]) -> np.ndarray:
     """The 30-dim goal of a task order: each subtask's goal values at its object indices, zeros elsewhere."""
     goal = np.zeros(GOAL_DIM, dtype=np.float32)

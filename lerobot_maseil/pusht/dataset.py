@@ -6,7 +6,7 @@
     action                         (2,)   float32  the pusher's target position (pixels)
     subtask_index / subtask_boundary               the expert's skill (0 approach, 1 push), diagnostics only
 
-    python -m lerobot_maseil.pusht.dataset --out outputs/pusht_demos --episodes 50
+    lerobot-maseil-pusht-record --out outputs/pusht_demos --episodes 50   (lerobot_maseil.tools.pusht_record)
 
 Rollouts start from the env's own random reset (seed = first seed + rollout index); only those whose final
 coverage reaches `min_coverage` are written, so the demos are the expert at its best, as the kitchen's
@@ -15,15 +15,12 @@ recorder keeps successful episodes only.
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from tqdm import tqdm
 
-from lerobot_maseil.command_line import run_command
 from lerobot_maseil.ground_truth import SUBTASK_BOUNDARY, SUBTASK_INDEX
 from lerobot_maseil.pusht.expert import ExpertSettings, expert_actions
 from lerobot_maseil.recording import write_episodes
@@ -122,21 +119,7 @@ def record(
     }
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--min-coverage", type=float, default=0.8)
-    parser.add_argument("--max-rollouts", type=int, default=None)
-    parser.add_argument("--overwrite", action="store_true")
-    a = parser.parse_args(argv)
-    summary = record(
-        a.out, a.episodes, seed=a.seed, min_coverage=a.min_coverage, max_rollouts=a.max_rollouts, overwrite=a.overwrite
-    )
-    print(json.dumps(summary, indent=1))
-    return summary
+if __name__ == "__main__":  # the old name of `lerobot-maseil-pusht-record`, kept for one release
+    from lerobot_maseil.tools.pusht_record import cli
 
-
-if __name__ == "__main__":
-    run_command(main, "python -m lerobot_maseil.pusht.dataset")
+    cli()

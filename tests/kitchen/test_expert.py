@@ -59,7 +59,8 @@ def test_bad_input_raises_value_error():
 
 
 def test_record_writes_successful_episodes(tmp_path):
-    from lerobot_maseil.kitchen.record_expert import main, parse_task_orders
+    from lerobot_maseil.kitchen.tasks import parse_task_orders
+    from lerobot_maseil.tools.kitchen_record import main
 
     assert parse_task_orders("MBLS,MKSH")[1][0] == "microwave"
     assert parse_task_orders("light switch,kettle;microwave") == [("light switch", "kettle"), ("microwave",)]
