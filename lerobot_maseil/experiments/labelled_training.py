@@ -73,8 +73,9 @@ def labelled_loss(model: Maseil, state: Tensor, env_state: Tensor, action: Tenso
     state, env_state, action = zero_padding(mask, state, env_state, action)
     changepoints = torch.zeros_like(mask)
     changepoints[:, 1:] = (label[:, 1:] != label[:, :-1]) & mask[:, 1:]
-    segments, log_lik, log_q, prior_fit = model.score_segments(state, env_state, action, changepoints, mask)
-    skill = label[segments.window, segments.start]  # (S,)
+    scores = model.score_segments(state, env_state, action, changepoints, mask)
+    log_lik, log_q, prior_fit = scores.log_lik, scores.log_q, scores.prior_fit  # (S, N)
+    skill = label[scores.segments.window, scores.segments.start]  # (S,)
     n_steps = mask.sum().clamp(min=1).to(action.dtype)
     reconstruction = -log_lik.gather(1, skill[:, None]).sum() / n_steps
     classification = -log_q.gather(1, skill[:, None]).mean()

@@ -52,6 +52,16 @@ class Segments:
     start: Tensor  # step of the window where each segment starts, (S,) long
 
 
+@dataclass(frozen=True)
+class SegmentScores:
+    """What the M-step knows of each segment under each skill (Maseil.score_segments)."""
+
+    segments: Segments
+    log_lik: Tensor  # log pi_a(segment_j | z) (+ skill_effect_weight x its effect's log-likelihood), (S, N)
+    log_q: Tensor  # log q(z | h_j) from PCOC on the segment's LSTM embedding, (S, N)
+    prior_fit: Tensor | None  # with skill_prior_weight: log-likelihood under each head's prior alone, (S, N)
+
+
 def gather_segments(values: Tensor, changepoints: Tensor, mask: Tensor) -> Segments:
     """Cut windows values (B, T, D) at changepoints (B, T) bool into a padded (S, L, D) batch, vectorised.
 
@@ -207,11 +217,10 @@ class Maseil(nn.Module):
 
     def score_segments(
         self, state: Tensor, env_state: Tensor, action: Tensor, changepoints: Tensor, mask: Tensor
-    ) -> tuple[Segments, Tensor, Tensor, Tensor | None]:
-        """The M-step's view of windows cut at changepoints (B, T): (the segments, log pi_a(segment_j | z) (S, N)
-        with every segment scored under every head in one call, plus skill_effect_weight x the log-likelihood of
-        its object change under each skill's effect model, log q(z | h_j) (S, N), and with skill_prior_weight
-        each segment's log-likelihood under each head's prior alone (S, N), else None)."""
+    ) -> SegmentScores:
+        """The M-step's view of windows cut at changepoints (B, T): every segment scored under every head in one
+        call, plus skill_effect_weight x the log-likelihood of its object change under each skill's effect model;
+        PCOC's q; and with skill_prior_weight each segment under each head's prior alone."""
         segments, seg_phi, seg_action, hier = self.gather(state, env_state, action, changepoints, mask)
         seg_stats = alpaca.segment_statistics(seg_phi, seg_action, segments.mask)
         prior = self.primitive_prior()
@@ -221,7 +230,7 @@ class Maseil(nn.Module):
         prior_fit = None
         if self.config.skill_prior_weight:
             prior_fit = alpaca.score_heads_prior_predictive(prior, seg_phi, seg_action, segments.mask)
-        return segments, log_lik, self.skill_log_posterior(hier), prior_fit
+        return SegmentScores(segments, log_lik, self.skill_log_posterior(hier), prior_fit)
 
     def forward(self, state: Tensor, env_state: Tensor, action: Tensor, mask: Tensor) -> tuple[Tensor, dict]:
         """Loss of a batch of windows: state (B, T, ds), env_state (B, T, de), action (B, T, da), mask (B, T)."""
@@ -234,7 +243,8 @@ class Maseil(nn.Module):
         changepoints = cuts.changepoints
 
         # M-step: segments gathered once, every segment scored under every head in one call.
-        _, log_lik, log_q, prior_fit = self.score_segments(state, env_state, action, changepoints, mask)  # (S, N)
+        scores = self.score_segments(state, env_state, action, changepoints, mask)
+        log_lik, log_q, prior_fit = scores.log_lik, scores.log_q, scores.prior_fit  # (S, N)
         q = log_q.exp()
         n_skills = log_q.shape[-1]
         skill_weights = q  # how much each segment counts for each skill's prior term

@@ -431,8 +431,8 @@ def test_the_effect_model_learns_and_tells_skills_apart_where_the_heads_cannot()
     env[0, 12:, 4] = torch.linspace(0.0, 3.0, T - 12)  # the second segment moves dimension 4 by +3
     mask = torch.ones(1, T, dtype=torch.bool)
     with torch.no_grad():
-        _, log_lik, _, _ = policy.model.score_segments(state, env, action, cut, mask)
-        heads_only = make_policy(skill_effect_weight=0.0).model.score_segments(state, env, action, cut, mask)[1]
+        log_lik = policy.model.score_segments(state, env, action, cut, mask).log_lik
+        heads_only = make_policy(skill_effect_weight=0.0).model.score_segments(state, env, action, cut, mask).log_lik
     change = log_lik - heads_only  # w_e log N(e_j; mu_z, Sigma_z), (2, N)
     assert int(change[1].argmax()) == 1 and int(change[0].argmax()) != 1
 
