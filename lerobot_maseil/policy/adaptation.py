@@ -80,10 +80,8 @@ def _late_change(hier, end_state: Tensor, n_robot: int) -> Tensor:
     """Change of every object dimension over the last quarter (at least one step) of each segment, (S, ds + n_obj),
     from its state there to `end_state` (S, ds + n_obj), 0 at the robot's dimensions: what each segment was
     doing to the objects when it ended."""
-    last = (hier.lengths - 1).clamp(min=0)  # (S,)
-    before = (last - (hier.lengths // 4).clamp(min=1)).clamp(min=0)  # (S,)
-    rows = torch.arange(end_state.shape[0], device=end_state.device)
-    change = end_state - hier.values[rows, before, : end_state.shape[-1]]
+    before = (hier.last_step - (hier.lengths // 4).clamp(min=1)).clamp(min=0)  # (S,)
+    change = end_state - hier.values_at(before)[:, : end_state.shape[-1]]
     change[:, :n_robot] = 0
     return change
 
@@ -171,8 +169,7 @@ def adapt(
         parent = torch.searchsorted(segment_key, segments.window * horizon + segments.start, right=True) - 1
         skills = skills[parent]
     n_segments = skills.shape[0]
-    last = (segments.lengths - 1).clamp(min=0)
-    end_state = hier.values[torch.arange(n_segments), last, : cfg.switch_state_dim]  # (S, ds + n_obj)
+    end_state = hier.values_at(hier.last_step)[:, : cfg.switch_state_dim]  # (S, ds + n_obj)
     late_change = _late_change(hier, end_state, state.shape[-1])  # (S, ds + n_obj)
 
     # Segments are ordered by demo, then by time: position of each within its demo.

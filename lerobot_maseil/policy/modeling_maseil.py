@@ -51,6 +51,15 @@ class Segments:
     window: Tensor  # which window each segment comes from, (S,) long
     start: Tensor  # step of the window where each segment starts, (S,) long
 
+    @property
+    def last_step(self) -> Tensor:
+        """Offset of each segment's last real step, (S,) long (0 for an empty one)."""
+        return (self.lengths - 1).clamp(min=0)
+
+    def values_at(self, offset: Tensor) -> Tensor:
+        """Each segment's values at its own offset (S,) long, (S, D)."""
+        return self.values[torch.arange(self.values.shape[0], device=self.values.device), offset]
+
 
 @dataclass(frozen=True)
 class SegmentScores:
@@ -210,9 +219,8 @@ class Maseil(nn.Module):
         """log N(e_j; mu_z, Sigma_z) of each segment's object change e_j = o_end - o_start under every skill's
         effect model, (S, N), from the hierarchy's input segments (robot state, object state, action)."""
         n_robot = self.config.robot_state_feature.shape[0]
-        objects = hier.values[..., n_robot : n_robot + self.config.n_object_dims]  # (S, L, n_obj)
-        last = (hier.lengths - 1).clamp(min=0)  # (S,)
-        change = objects[torch.arange(objects.shape[0], device=objects.device), last] - objects[:, 0]  # (S, n_obj)
+        objects = slice(n_robot, n_robot + self.config.n_object_dims)
+        change = hier.values_at(hier.last_step)[:, objects] - hier.values[:, 0, objects]  # (S, n_obj)
         return pcoc.log_likelihood(self.effect_model(), self.effect_model.noise_var, change)
 
     def score_segments(
