@@ -236,7 +236,8 @@ ROW_TITLES = {
     "maseil_effect": "6e. MASEIL: the same, effect switching (a skill ends when its object reaches its demo end value)",
     "maseil_modal": "6m. MASEIL planned from the demos of the most common segment count (plan_demos=modal), "
     "fixed r_max",
-    "maseil_modal_effect": "6me. the same, effect switching",
+    "maseil_modal_effect": "6me. MASEIL planned from the demos of the most common segment count (plan_demos=modal), "
+    "effect switching",
     "maseil_prior": "6p. MASEIL with each plan step's head its skill's prior, no demo conditioning "
     "(head_conditioning=prior), fixed r_max",
     **{
