@@ -9,6 +9,10 @@ PYTHON312 ?= $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python
 OUT ?= outputs/demo
 DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
+# The suite runs on TEST_WORKERS processes (pytest-xdist), a test file to a worker so that each file's module
+# fixtures are built once; most of its time is single-threaded lerobot-train / lerobot-eval subprocesses, so two
+# workers use CI's two cores. TEST_WORKERS=0 runs it in one process.
+TEST_WORKERS ?= 2
 
 .PHONY: venv ffmpeg-libs test lint format demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick bench-ladder bench-train bench-pusht clean
 
@@ -37,7 +41,7 @@ ffmpeg-libs:
 	fi
 
 test: $(STAMP)
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q $(if $(filter-out 0,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
 
 # The code's line length and lint rules are in pyproject.toml ([tool.ruff]).
 lint: $(STAMP)
