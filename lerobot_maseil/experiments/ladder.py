@@ -85,6 +85,7 @@ import numpy as np
 from lerobot_maseil.command_line import run_command
 from lerobot_maseil.experiments.kitchen_protocol import (
     SOURCES,
+    SWITCHING,
     ProtocolSettings,
     evaluate_on_target,
     run_target,
@@ -348,7 +349,14 @@ class LadderSettings:
             n_eval_episodes=self.n_eval_episodes,
             seed=seed,
             threads=self.threads,
+            switching=self.protocol_switching(),
         )
+
+    def protocol_switching(self) -> tuple[str, ...]:
+        """The protocol's lerobot-eval stages that a requested row reads (each is 10 rollouts, ~1 min a cell):
+        fixed r_max for row 6 (and when no method row asks, the protocol's own first one), closed loop for 6'."""
+        asked = tuple(switching for switching in SWITCHING if f"maseil_{switching}" in self.rows)
+        return asked or SWITCHING[:1]
 
 
 # The integer settings of the command line (and of the command a report prints).

@@ -42,6 +42,20 @@ def test_settings_name_what_is_wrong(kwargs, field, tmp_path):
         LadderSettings(out=tmp_path, **kwargs)
 
 
+@pytest.mark.parametrize(
+    "rows, switching",
+    [
+        (("maseil_fixed", "maseil_effect"), ("fixed",)),
+        (("maseil_closed_loop",), ("closed_loop",)),
+        (("maseil_closed_loop", "maseil_fixed"), ("fixed", "closed_loop")),
+        (("oracle_skill_bc", "maseil_modal_effect"), ("fixed",)),
+    ],
+)
+def test_the_protocol_evaluates_only_the_switchings_a_requested_row_reads(rows, switching, tmp_path):
+    """Each protocol lerobot-eval stage is 10 rollouts a cell: a ladder of re-adapted rows skips the closed loop."""
+    assert LadderSettings(out=tmp_path, rows=rows).protocol("scripted", 0, "joints").switching == switching
+
+
 def test_the_expert_row_scores_the_expert_full_marks(tmp_path):
     """The harness check: the noise-free scripted expert completes MBLS, and the row says so."""
     s = LadderSettings(out=tmp_path, n_eval_episodes=2).protocol("scripted", 0, "joints")
