@@ -11,7 +11,8 @@ DEMO_STEPS ?= 1000
 PYTEST_ARGS ?=
 # The suite runs on TEST_WORKERS processes (pytest-xdist), a test file to a worker so that each file's module
 # fixtures are built once; most of its time is single-threaded lerobot-train / lerobot-eval subprocesses, so two
-# workers use CI's two cores. TEST_WORKERS=0 runs it in one process.
+# workers use CI's two cores. TEST_WORKERS=0 runs it in one process. Every run lists its 25 slowest tests, so that
+# a CI log says where the suite's time goes (it must stay well under CI's 20 minutes).
 TEST_WORKERS ?= 2
 
 .PHONY: venv ffmpeg-libs test lint format demo reliability demo-synthetic bench bench-segmentation bench-kitchen bench-kitchen-quick bench-ladder bench-train bench-pusht clean
@@ -41,7 +42,7 @@ ffmpeg-libs:
 	fi
 
 test: $(STAMP)
-	$(PY) -m pytest -q $(if $(filter-out 0,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile) $(PYTEST_ARGS)
+	$(PY) -m pytest -q $(if $(filter-out 0,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile) --durations=25 $(PYTEST_ARGS)
 
 # The code's line length and lint rules are in pyproject.toml ([tool.ruff]).
 lint: $(STAMP)
