@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
+import draccus
 import pytest
 import torch
 from lerobot.configs import PreTrainedConfig
@@ -172,3 +176,15 @@ def test_a_dimension_constant_in_training_stays_bounded_when_it_moves():
     pre, _ = make_pre_post_processors(cfg, dataset_stats=stats)
     out = pre({OBS_STATE: torch.zeros(9), OBS_ENV_STATE: torch.zeros(51), ACTION: torch.zeros(9)})
     torch.testing.assert_close(out[OBS_ENV_STATE], torch.full((1, 51), -0.75 / cfg.normalization_eps))
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[2] / "configs").glob("train_maseil_*.json")))
+def test_every_shipped_training_config_names_real_fields_that_validate(path):
+    """A ready-to-run config with a misspelt or invalid policy field would fail at lerobot-train's first line."""
+    policy = json.loads(path.read_text())["policy"]
+    assert policy.pop("type") == "maseil"
+    cfg = draccus.decode(MaseilConfig, policy)  # unknown fields and __post_init__'s checks raise here
+    cfg.input_features, cfg.output_features = FEATURES["input_features"], FEATURES["output_features"]
+    cfg.validate_features()
+    for name, value in policy.items():
+        assert getattr(cfg, name) == value, name
