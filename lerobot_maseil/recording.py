@@ -3,7 +3,9 @@ writer of the project's generated datasets (the toy dataset, PushT expert demos)
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import threading
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +31,7 @@ def write_episodes(
 
     root = Path(root)
     claim_output_dir(root, kind, overwrite=overwrite)
-    with replaced_directory(root, kind) as tmp:
+    with replaced_directory(root, kind) as tmp, without_the_empty_image_pass():
         dataset = LeRobotDataset.create(
             repo_id=f"local/{root.name}", fps=fps, features=features, root=tmp, use_videos=False
         )
@@ -64,3 +66,35 @@ def write_episodes(
             raise ValueError(f"{kind}: no episode to write")
         dataset.finalize()
     return root
+
+
+_IMAGE_PASS_LOCK = threading.RLock()
+
+
+def embed_images_if_any(dataset, lerobot_embed_images):
+    """LeRobot's `embed_images` where a feature of `dataset` stores external bytes (images, video, audio);
+    else `dataset` itself, which is what that pass returns for it (`datasets.table.embed_table_storage` keeps
+    every other column as it is)."""
+    from datasets.features.features import require_storage_embed
+
+    if any(require_storage_embed(feature) for feature in dataset.features.values()):
+        return lerobot_embed_images(dataset)
+    return dataset
+
+
+@contextmanager
+def without_the_empty_image_pass() -> Iterator[None]:
+    """Within the block, LeRobot's `save_episode` skips its image-embedding pass on episodes that hold no
+    image. That pass is a per-frame `datasets.map` run on every episode, images or not: profiled on the
+    kitchen demos it was 84 % of writing an episode (21.5 of 25.4 s for 8 human demos), and on a state-only
+    dataset it returns the table it was given. Held under a lock, so that writers in threads take turns (as
+    LeRobot's writer needs anyway)."""
+    from lerobot.datasets import dataset_writer
+
+    with _IMAGE_PASS_LOCK:
+        original = dataset_writer.embed_images
+        dataset_writer.embed_images = lambda dataset: embed_images_if_any(dataset, original)
+        try:
+            yield
+        finally:
+            dataset_writer.embed_images = original

@@ -42,6 +42,7 @@ from lerobot_maseil.kitchen.tasks import (
     resolve_task_order,
     subtask_labels,
 )
+from lerobot_maseil.recording import without_the_empty_image_pass
 
 KITCHEN_FPS = 12.5  # v1: frame_skip 40 x timestep 0.002 s = 0.08 s per step
 DEMOS_ENV_VAR = "MASEIL_KITCHEN_DEMOS"
@@ -227,7 +228,7 @@ def write_kitchen_dataset(
     check_state_features(state_features)
     check_goal(goal)
     claim_output_dir(root, OUTPUT_KIND, overwrite=overwrite, inputs=inputs, flag=flag)
-    with replaced_directory(root, OUTPUT_KIND) as tmp:
+    with replaced_directory(root, OUTPUT_KIND) as tmp, without_the_empty_image_pass():
         dataset = LeRobotDataset.create(
             repo_id=repo_id,
             fps=fps,

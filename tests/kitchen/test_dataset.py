@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -216,3 +218,44 @@ def test_a_truncated_or_incomplete_demo_file_is_named_with_what_is_wrong(tmp_pat
         ValueError, match=r"demos.npz: column 'observations' is NaN or inf at episode 1, frame 2 \(entries \[3\]\)"
     ):
         load_human_demos(tmp_path)
+
+
+def test_skipping_lerobots_image_pass_writes_the_same_dataset(tmp_path, human_episodes, monkeypatch):
+    """write_kitchen_dataset skips LeRobot's per-frame image-embedding pass on its image-free episodes
+    (recording.without_the_empty_image_pass): it writes the files LeRobot's own pass writes, the same data and
+    features, less the cache fingerprint that `datasets.map` leaves in the parquet metadata."""
+    import datasets
+    import pyarrow.parquet as pq
+    from lerobot.datasets import dataset_writer
+
+    from lerobot_maseil import recording
+
+    embed_images_if_any, original = recording.embed_images_if_any, dataset_writer.embed_images
+    episodes = human_episodes[:2]
+    fast = write_kitchen_dataset(episodes, tmp_path / "fast", "local/same", progress=False)
+    calls = []
+
+    def lerobots_pass(dataset, _):
+        calls.append(len(dataset))
+        return original(dataset)
+
+    monkeypatch.setattr(recording, "embed_images_if_any", lerobots_pass)
+    slow = write_kitchen_dataset(episodes, tmp_path / "slow", "local/same", progress=False)
+    assert calls == [len(e.actions) for e in episodes]  # LeRobot's own pass wrote this one, episode by episode
+    assert dataset_writer.embed_images is original  # and is LeRobot's again after the block
+    files = sorted(p.relative_to(fast) for p in fast.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(slow) for p in slow.rglob("*") if p.is_file())
+    for name in files:
+        if name.suffix != ".parquet":
+            assert (fast / name).read_text() == (slow / name).read_text(), name
+            continue
+        ours, theirs = pq.read_table(fast / name), pq.read_table(slow / name)
+        assert ours.equals(theirs), name
+        hf = [json.loads((t.schema.metadata or {}).get(b"huggingface", b"{}")) for t in (ours, theirs)]
+        assert hf[0] == {k: v for k, v in hf[1].items() if k != "fingerprint"}, name
+
+    # A feature with external bytes (an image) still takes LeRobot's pass.
+    with_image = datasets.Dataset.from_dict({"x": [None]}, features=datasets.Features({"x": datasets.Image()}))
+    assert embed_images_if_any(with_image, lambda d: "embedded") == "embedded"
+    plain = datasets.Dataset.from_dict({"x": [[1.0, 2.0]]})
+    assert embed_images_if_any(plain, lambda d: "embedded") is plain
