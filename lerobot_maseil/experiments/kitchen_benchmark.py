@@ -74,6 +74,7 @@ from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS
 from lerobot_maseil.plotting import save_figure
 
 PAPER_TARGETS = ("MBLS", "MKSH", "MKTL")
+ORACLE_ADAPT_ARGS = ("--changepoints_column=subtask_boundary",)  # DIAGNOSTIC: the demos cut at their labels
 SEGMENTATION_RULES = {  # rule -> lerobot-maseil-segment arguments (the checkpoint's threshold / minimum length)
     "filtered": ("--rule", "filtered"),
     "smoothed": ("--rule", "smoothed"),
@@ -362,26 +363,6 @@ def maseil_adapt(
     return run_stage(stage, conjugate, inputs)
 
 
-def stage_oracle(
-    b: BenchmarkSettings, root: Path, source: str, target: str, demos: dict, pretrained: dict, seed: int
-) -> dict:
-    """Diagnosis of what segmentation costs: the same MASEIL checkpoint adapted to the same demos cut at their
-    ground-truth subtask boundaries (`--changepoints_column=subtask_boundary`) instead of by the E-step, then
-    evaluated with fixed switching. Not a system of the table: it reads labels at test time."""
-    return stage_readapt(
-        b,
-        root,
-        source,
-        target,
-        demos,
-        pretrained,
-        seed,
-        ["--changepoints_column=subtask_boundary"],
-        "adapt_oracle",
-        "eval_oracle_fixed",
-    )
-
-
 def stage_readapt(
     b: BenchmarkSettings,
     root: Path,
@@ -648,60 +629,54 @@ def run_benchmark(b: BenchmarkSettings) -> dict:
             rule or "policy": stage_evaluate(b, root, source, target, adapted, seed, rule)
             for rule in (system.switching or (None,))
         }
-        for variant, args in system.adapt_variants:
-            slug = re.sub(r"\W+", "_", variant)
-            evals[variant] = stage_readapt(
-                b,
-                root,
-                source,
-                target,
-                data[("target", source, target)],
-                pretrained,
-                seed,
-                args,
-                f"adapt_{slug}",
-                f"eval_{slug}",
-            )["eval"]
         return {"pretrain": pretrained, "adapt": adapted, "eval": evals}
 
-    print(f"[bench] adapt + lerobot-eval: {len(cells)} cells", flush=True)
-    results = dict(zip(cells, run_parallel(b.jobs, [lambda c=c: adapt_and_evaluate(*c) for c in cells])))
+    def readapt(cell: tuple, args: Sequence[str], adapt_stage: str, eval_stage: str) -> dict:
+        source, target, system, seed = cell
+        pretrained = pre[(source, pretrain_set(source, target), system.name, seed)]
+        target_data = data[("target", source, target)]
+        return stage_readapt(
+            b, cell_dir(b, *cell), source, target, target_data, pretrained, seed, args, adapt_stage, eval_stage
+        )
 
+    # Every chain below needs only its pre-trained checkpoint, so all run in one pool: a cell's re-adaptations
+    # and diagnosis beside its own evaluations, not after every cell's.
+    chains: dict[tuple, Callable[[], dict]] = {("cell", c): lambda c=c: adapt_and_evaluate(*c) for c in cells}
+    for c in cells:
+        for variant, args in c[2].adapt_variants:
+            slug = re.sub(r"\W+", "_", variant)
+            chains[("variant", c, variant)] = lambda c=c, a=args, slug=slug: readapt(
+                c, a, f"adapt_{slug}", f"eval_{slug}"
+            )
     oracle_cells = [c for c in cells if c[2].name == "maseil"]
+    # Diagnosis of what segmentation costs: each MASEIL checkpoint adapted to the same demos cut at their
+    # ground-truth subtask boundaries instead of by the E-step, fixed switching. Not a row of the table: it
+    # reads labels at test time.
+    for c in oracle_cells:
+        chains[("oracle", c)] = lambda c=c: readapt(c, ORACLE_ADAPT_ARGS, "adapt_oracle", "eval_oracle_fixed")
+    seg_keys = (
+        [(t, rule) for t in b.targets for rule in SEGMENTATION_RULES]
+        if "human" in b.sources and "maseil" in b.systems
+        else []
+    )
+    for t, rule in seg_keys:
+        checkpoint = pre[("human", pretrain_set("human", t), "maseil", b.seeds[0])]["checkpoint"]
+        chains[("segment", t, rule)] = lambda t=t, r=rule, ck=checkpoint: stage_segment(
+            b, t, data[("target", "human", t)], ck, r
+        )
     print(
-        f"[bench] diagnosis, MASEIL adapted at the ground-truth subtask boundaries: {len(oracle_cells)} cells",
+        f"[bench] adapt + lerobot-eval: {len(cells)} cells, {len(chains) - len(cells) - len(seg_keys)} "
+        f"re-adaptations (variants, ground-truth boundary diagnosis), {len(seg_keys)} segmentation runs",
         flush=True,
     )
-    oracle = run_parallel(
-        b.jobs,
-        [
-            lambda c=c: stage_oracle(
-                b, cell_dir(b, *c), c[0], c[1], data[("target", c[0], c[1])], results[c]["pretrain"], c[3]
-            )
-            for c in oracle_cells
-        ],
-    )
-    for cell, r in zip(oracle_cells, oracle):
-        results[cell]["oracle"] = r
-
-    segmentation = {}
-    if "human" in b.sources and "maseil" in b.systems:
-        seg_keys = [(t, rule) for t in b.targets for rule in SEGMENTATION_RULES]
-        print(f"[bench] segmentation rules: {len(seg_keys)} runs", flush=True)
-        seg = run_parallel(
-            b.jobs,
-            [
-                lambda t=t, rule=rule: stage_segment(
-                    b,
-                    t,
-                    data[("target", "human", t)],
-                    pre[("human", pretrain_set("human", t), "maseil", b.seeds[0])]["checkpoint"],
-                    rule,
-                )
-                for t, rule in seg_keys
-            ],
-        )
-        segmentation = {f"{t}/{rule}": r for (t, rule), r in zip(seg_keys, seg)}
+    done = dict(zip(chains, run_parallel(b.jobs, list(chains.values()))))
+    results = {c: done[("cell", c)] for c in cells}
+    for c in cells:
+        for variant, _ in c[2].adapt_variants:
+            results[c]["eval"][variant] = done[("variant", c, variant)]["eval"]
+    for c in oracle_cells:
+        results[c]["oracle"] = done[("oracle", c)]
+    segmentation = {f"{t}/{rule}": done[("segment", t, rule)] for t, rule in seg_keys}
 
     print("[bench] measurements (latency, calibration, 5,000-step adaptation), one at a time", flush=True)
     for cell, r in results.items():
