@@ -471,6 +471,9 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
     if set(METHOD_ROWS) & set(ladder.rows) or ladder.curve_steps:
         print(f"{tag} MASEIL (the protocol's stages)", flush=True)
         chains["method"] = lambda: run_target(s, target)
+    if any(ADAPTATIONS[name][2] == "labelled" for row, (name, _, _) in READAPTED_ROWS.items() if row in ladder.rows):
+        # beside the method's chain, not after it: its rows' adaptations need the one and the other
+        chains["labelled"] = lambda: stage_labelled_train(s, target, root)
     if chains or set(READAPTED_ROWS) & set(ladder.rows):
         stage_data(s, target, root)  # first: the chains all read it, and no two may run one stage
     done = dict(zip(chains, run_parallel(ladder.jobs, list(chains.values()))))

@@ -29,7 +29,8 @@ def parse_episodes(text: str) -> list[int]:
     return episodes
 
 
-def main(argv: Sequence[str] | None = None) -> None:
+def build_parser() -> argparse.ArgumentParser:
+    """The command's flags: the run's own, the `CONFIG_OVERRIDES` of the checkpoint's config, the diagnostics."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy.path", dest="policy_path", required=True, help="trained checkpoint dir or hub id")
     parser.add_argument("--dataset.root", dest="dataset_root", required=True, type=Path)
@@ -69,7 +70,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         default=None,
         help="diagnostic: each segment's skill from this integer column (e.g. subtask_index) instead of PCOC",
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
     overrides = {k: getattr(args, k) for k in CONFIG_OVERRIDES}
     result = adapt_checkpoint(
         args.policy_path,

@@ -5,11 +5,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import draccus
 import numpy as np
 import pytest
 
 from lerobot_maseil.experiments.kitchen_protocol import score_summary
 from lerobot_maseil.experiments.ladder import (
+    ADAPTATIONS,
     READAPTED_ROWS,
     ROW_TITLES,
     ROWS,
@@ -23,7 +25,26 @@ from lerobot_maseil.experiments.ladder import (
     write_report,
 )
 from lerobot_maseil.experiments.stages import finish_stage
+from lerobot_maseil.kitchen.env import FrankaKitchenEnvConfig
+from lerobot_maseil.policy.configuration_maseil import MaseilConfig
 from lerobot_maseil.recording import write_episodes
+from lerobot_maseil.tools.adapt import build_parser
+
+# The rows the tiny ladder below runs through the real tools: one of each kind, i.e. each checkpoint (the
+# expert, the oracle MLP, the labelled M-step, the method's), each switching rule (fixed r_max, closed loop, env
+# completion, effect) and each way of cutting and naming the demos (true segments and ids, PCOC on true segments,
+# aligned heads, the effect rule's segments). Every other row differs from one of these only in its flags, which
+# test_every_readapted_row_asks_flags_that_the_adapt_command_the_policy_and_the_env_accept holds.
+TOOL_ROWS = (
+    "expert",
+    "oracle_skill_bc",
+    "labelled_env_progress",
+    "labelled_pcoc_fixed",
+    "maseil_aligned",
+    "maseil_fixed",
+    "maseil_closed_loop",
+    "maseil_effect_segments",
+)
 
 
 @pytest.mark.parametrize(
@@ -158,9 +179,26 @@ def test_the_report_sets_the_adaptation_demos_pace_against_the_horizon(tmp_path)
     assert "| scripted | MBLS | 4 | 285 | 300 | 50% |" in (tmp_path / "ladder.md").read_text()
 
 
+def test_every_readapted_row_asks_flags_that_the_adapt_command_the_policy_and_the_env_accept(tmp_path):
+    """Without a checkpoint: each row's adaptation flags parse as lerobot-maseil-adapt's, its `--policy.` values
+    (adaptation's and the evaluation's switching) decode into a valid MaseilConfig, its `--env.` ones into the
+    kitchen env's config, so that a row the tiny ladder does not run cannot fail at its first real run."""
+    required = ["--policy.path=x", f"--dataset.root={tmp_path}", "--episodes=0", f"--output_dir={tmp_path / 'o'}"]
+    for row, (name, switching, env_flags) in READAPTED_ROWS.items():
+        flags = ADAPTATIONS[name][0]
+        _, unknown = build_parser().parse_known_args([*required, *flags])
+        assert not unknown, (row, unknown)
+        policy = [f.replace("--policy.", "--", 1) for f in flags if f.startswith("--policy.")]
+        config = draccus.parse(MaseilConfig, args=[*policy, f"--switching={switching}"])
+        assert config.switching == switching, row
+        draccus.parse(FrankaKitchenEnvConfig, args=[f.replace("--env.", "--", 1) for f in env_flags])
+    with pytest.raises(draccus.utils.ParsingError):  # the check can fail: a misspelt value is refused
+        draccus.parse(MaseilConfig, args=["--switching=efect"])
+
+
 @pytest.mark.slow
-def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resumes(tmp_path, monkeypatch):
-    """Every row on tiny settings through lerobot-train / lerobot-maseil-adapt / lerobot-eval, then a second run
+def test_a_tiny_scripted_ladder_runs_each_kind_of_row_through_the_real_tools_and_resumes(tmp_path, monkeypatch):
+    """TOOL_ROWS on tiny settings through lerobot-train / lerobot-maseil-adapt / lerobot-eval, then a second run
     that finds every stage finished."""
     from lerobot_maseil.experiments import ladder as ladder_module
 
@@ -183,11 +221,12 @@ def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resume
         "--episode-length=12",
         "--policy-override=--policy.chunk_size=40",
         "--policy-override=--policy.max_run_length=20",
+        f"--rows={','.join(TOOL_ROWS)}",
         "--jobs=2",  # the oracle's chain beside the method's, the re-adapted rows two at a time
     ]
     report = ladder_module.main(args)
     cells = report["table"]["scripted"]
-    assert set(cells) == set(ladder_module.DEFAULT_ROWS)
+    assert set(cells) == set(TOOL_ROWS)
     for row, by_features in cells.items():
         assert set(by_features) == {"kinematic"} and by_features["kinematic"]["MBLS"]["seeds"] == [0], row
     # The harness check holds the expert to the run's 12-step horizon, in which it cannot open the microwave
@@ -198,7 +237,8 @@ def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resume
         "oracle_skill_bc/eval",
         "eval_fixed",
         "eval_maseil_aligned",
-        "eval_maseil_true_segments_env_progress",
+        "eval_labelled_env_progress",
+        "eval_maseil_effect_segments",
     ):
         result = json.loads((root / stage / "result.json").read_text())
         assert len(result["scores"]) == 2, stage
@@ -207,17 +247,19 @@ def test_a_tiny_scripted_ladder_runs_every_row_through_the_real_tools_and_resume
     assert "--env.goal=current_subtask" in told  # only the DIAGNOSTIC rows are told the subtask
     assert "--env.goal=current_subtask" not in json.loads((root / "eval_fixed" / "result.json").read_text())["args"]
     assert json.loads((root / "adapt_aligned" / "result.json").read_text())["head_conditioning"] == "aligned"
-    truth = json.loads((root / "adapt_true_segments" / "result.json").read_text())
-    assert truth["changepoints_column"] == "subtask_boundary" and truth["head_conditioning"] == "segment"
+    effect = json.loads((root / "adapt_effect_segments" / "result.json").read_text())
+    assert effect["segmentation"]["segmentation_rule"] == "effect" and effect["switching"] == "effect"
     labelled = json.loads((root / "adapt_labelled_true_skills" / "result.json").read_text())
     assert labelled["policy_path"] == str(
         root / "labelled" / "train" / "run" / "checkpoints" / "last" / "pretrained_model"
     )
     assert labelled["skills_column"] == "subtask_index" and labelled["changepoints_column"] == "subtask_boundary"
-    assert json.loads((root / "adapt_labelled_pcoc" / "result.json").read_text())["skills_column"] is None
+    pcoc = json.loads((root / "adapt_labelled_pcoc" / "result.json").read_text())
+    assert pcoc["skills_column"] is None and pcoc["changepoints_column"] == "subtask_boundary"
+    assert pcoc["head_conditioning"] == "segment"
     assert json.loads((root / "labelled" / "train" / "result.json").read_text())["last_log"]["step"] == 2
     markdown_text = (tmp_path / "ladder.md").read_text()
-    for row in ladder_module.DEFAULT_ROWS:
+    for row in TOOL_ROWS:
         assert f"| {ladder_module.ROW_TITLES[row]} | kinematic |" in markdown_text
     assert "--play-orders 2" in markdown_text and "--policy-override=--policy.chunk_size=40" in markdown_text
 
