@@ -471,8 +471,8 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
     if set(METHOD_ROWS) & set(ladder.rows) or ladder.curve_steps:
         print(f"{tag} MASEIL (the protocol's stages)", flush=True)
         chains["method"] = lambda: run_target(s, target)
-    if any(ADAPTATIONS[name][2] == "labelled" for row, (name, _, _) in READAPTED_ROWS.items() if row in ladder.rows):
-        # beside the method's chain, not after it: its rows' adaptations need the one and the other
+    if "labelled" in readapted_checkpoints(ladder.rows):
+        # a chain of its own, so that with --jobs >= 2 it trains beside the method's instead of after it
         chains["labelled"] = lambda: stage_labelled_train(s, target, root)
     if chains or set(READAPTED_ROWS) & set(ladder.rows):
         stage_data(s, target, root)  # first: the chains all read it, and no two may run one stage
@@ -542,6 +542,11 @@ def stage_labelled_train(s: ProtocolSettings, target: str, root: Path) -> dict:
     return run_stage(training_root(s, target) / "labelled" / "train", compute, inputs)
 
 
+def readapted_checkpoints(rows: Sequence[str]) -> tuple[str, ...]:
+    """The trained checkpoints ("method", "labelled") that the READAPTED_ROWS among `rows` adapt again."""
+    return tuple(dict.fromkeys(ADAPTATIONS[READAPTED_ROWS[row][0]][2] for row in READAPTED_ROWS if row in rows))
+
+
 def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict | None, ladder: LadderSettings) -> dict:
     """The READAPTED_ROWS asked for: a trained checkpoint (the protocol's, or the labelled M-step's) adapted
     again on the same target demos with each needed ADAPTATIONS entry, then evaluated with the row's switching
@@ -555,7 +560,7 @@ def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict | 
             checkpoints[kind] = trained["checkpoint"]
         return checkpoints[kind]
 
-    for kind in dict.fromkeys(ADAPTATIONS[READAPTED_ROWS[row][0]][2] for row in READAPTED_ROWS if row in ladder.rows):
+    for kind in readapted_checkpoints(ladder.rows):
         checkpoint_of(kind)  # trained before the chains below, which share it
     available = json.loads((Path(demos) / "meta" / "info.json").read_text())["total_episodes"]
     n_demos = {name: count or s.adapt_demos for name, (_, count, _) in ADAPTATIONS.items()}  # None: the protocol's
