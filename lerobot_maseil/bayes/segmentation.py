@@ -231,51 +231,53 @@ def effect_changepoints(
     Each dimension's step change is measured against its threshold s_d = max(step_change, noise_scale x the
     median |step change| of d over the sequence's real steps): a dimension that jitters all the time (the
     median is its noise, since any one object moves in a small part of a demo) needs a larger change to count
-    as moving. A step moves the dimension of largest change / s_d when that ratio is at least 1. A motion is a run
-    of steps that move one dimension, pauses of at most `max_pause` steps included; it ends when another
-    dimension moves or the pause grows longer. A motion of at least `min_motion` moving steps cuts the
-    sequence the step after its last moving step (shorter ones, such as a door nudged in passing, do not),
-    unless the cut is within `min_length` steps of the previous one or of the sequence's end. One scan over
-    time, vectorised over the batch.
+    as moving. A step moves the dimensions whose change / s_d is at least 1. A motion is a run of steps, pauses
+    of at most `max_pause` steps included, each moving at least one dimension that the motion has moved
+    already (the first step's dimensions start it; every step adds its own): so one thing with several
+    coordinates (a kettle's position and orientation, whose largest coordinate change flips from step to
+    step) is one motion. It ends when a step moves only dimensions new to it or the pause grows longer. A
+    motion of at least `min_motion` moving steps cuts the sequence the step after its last moving step
+    (shorter ones, such as a door nudged in passing, do not), unless the cut is within `min_length` steps of
+    the previous one or of the sequence's end. One scan over time, vectorised over the batch.
     """
     if values.ndim != 3:
         raise ValueError(f"values: expected (B, T, D), got {tuple(values.shape)}")
     for name, value in (("min_motion", min_motion), ("max_pause", max_pause), ("min_length", min_length)):
         if not isinstance(value, int) or value < (0 if name == "max_pause" else 1):
             raise ValueError(f"{name}: expected an integer >= {0 if name == 'max_pause' else 1}, got {value!r}")
-    batch, steps = values.shape[:2]
+    batch, steps, dims = values.shape
     mask = check_prefix_mask("mask", mask, (batch, steps))
     if mask is None:
         mask = torch.ones(batch, steps, dtype=torch.bool, device=values.device)
-    none = torch.full((batch,), -1, dtype=torch.long, device=values.device)
-    moved = none[:, None].expand(batch, steps).clone()  # dimension each step moves, -1: none, (B, T)
+    moving = torch.zeros(batch, steps + 1, dims, dtype=torch.bool, device=values.device)  # (B, T + 1, D)
     if steps > 1:
         change = (values[:, 1:] - values[:, :-1]).abs()  # (B, T - 1, D)
         real = mask[:, 1:]  # the next step is real too
         noise = torch.where(real[..., None], change, torch.nan).nanmedian(1).values.nan_to_num(0.0)  # (B, D)
         threshold = (noise_scale * noise).clamp(min=step_change)  # (B, D)
-        size, dim = (change / threshold[:, None]).max(-1)  # (B, T - 1) each
-        moved[:, :-1] = torch.where((size >= 1.0) & real, dim, none[:, None])
+        moving[:, : steps - 1] = (change >= threshold[:, None]) & real[..., None]
     lengths = mask.sum(-1)  # (B,)
     cuts = torch.zeros_like(mask)
-    current, count, pause, last = none.clone(), torch.zeros_like(none), torch.zeros_like(none), none.clone()
-    last_cut = torch.zeros_like(none)
-    for t in range(steps + 1):  # t = steps: the motions still running at the end end there
-        d = moved[:, t] if t < steps else none
-        other = (d >= 0) & (d != current)
-        ends = (current >= 0) & (other | ((d != current) & (pause >= max_pause)) | (t == steps))
+    none = torch.full((batch,), -1, dtype=torch.long, device=values.device)
+    motion = torch.zeros(batch, dims, dtype=torch.bool, device=values.device)  # dimensions it has moved, (B, D)
+    count, pause, last, last_cut = torch.zeros_like(none), torch.zeros_like(none), none.clone(), torch.zeros_like(none)
+    for t in range(steps + 1):  # t = steps moves nothing: the motions still running at the end end there
+        step = moving[:, t]  # (B, D)
+        moves, active = step.any(-1), motion.any(-1)  # (B,) each
+        continues = (step & motion).any(-1)
+        ends = active & ~continues & (moves | (pause >= max_pause) | (t == steps))
         at = last + 1  # the step after the motion's last moving step, (B,)
         cut = ends & (count >= min_motion) & (at - last_cut >= min_length) & (lengths - at >= min_length)
         rows = torch.nonzero(cut)[:, 0]
         cuts[rows, at[rows]] = True
         last_cut = torch.where(cut, at, last_cut)
-        current, count = torch.where(ends, none, current), torch.where(ends, 0, count)
-        starts = (d >= 0) & (d != current)
-        going_on = (d >= 0) & (d == current)
-        current = torch.where(starts, d, current)
-        count = torch.where(starts | going_on, count + 1, count)
-        pause = torch.where(starts | going_on, 0, pause + 1)
-        last = torch.where(starts | going_on, torch.full_like(last, t), last)
+        motion, count = motion & ~ends[:, None], torch.where(ends, 0, count)
+        starts = moves & ~motion.any(-1)
+        counted = starts | continues
+        motion = motion | (step & counted[:, None])
+        count = torch.where(counted, count + 1, count)
+        pause = torch.where(counted, 0, pause + 1)
+        last = torch.where(counted, torch.full_like(last, t), last)
     return cuts & mask
 
 

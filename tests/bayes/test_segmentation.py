@@ -196,26 +196,23 @@ def _ramp(steps: int, start: int, n: int, size: float = 0.1) -> torch.Tensor:
 
 def _effect_reference(values, step_change, min_motion, max_pause, min_length, length):
     """The effect rule written out step by step for one sequence of `length` real steps."""
-    moved = []
+    moved = []  # the set of dimensions each step moves
     for t in range(length):
-        if t + 1 < length:
-            change = (values[t + 1] - values[t]).abs()
-            moved.append(int(change.argmax()) if float(change.max()) >= step_change else -1)
-        else:
-            moved.append(-1)
+        change = (values[t + 1] - values[t]).abs() if t + 1 < length else torch.zeros(values.shape[-1])
+        moved.append({d for d in range(values.shape[-1]) if float(change[d]) >= step_change})
     cuts, last_cut = [], 0
-    current, count, pause, last = -1, 0, 0, -1
+    motion, count, pause, last = set(), 0, 0, -1
     for t in range(length + 1):
-        d = moved[t] if t < length else -1
-        if current >= 0 and ((d >= 0 and d != current) or (d != current and pause >= max_pause) or t == length):
+        step = moved[t] if t < length else set()
+        continues = bool(step & motion)
+        if motion and not continues and (step or pause >= max_pause or t == length):
             at = last + 1
             if count >= min_motion and at - last_cut >= min_length and length - at >= min_length:
                 cuts.append(at)
                 last_cut = at
-            current, count = -1, 0
-        if d >= 0:
-            if d != current:
-                current, count = d, 0
+            motion, count = set(), 0
+        if step and (continues or not motion):
+            motion |= step
             count, pause, last = count + 1, 0, t
         else:
             pause += 1
@@ -235,6 +232,19 @@ def test_the_effect_rule_cuts_after_each_long_motion_and_not_after_a_nudge():
     assert segmentation.changepoint_steps(segmentation.effect_changepoints(paused, 0.05, 8, 1, 5)) == [[13, 45]]
     with pytest.raises(ValueError, match="min_motion"):
         segmentation.effect_changepoints(values, 0.05, 0, 5, 5)
+
+
+def test_a_thing_whose_largest_coordinate_change_flips_is_one_motion():
+    """A kettle moves its position and orientation together and which coordinate changes most flips from step
+    to step: one motion of 15 steps (cut after it), not runs of one or two steps that each fall under
+    min_motion. The next motion, of another thing's coordinate, still cuts after it."""
+    steps = 60
+    t = torch.arange(steps, dtype=torch.float32)
+    flip = (t % 2).clamp(0, 1)
+    x = _ramp(steps, 5, 15, 0.1) + 0.05 * flip * ((t >= 5) & (t < 20))  # odd steps: x changes most
+    y = _ramp(steps, 5, 15, 0.12) - 0.05 * flip * ((t >= 5) & (t < 20))  # even steps: y does
+    values = torch.stack([x, y, _ramp(steps, 30, 15)], -1)[None]
+    assert segmentation.changepoint_steps(segmentation.effect_changepoints(values, 0.05, 8, 5, 5)) == [[20, 45]]
 
 
 def test_a_dimension_that_jitters_all_the_time_does_not_outvote_the_one_that_moves():
