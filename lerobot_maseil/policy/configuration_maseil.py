@@ -116,13 +116,15 @@ class MaseilConfig(PreTrainedConfig):
             a cut where the object dimension that moves stops, see `effect_step_change`; segments are then
             "reach and move one thing").
         effect_step_change: The "effect" rule: a step moves an object dimension when it changes by at least this
-            much (normalised) to the next step; the dimension that changes most is the one that moves.
+            much (normalised) to the next step.
         effect_noise_scale: The "effect" rule: a dimension's step change must also reach this multiple of its
             median |step change| over the sequence (its noise level), so that a jittering dimension (the kettle
             of the human demos: ~0.2 normalised per step) does not outvote the object that moves.
-        effect_min_motion: The "effect" rule: a motion (a run of steps moving one dimension) cuts only when it
-            has at least this many moving steps; cuts are at least `min_segment_length` apart.
-        effect_max_pause: The "effect" rule: pauses of up to this many steps inside a motion do not end it.
+        effect_min_motion: The "effect" rule: a motion (a run of steps each moving a dimension the run has moved, so
+            one thing's several coordinates together) cuts only when it has at least this many moving steps; cuts
+            are at least `min_segment_length` apart.
+        effect_max_pause: The "effect" rule: pauses of up to this many steps inside a motion do not end it (a step
+            that moves another thing ends it at once, so a long pause only joins motions of the same thing).
         changepoint_threshold: Threshold of the "smoothed" and "filtered" rules (0.97: measured, see the field's comment).
         min_segment_length: Minimum segment length of the "smoothed", "filtered" and "k_segments" rules (15: measured).
         map_drop_zeta: zeta of the "map_drop" rule.
@@ -254,7 +256,10 @@ class MaseilConfig(PreTrainedConfig):
     effect_step_change: float = 0.02
     effect_noise_scale: float = 5.0
     effect_min_motion: int = 8
-    effect_max_pause: int = 5
+    # 15, not 5: the scripted expert turns a burner knob in two pushes up to 15 steps apart (5: 68 of 219
+    # scripted 229-order demos (seed 2) cut into 5-6 segments, 15: 22); on the 72 human demos of MKTL's
+    # protocol 5, 10 and 15 cut the same.
+    effect_max_pause: int = 15
 
     # Test time: switching between the skills of the adapted plan.
     head_conditioning: str = "segment"
