@@ -54,8 +54,22 @@ def test_the_console_scripts_print_one_line_errors(tmp_path, script, args):
     assert result.returncode == 1
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert lines[-1].startswith(f"{script}: error: ") and "Traceback" not in result.stderr, result.stderr
-    debug = run_cli([str(BIN / script), *args, "--debug"], tmp_path, ok=False)
-    assert debug.returncode == 1 and "Traceback (most recent call last)" in debug.stderr
+
+
+@pytest.mark.slow
+def test_a_console_script_shows_the_traceback_with_debug(tmp_path):
+    """Every console script's errors go through `run_command` (the test above holds each to its one-line
+    form), which takes --debug off the arguments before the tool's parser sees them: one script's subprocess
+    shows that the flag reaches it from the command line (each run is ~10 s of LeRobot's imports)."""
+    args = [
+        f"--policy.path={tmp_path}/none",
+        f"--dataset.root={tmp_path}",
+        "--episodes=0",
+        f"--output_dir={tmp_path}/o",
+    ]
+    debug = run_cli([str(BIN / "lerobot-maseil-adapt"), *args, "--debug"], tmp_path, ok=False)
+    assert debug.returncode == 1 and "Traceback (most recent call last)" in debug.stderr, debug.stderr
+    assert "lerobot-maseil-adapt: error: " not in debug.stderr  # the traceback instead of the one line
 
 
 @pytest.mark.slow
