@@ -76,16 +76,6 @@ def _given_per_step(name: str, values: Tensor | list[Tensor], mask: Tensor, dtyp
     return out
 
 
-def _late_change(hier, end_state: Tensor, n_robot: int) -> Tensor:
-    """Change of every object dimension over the last quarter (at least one step) of each segment, (S, ds + n_obj),
-    from its state there to `end_state` (S, ds + n_obj), 0 at the robot's dimensions: what each segment was
-    doing to the objects when it ended."""
-    before = (hier.last_step - (hier.lengths // 4).clamp(min=1)).clamp(min=0)  # (S,)
-    change = end_state - hier.values_at(before)[:, : end_state.shape[-1]]
-    change[:, :n_robot] = 0
-    return change
-
-
 def _effect(change: Tensor, min_change: float) -> Tensor:
     """+1 / -1 at the dimension of largest |change| of each plan step (K, D), 0 elsewhere and where none reaches
     `min_change`: the "effect" switching rule's dimension and direction."""
@@ -170,7 +160,11 @@ def adapt(
         skills = skills[parent]
     n_segments = skills.shape[0]
     end_state = hier.values_at(hier.last_step)[:, : cfg.switch_state_dim]  # (S, ds + n_obj)
-    late_change = _late_change(hier, end_state, state.shape[-1])  # (S, ds + n_obj)
+    # What each segment did to the objects, start to end: with the effect rule a segment ends where its
+    # object stops, and its last quarter can be the placing of a kettle (its quaternion wobbles, while the
+    # move is in x and y) or the idle tail after a flicked switch (sensor noise).
+    object_change = hier.change()[:, : cfg.switch_state_dim]  # (S, ds + n_obj)
+    object_change[:, : state.shape[-1]] = 0  # a robot motion is never an effect
 
     # Segments are ordered by demo, then by time: position of each within its demo.
     per_demo = torch.bincount(segments.window, minlength=n_demos)  # (B,)
@@ -185,7 +179,7 @@ def adapt(
     plan_skills = torch.where(first_votes == votes.max(-1).values, by_demo[0], votes.argmax(-1))
     r_max = segments.lengths[planned_segments].view(n_planned, n_steps).to(end_state.dtype).mean(0).round().long()
     plan_end = end_state[planned_segments].view(n_planned, n_steps, -1).mean(0)
-    plan_change = late_change[planned_segments].view(n_planned, n_steps, -1).mean(0)
+    plan_change = object_change[planned_segments].view(n_planned, n_steps, -1).mean(0)
     step_of_segment = torch.where(planned_segments, position, torch.full_like(position, -1))
 
     # Which demo steps condition the head of each plan step, (K, n_points).

@@ -160,8 +160,8 @@ class MaseilConfig(PreTrainedConfig):
             observation.environment_state changes: with the kitchen env's `--env.goal=current_subtask` that is
             the moment the env credits a subtask; the issue-14 ladder's "true switching" rows, never the method)
             or "effect" (a skill is done when what it was changing does what it did in the demo: at adaptation
-            each plan step records the object dimension that moved most over the last quarter of its demo
-            segment, with the direction it moved in and its value at the segment's end; at test time the step
+            each plan step records the object dimension that moved most from its demo segment's start to its
+            end, with the direction it moved in and its value at the segment's end; at test time the step
             ends once that dimension has reached its end value (within `effect_tolerance`, in the direction of
             motion, so an overshoot counts), after `switch_min_fraction` x r_max steps, with `switch_timeout`
             x r_max steps as a time-out; a step whose objects were still at its end (a reach) runs its fixed
@@ -179,8 +179,8 @@ class MaseilConfig(PreTrainedConfig):
             before its end, medians over 80 labelled subtask segments).
         effect_tolerance: How far short of its demo end value (normalised units, along the direction of motion)
             the "effect" rule's object dimension may be when it calls the skill done.
-        effect_min_change: Smallest normalised change of an object dimension over the last quarter of a demo
-            segment that makes it the segment's effect (below it the segment moved no object at its end).
+        effect_min_change: Smallest normalised change of an object dimension from a demo segment's start to its
+            end that makes it the segment's effect (below it the segment moved no object).
         adaptation_tasks: The dataset `task` strings of the demos the plan was adapted on (written by
             `lerobot-maseil-adapt`; empty for a trained checkpoint or a plan set in Python). An environment whose
             task is another one is refused at its first action: the plan would run another task's skills and
@@ -271,8 +271,9 @@ class MaseilConfig(PreTrainedConfig):
     switch_timeout: float = 1.0
     switch_min_fraction: float = 0.0
     switch_features: str = "robot+objects"
-    # Normalised object units (std + normalization_eps): a kitchen subtask moves its object 0.5-1.5 over a
-    # segment's last quarter, static objects move 0 (scripted) or ~0.006 (the human demos' sensor noise).
+    # Normalised object units (std + normalization_eps): over its segment a kitchen subtask moves its object
+    # by 1.0-2.3 (human MKTL demos: microwave 1.0-1.6, kettle y 1.5-1.8, light switch 2.25), while an object
+    # at rest drifts by up to ~0.3 there (the kettle's orientation in the human demos).
     effect_tolerance: float = 0.1
     effect_min_change: float = 0.05
     adaptation_tasks: list[str] = field(default_factory=list)

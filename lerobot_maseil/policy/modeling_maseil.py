@@ -60,6 +60,10 @@ class Segments:
         """Each segment's values at its own offset (S,) long, (S, D)."""
         return self.values[torch.arange(self.values.shape[0], device=self.values.device), offset]
 
+    def change(self) -> Tensor:
+        """Each segment's values at its last real step minus at its first, (S, D): what the segment did."""
+        return self.values_at(self.last_step) - self.values[:, 0]
+
 
 @dataclass(frozen=True)
 class SegmentScores:
@@ -220,7 +224,7 @@ class Maseil(nn.Module):
         effect model, (S, N), from the hierarchy's input segments (robot state, object state, action)."""
         n_robot = self.config.robot_state_feature.shape[0]
         objects = slice(n_robot, n_robot + self.config.n_object_dims)
-        change = hier.values_at(hier.last_step)[:, objects] - hier.values[:, 0, objects]  # (S, n_obj)
+        change = hier.change()[:, objects]  # (S, n_obj)
         return pcoc.log_likelihood(self.effect_model(), self.effect_model.noise_var, change)
 
     def score_segments(

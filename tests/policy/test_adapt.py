@@ -415,24 +415,30 @@ def test_effect_switching_ends_a_skill_when_its_object_reaches_its_demo_end_valu
         )
 
 
-def test_adaptation_records_the_object_dimension_each_segment_moved_last():
-    """effect: +1 / -1 at the object dimension that changed most over the last quarter of the segment, none
-    where no object moved then (a robot-only change never counts)."""
+def test_adaptation_records_the_object_dimension_each_segment_moved_most_start_to_end():
+    """effect: +1 / -1 at the object dimension that changed most from the segment's first step to its last,
+    none where no object moved (a robot-only change never counts). What moved at the segment's end alone
+    does not decide: a switch flicked early, or a kettle's orientation wobbling as it is set down, is smaller
+    than the move itself."""
     policy = make_policy(head_conditioning="segment", effect_min_change=0.05)
-    obs, action = make_demo(1, 24)
+    obs, action = make_demo(1, 32)
     env = obs[OBS_ENV_STATE].clone()
     env[:, :N_OBJ] = 0.0
-    env[4:8, 3] = torch.linspace(0.0, 1.0, 4)  # rises at the end of segment 0 (steps 0..7; last quarter 5..7)
+    env[4:8, 3] = torch.linspace(0.0, 1.0, 4)  # rises at the end of segment 0 (steps 0..7)
     env[8:, 3] = 1.0
     env[8:10, 6] = -torch.linspace(0.0, 1.0, 2)  # falls early in segment 1 (steps 8..15), then sits still
     env[10:, 6] = -1.0
+    env[13:16, 2] = torch.linspace(0.0, 0.3, 3)  # a smaller change, the only one at segment 1's end
+    env[16:, 2] = 0.3
     env[20:24, 1] = -torch.linspace(0.0, 0.4, 4)  # falls at the end of segment 2 (16..23)
+    env[24:, 1] = -0.4
     state = obs[OBS_STATE].clone()
     state[14:16, 0] = 5.0  # the robot moves at segment 1's end: not an effect
-    cuts = torch.zeros(24, dtype=torch.bool)
-    cuts[[8, 16]] = True
+    state[26:30, 1] = 5.0  # segment 3 (24..31) moves the robot alone: no effect
+    cuts = torch.zeros(32, dtype=torch.bool)
+    cuts[[8, 16, 24]] = True
     plan = adapt(policy, {OBS_STATE: state, OBS_ENV_STATE: env}, action, cuts)
-    expected = _effect_rows({0: (DS + 3, 1.0), 2: (DS + 1, -1.0)})
+    expected = _effect_rows({0: (DS + 3, 1.0), 1: (DS + 6, -1.0), 2: (DS + 1, -1.0)}, k=4)
     torch.testing.assert_close(plan.effect, expected)
 
 
