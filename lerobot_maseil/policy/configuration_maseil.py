@@ -113,8 +113,8 @@ class MaseilConfig(PreTrainedConfig):
             ahead gets), "map_drop" (the paper's
             rule: the MAP run length falls below `map_drop_zeta`), "k_segments" (exact MAP split into
             `k_segments` segments; windows too short for that get fewer), "effect" (not the run-length model:
-            a cut where the object dimension that moves stops, see `effect_step_change`; segments are then
-            "reach and move one thing").
+            a cut where the thing that moves stops, its object dimensions taken together, see
+            `effect_step_change`; segments are then "reach and move one thing").
         effect_step_change: The "effect" rule: a step moves an object dimension when it changes by at least this
             much (normalised) to the next step.
         effect_noise_scale: The "effect" rule: a dimension's step change must also reach this multiple of its

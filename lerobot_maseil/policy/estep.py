@@ -8,9 +8,9 @@ The segmentation rules (maths.md, "Segmentation") are `MaseilConfig.segmentation
     filtered    the same peak rule on the online filtered p(r_t = 0 | y_{1:t})
     map_drop    the paper's rule: the MAP run length falls below zeta
     k_segments  the exact MAP split into K segments (a sequence too short for K gets as many as fit)
-    effect      not the run-length model's: a cut where the object dimension that moves stops (segmentation.
-                effect_changepoints on the object part of the environment state), so that a segment is "reach
-                and move one thing"; the filter still runs, for the E-step's loss
+    effect      not the run-length model's: a cut where the thing that moves stops, its dimensions taken
+                together (segmentation.effect_changepoints on the object part of the environment state), so that
+                a segment is "reach and move one thing"; the filter still runs, for the E-step's loss
 
 The rule never passes a gradient: the cut is a hard E-step decision.
 """
