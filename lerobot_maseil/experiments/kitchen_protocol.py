@@ -75,6 +75,9 @@ class ProtocolSettings:
     # Data.
     demos_path: Path | None = None  # human demos (default: ../shared/data/kitchen_demos or MASEIL_KITCHEN_DEMOS)
     play_orders: int = 40  # scripted: random feasible orders (target excluded), one rollout each
+    # Scripted: orders kept out of the play orders besides the targets (e.g. a test set of new orders that no
+    # seed's training may see, configs/held_out_orders.json).
+    held_out_orders: tuple[tuple[str, ...], ...] = ()
     # One training run shared by every target, on data that excludes all of them (the issue's "pre-train once";
     # a third of the training compute for three targets), instead of one run per target without that target.
     train_once: bool = False
@@ -112,6 +115,11 @@ class ProtocolSettings:
         for t in self.targets:
             if t not in NAMED_TASK_ORDERS:
                 raise ValueError(f"targets: {t!r} is not a named order ({sorted(NAMED_TASK_ORDERS)})")
+        self.held_out_orders = tuple(resolve_task_order(o) for o in self.held_out_orders)
+        if self.held_out_orders and self.source != "scripted":
+            raise ValueError(
+                "held_out_orders: only the scripted source draws play orders (human trains on the named ones)"
+            )
         self.switching = tuple(self.switching)
         bad = [s for s in self.switching if s not in SWITCHING]
         if bad or not self.switching:
@@ -156,13 +164,9 @@ def write_training_data(out: Path, source: str, excluded: Sequence[str], s: Prot
         others = [o for o in NAMED_TASK_ORDERS if o not in excluded]
         convert_human_demos(out, s.demos_path, others, overwrite=True, state_features=s.state_features)
         return {"train": str(out), "train_orders": others}
-    from lerobot_maseil.kitchen.expert import sample_feasible_orders
     from lerobot_maseil.kitchen.record_expert import record
 
-    banned = {resolve_task_order(o) for o in excluded}
-    # A few spare draws, so that the excluded orders can be dropped and `play_orders` remain.
-    pool = sample_feasible_orders(s.play_orders + len(banned), seed=s.seed)
-    play = [o for o in pool if o not in banned][: s.play_orders]
+    play = draw_play_orders(s.play_orders, s.seed, {resolve_task_order(o) for o in excluded}, s.held_out_orders)
     summary = record(
         play,
         out,
@@ -179,6 +183,38 @@ def write_training_data(out: Path, source: str, excluded: Sequence[str], s: Prot
         "train_orders": [list(o) for o in play],
         "train_expert_success": f"{summary['successful']}/{summary['rollouts']}",
     }
+
+
+HELD_OUT_SPARE_SEED = 900_000  # + the seed: the stream that replaces held-out orders drawn into a play set
+
+
+def draw_play_orders(
+    n: int, seed: int, banned: set[tuple[str, ...]], held_out: Sequence[tuple[str, ...]] = ()
+) -> list[tuple[str, ...]]:
+    """`n` random feasible play orders of `seed`, none in `banned` (the targets) nor in `held_out`.
+
+    A held-out order that the draw picks is swapped, in place, for the next unused order of a second stream,
+    so that a run with held-out orders trains on the same play orders as one without them, less those (the
+    seeds trained before the held-out set existed stay valid where it never touched them)."""
+    from lerobot_maseil.kitchen.expert import feasible_orders, sample_feasible_orders
+
+    # A few spare draws, so that the banned orders can be dropped and `n` remain.
+    pool = sample_feasible_orders(n + len(banned), seed=seed)
+    play = [o for o in pool if o not in banned][:n]
+    held = set(held_out)
+    if not held & set(play):
+        return play
+    taken = banned | held | set(play)
+    spare = iter(
+        o for o in sample_feasible_orders(len(feasible_orders()), seed + HELD_OUT_SPARE_SEED) if o not in taken
+    )
+    try:
+        return [next(spare) if o in held else o for o in play]
+    except StopIteration:
+        raise ValueError(
+            f"play_orders: {n} feasible orders that avoid {len(banned)} targets and {len(held)} held-out orders "
+            f"do not exist ({len(feasible_orders())} feasible)"
+        ) from None
 
 
 def write_target_demos(out: Path, source: str, target: str, s: ProtocolSettings, episodes: int) -> dict:
@@ -247,10 +283,12 @@ def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
             }
         ),
     }
+    # only when set, so that the stages of runs before the option stay valid
+    held_out = {"held_out_orders": [list(o) for o in s.held_out_orders]} if s.held_out_orders else {}
     if not s.train_once:
-        return run_stage(root / "data", timed(training, demos), inputs)
+        return run_stage(root / "data", timed(training, demos), {**inputs, **held_out})
     shared = {k: v for k, v in inputs.items() if k not in ("target", "target_episodes")}
-    train = run_stage(training_root(s, target) / "data", timed(training), {**shared, "excluded": excluded})
+    train = run_stage(training_root(s, target) / "data", timed(training), {**shared, "excluded": excluded, **held_out})
     return {**train, **run_stage(root / "data", timed(demos), {**inputs, "train_once": True})}
 
 

@@ -280,6 +280,10 @@ class LadderSettings:
     n_eval_episodes: int = 10
     episode_length: int = 280
     play_orders: int = 40
+    # Scripted: a JSON file of new orders (configs/held_out_orders.json) that no seed's play orders may hold, so
+    # that a test on them is on orders no training run saw; its orders are read into held_out_orders.
+    held_out_orders_file: Path | None = None
+    held_out_orders: tuple[tuple[str, ...], ...] = field(init=False, default=())
     train_once: bool = False  # one training run per seed for every target (kitchen_protocol.ProtocolSettings)
     # Row 6 again at these earlier steps of the same training (its checkpoints: train with
     # --policy-override=--save_freq=N for a divisor N of each): how the score moves as the method trains.
@@ -330,6 +334,9 @@ class LadderSettings:
             raise ValueError(f"oracle_num_workers: expected >= 0, got {self.oracle_num_workers}")
         self.out = Path(self.out).resolve()
         self.results = Path(self.results)
+        if self.held_out_orders_file is not None:
+            self.held_out_orders_file = Path(self.held_out_orders_file)
+            self.held_out_orders = read_held_out_orders(self.held_out_orders_file)
 
     def protocol(self, source: str, seed: int, state_features: str) -> ProtocolSettings:
         """The protocol run whose stages the MASEIL rows are (and whose data the oracle rows train on)."""
@@ -338,6 +345,7 @@ class LadderSettings:
             targets=self.targets,
             out=self.out / source / f"seed{seed}" / f"maseil_{state_features}",
             play_orders=self.play_orders,
+            held_out_orders=self.held_out_orders if source == "scripted" else (),
             train_once=self.train_once,
             target_episodes=self.target_episodes,
             episode_length=self.episode_length,
@@ -357,6 +365,22 @@ class LadderSettings:
         fixed r_max for row 6 (and when no method row asks, the protocol's own first one), closed loop for 6'."""
         asked = tuple(switching for switching in SWITCHING if f"maseil_{switching}" in self.rows)
         return asked or SWITCHING[:1]
+
+
+def read_held_out_orders(path: Path) -> tuple[tuple[str, ...], ...]:
+    """The orders of a held-out file: {"orders": [[subtask, ...], ...]} (other keys say where they came from)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"held_out_orders_file: no such file {path}")
+    try:
+        orders = json.loads(path.read_text())["orders"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"held_out_orders_file {path}: expected a JSON object with a list of orders at 'orders' ({e})")
+    resolved = tuple(resolve_task_order(o) for o in orders)
+    if not resolved or len(set(resolved)) != len(resolved):
+        raise ValueError(
+            f"held_out_orders_file {path}: expected distinct orders, got {len(resolved)} ({len(set(resolved))} distinct)"
+        )
+    return resolved
 
 
 # The integer settings of the command line (and of the command a report prints).
@@ -660,6 +684,8 @@ def command_line(ladder: LadderSettings) -> str:
     for name in (*INT_SETTINGS, "primitive_features"):
         if getattr(ladder, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(ladder, name)}")
+    if ladder.held_out_orders_file is not None:
+        args.append(f"--held-out-orders {ladder.held_out_orders_file}")
     if ladder.train_once:
         args.append("--train-once")
     if ladder.curve_steps:
@@ -868,6 +894,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--primitive-features", default=d["primitive_features"].default)
     p.add_argument("--train-once", action="store_true", help="one training run per seed, shared by the targets")
+    p.add_argument("--held-out-orders", type=Path, default=None, help="JSON file of orders no play set may hold")
     p.add_argument("--curve-steps", default="", help="row 6 at these saved steps of the training, e.g. 2000,4000")
     p.add_argument("--policy-override", action="append", default=[], help="extra lerobot-train argument of MASEIL")
     p.add_argument("--report-only", action="store_true", help="rebuild the report from the finished stages")
@@ -882,6 +909,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         results=a.results,
         primitive_features=a.primitive_features,
         train_once=a.train_once,
+        held_out_orders_file=a.held_out_orders,
         curve_steps=tuple(int(x) for x in _csv(a.curve_steps)),
         extra_policy_overrides=tuple(a.policy_override),
         **{k: getattr(a, k) for k in (*INT_SETTINGS, "threads", "jobs")},

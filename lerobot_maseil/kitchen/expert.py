@@ -643,9 +643,14 @@ def all_orders(length: int = 4) -> list[tuple[str, ...]]:
     return list(permutations(SUBTASKS, length))
 
 
+def feasible_orders(length: int = 4) -> list[tuple[str, ...]]:
+    """Every order of `length` subtasks that the kitchen allows (720 of the 840 for length 4)."""
+    return [o for o in all_orders(length) if is_feasible(o)]
+
+
 def sample_feasible_orders(n: int, seed: int, length: int = 4) -> list[tuple[str, ...]]:
     """`n` distinct random feasible orders of `length` subtasks, reproducible from `seed`."""
-    feasible = [o for o in all_orders(length) if is_feasible(o)]
+    feasible = feasible_orders(length)
     if not 0 <= n <= len(feasible):
         raise ValueError(f"n: expected 0..{len(feasible)} (feasible orders of length {length}), got {n}")
     rng = np.random.default_rng(seed)

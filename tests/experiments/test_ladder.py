@@ -17,6 +17,7 @@ from lerobot_maseil.experiments.ladder import (
     ROWS,
     LadderSettings,
     collect,
+    command_line,
     demo_pace,
     finished_cells,
     markdown,
@@ -61,6 +62,21 @@ TOOL_ROWS = (
 def test_settings_name_what_is_wrong(kwargs, field, tmp_path):
     with pytest.raises(ValueError, match=field):
         LadderSettings(out=tmp_path, **kwargs)
+
+
+def test_the_held_out_orders_file_reaches_the_scripted_protocol_and_the_command(tmp_path):
+    ladder = LadderSettings(out=tmp_path, held_out_orders_file=Path("configs/held_out_orders.json"))
+    assert len(ladder.held_out_orders) == 10 and len(set(ladder.held_out_orders)) == 10
+    assert ladder.protocol("scripted", 0, "kinematic").held_out_orders == ladder.held_out_orders
+    assert ladder.protocol("human", 0, "kinematic").held_out_orders == ()
+    assert "--held-out-orders configs/held_out_orders.json" in command_line(ladder)
+    bad = tmp_path / "bad.json"
+    for text, match in (("[]", "'orders'"), ('{"orders": [["kettle", "oven"]]}', "oven"), ("{", "JSON")):
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=match):
+            LadderSettings(out=tmp_path, held_out_orders_file=bad)
+    with pytest.raises(FileNotFoundError, match="held_out_orders_file"):
+        LadderSettings(out=tmp_path, held_out_orders_file=tmp_path / "missing.json")
 
 
 @pytest.mark.parametrize(

@@ -149,3 +149,36 @@ def test_train_once_gives_every_target_one_training_set_without_any_of_them(tmp_
     # Another set of targets is another training set: never the first one reused for data it did not exclude.
     other = ProtocolSettings(**{**vars(shared), "targets": ("MBLS",)})
     assert protocol.training_root(other, "MBLS") != protocol.training_root(shared, "MBLS")
+
+
+def test_held_out_orders_leave_the_play_set_as_without_them_less_those_swapped_in_place():
+    banned = {NAMED_TASK_ORDERS[t] for t in ("MBLS", "MKSH", "MKTL")}
+    plain = protocol.draw_play_orders(60, 1, banned)
+    held_out = (plain[3], plain[10], ("kettle", "microwave", "light switch", "top burner"))
+    play = protocol.draw_play_orders(60, 1, banned, held_out)
+    assert len(set(play)) == 60 and not set(play) & (banned | set(held_out))
+    changed = [i for i, (a, b) in enumerate(zip(plain, play)) if a != b]
+    assert changed == [3, 10]  # an order the draw never picked changes nothing
+    assert protocol.draw_play_orders(60, 1, banned, held_out[2:]) == plain
+    assert protocol.draw_play_orders(60, 1, banned, held_out) == play  # reproducible
+    with pytest.raises(ValueError, match="do not exist"):
+        protocol.draw_play_orders(715, 1, banned, held_out)
+
+
+def test_the_scripted_training_data_holds_no_held_out_order(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
+    banned = {NAMED_TASK_ORDERS["MBLS"]}
+    first_two = protocol.draw_play_orders(2, 0, banned)
+    s = ProtocolSettings(
+        source="scripted",
+        targets=("MBLS",),
+        out=tmp_path / "p",
+        play_orders=2,
+        target_episodes=1,
+        held_out_orders=(",".join(first_two[0]),),
+    )
+    data = protocol.stage_data(s, "MBLS", s.out / "scripted" / "MBLS")
+    played = [tuple(o) for o in data["train_orders"]]
+    assert played[1] == first_two[1] and played[0] not in (first_two[0], NAMED_TASK_ORDERS["MBLS"])
+    with pytest.raises(ValueError, match="held_out_orders"):
+        ProtocolSettings(source="human", held_out_orders=s.held_out_orders)
