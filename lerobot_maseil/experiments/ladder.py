@@ -374,7 +374,9 @@ def read_held_out_orders(path: Path) -> tuple[tuple[str, ...], ...]:
     try:
         orders = json.loads(path.read_text())["orders"]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
-        raise ValueError(f"held_out_orders_file {path}: expected a JSON object with a list of orders at 'orders' ({e})")
+        raise ValueError(
+            f"held_out_orders_file {path}: expected a JSON object with a list of orders at 'orders' ({e})"
+        ) from e
     resolved = tuple(resolve_task_order(o) for o in orders)
     if not resolved or len(set(resolved)) != len(resolved):
         raise ValueError(
