@@ -217,6 +217,13 @@ def draw_play_orders(
         ) from None
 
 
+def held_out_in_draw(s: ProtocolSettings, excluded: Sequence[str]) -> list[tuple[str, ...]]:
+    """The held-out orders that the play draw of `s` without `excluded` picks (draw_play_orders swaps them)."""
+    banned = {resolve_task_order(o) for o in excluded}
+    picked = set(draw_play_orders(s.play_orders, s.seed, banned))
+    return [o for o in s.held_out_orders if o in picked]
+
+
 def write_target_demos(out: Path, source: str, target: str, s: ProtocolSettings, episodes: int) -> dict:
     """The target order's demos at `out`: all human demos of it, or `episodes` scripted rollouts."""
     if source == "human":
@@ -247,9 +254,10 @@ def training_root(s: ProtocolSettings, target: str) -> Path:
     return s.out / s.source / ("without_" + "_".join(s.targets) if s.train_once else target)
 
 
-def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
+def stage_data(s: ProtocolSettings, target: str, root: Path, demos_only: bool = False) -> dict:
     """Training data without the target order (without every target, with `train_once`), and the target's
-    demos, as two LeRobotDatasets."""
+    demos, as two LeRobotDatasets; with `demos_only`, the target's demos alone (an order scored with another
+    target's training, as the ladder's held-out orders are)."""
     excluded = list(s.targets) if s.train_once else [target]
 
     def timed(*writers: Callable[[Path], dict]) -> Callable[[Path], dict]:
@@ -283,8 +291,13 @@ def stage_data(s: ProtocolSettings, target: str, root: Path) -> dict:
             }
         ),
     }
-    # only when set, so that the stages of runs before the option stay valid
-    held_out = {"held_out_orders": [list(o) for o in s.held_out_orders]} if s.held_out_orders else {}
+    # The held-out set, when the draw picked one of its orders (and so swapped it): a set that the draw never
+    # touches changes nothing, and the stages of runs without it stay valid.
+    held_out = {}
+    if s.source == "scripted" and held_out_in_draw(s, excluded):
+        held_out = {"held_out_orders": [list(o) for o in s.held_out_orders]}
+    if demos_only:
+        return run_stage(root / "data", timed(demos), {**inputs, "demos_only": True})
     if not s.train_once:
         return run_stage(root / "data", timed(training, demos), {**inputs, **held_out})
     shared = {k: v for k, v in inputs.items() if k not in ("target", "target_episodes")}

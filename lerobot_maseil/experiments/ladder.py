@@ -59,6 +59,11 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          head conditioning), fixed r_max: the score against the number of demos (with 5, the
                          rows above). Not run unless asked (--rows); skipped where fewer demos exist.
 
+Held-out orders (`--held-out-orders configs/held_out_orders.json`, scripted): new orders that no seed's play
+orders hold (kitchen_protocol.draw_play_orders), each recorded as a target's demos are and scored with row 6e
+on the checkpoint of the first target (with --train-once, the one every target shares): the issue's "orders
+that no training run saw". Their table follows the targets'.
+
 Every row runs once per `state_features` ("joints": robot joint positions; "kinematic": plus the end
 effector's pose and its vectors to the objects' handle sites, kitchen/kinematics.py), since that is the
 lead the issue names. The primed rows 4' and 5' keep the method's checkpoint and change only the adaptation
@@ -77,7 +82,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +98,7 @@ from lerobot_maseil.experiments.kitchen_protocol import (
     stage_adapt,
     stage_data,
     stage_evaluate,
+    stage_train,
     training_root,
 )
 from lerobot_maseil.experiments.stages import (
@@ -521,6 +527,32 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
     return rows
 
 
+HELD_OUT_ROWS = ("maseil_effect",)  # what the held-out orders are scored with: the method's best row, no label
+
+
+def held_out_name(i: int) -> str:
+    """The folder (beside the targets') of the i-th held-out order."""
+    return f"held_out_{i}"
+
+
+def run_held_out(ladder: LadderSettings, seed: int, state_features: str) -> dict[str, dict]:
+    """HELD_OUT_ROWS on each held-out order (scripted): its demos recorded as a target's are, the first target's
+    trained checkpoint (none of its play orders is held out; with --train-once, every target's) adapted on them
+    and evaluated: {name: {row: result}}."""
+    s = ladder.protocol("scripted", seed, state_features)
+    first = ladder.targets[0]  # its stages are found finished where its cell ran
+    train = stage_train(s, training_root(s, first), stage_data(s, first, s.out / s.source / first))
+    only = replace(ladder, rows=HELD_OUT_ROWS)
+    results = {}
+    for i, order in enumerate(ladder.held_out_orders):
+        target = ",".join(order)
+        print(f"[ladder scripted seed {seed} {state_features} held-out order {i}: {target}]", flush=True)
+        root = s.out / s.source / held_out_name(i)
+        demos = stage_data(s, target, root, demos_only=True)["target"]
+        results[held_out_name(i)] = rows_readapted(s, target, root, {"train": train}, only, demos)
+    return results
+
+
 CURVE_ROW = "maseil_fixed_at_"  # + the step count: row 6 at an earlier checkpoint of its training
 
 
@@ -573,11 +605,18 @@ def readapted_checkpoints(rows: Sequence[str]) -> tuple[str, ...]:
     return tuple(dict.fromkeys(ADAPTATIONS[READAPTED_ROWS[row][0]][2] for row in READAPTED_ROWS if row in rows))
 
 
-def rows_readapted(s: ProtocolSettings, target: str, root: Path, method: dict | None, ladder: LadderSettings) -> dict:
+def rows_readapted(
+    s: ProtocolSettings,
+    target: str,
+    root: Path,
+    method: dict | None,
+    ladder: LadderSettings,
+    demos: str | None = None,
+) -> dict:
     """The READAPTED_ROWS asked for: a trained checkpoint (the protocol's, or the labelled M-step's) adapted
-    again on the same target demos with each needed ADAPTATIONS entry, then evaluated with the row's switching
-    rule."""
-    demos = stage_data(s, target, root)["target"]
+    again on the same target demos (`demos`, default the cell's) with each needed ADAPTATIONS entry, then
+    evaluated with the row's switching rule."""
+    demos = demos or stage_data(s, target, root)["target"]
     checkpoints = {}
 
     def checkpoint_of(kind: str) -> str:
@@ -845,20 +884,83 @@ def segments_markdown(ladder: LadderSettings, scores: dict) -> str:
     return "\n".join(lines)
 
 
+def held_out_scores(ladder: LadderSettings) -> dict:
+    """Each held-out order's finished HELD_OUT_ROWS over the seeds on disk, and the mean over the orders per seed
+    (a seed counts only once it has every order): {row: {"orders": [...], "mean_per_seed": {seed: m}, "mean": m}}."""
+    if not ladder.held_out_orders or "scripted" not in ladder.sources:
+        return {}
+    scores: dict = {}
+    for seed_dir in sorted((ladder.out / "scripted").glob("seed*")):
+        seed = int(seed_dir.name.removeprefix("seed"))
+        for i in range(len(ladder.held_out_orders)):
+            root = seed_dir / f"maseil_{ladder.state_features[0]}" / "scripted" / held_out_name(i)
+            for row in HELD_OUT_ROWS:
+                if (r := stage_result(root / f"eval_{row}")) is not None:
+                    scores.setdefault(row, {}).setdefault(str(seed), {})[i] = r["mean"]  # str: as JSON reads back
+    table = {}
+    for row, by_seed in scores.items():
+        complete = {
+            seed: by_order for seed, by_order in by_seed.items() if len(by_order) == len(ladder.held_out_orders)
+        }
+        per_seed = {seed: float(np.mean(list(by_order.values()))) for seed, by_order in complete.items()}
+        table[row] = {
+            "orders": [
+                {
+                    "order": list(order),
+                    "per_seed": {seed: by_seed[seed][i] for seed in by_seed if i in by_seed[seed]},
+                }
+                for i, order in enumerate(ladder.held_out_orders)
+            ],
+            "mean_per_seed": per_seed,
+            "mean": float(np.mean(list(per_seed.values()))) if per_seed else None,
+        }
+    return table
+
+
+def held_out_markdown(ladder: LadderSettings, table: dict) -> str:
+    if not table:
+        return ""
+    lines = []
+    for row, cells in table.items():
+        seeds = sorted({seed for order in cells["orders"] for seed in order["per_seed"]}, key=int)
+        lines += section_head(
+            f"Held-out orders ({ROW_TITLES[row].split('.')[0]}, scripted, {ladder.state_features[0]})",
+            f"{len(ladder.held_out_orders)} orders that no seed's play orders hold ({ladder.held_out_orders_file}), "
+            f"each adapted on {ladder.adapt_demos} of its own scripted demos; {ladder.n_eval_episodes} episodes per "
+            "cell and seed; the mean row counts a seed once it has every order.",
+            ["order", *(f"seed {seed}" for seed in seeds), "mean"],
+        )
+        for order in cells["orders"]:
+            values = [order["per_seed"].get(seed) for seed in seeds]
+            found = [v for v in values if v is not None]
+            mean = f"{np.mean(found):.2f}" if found else ""
+            shown = " | ".join("" if v is None else f"{v:.1f}" for v in values)
+            lines.append(f"| {', '.join(order['order'])} | {shown} | {mean} |")
+        per_seed = " | ".join(
+            f"**{cells['mean_per_seed'][seed]:.2f}**" if seed in cells["mean_per_seed"] else "" for seed in seeds
+        )
+        mean = f"**{cells['mean']:.2f}**" if cells["mean"] is not None else ""
+        lines += [f"| mean over the orders | {per_seed} | {mean} |", ""]
+    return "\n".join(lines)
+
+
 def write_report(ladder: LadderSettings) -> dict:
     table = collect(ladder, finished_cells(ladder))
     pace = demo_pace(ladder)
     segments = segment_scores(ladder)
+    held_out = held_out_scores(ladder)
     record = {
         "settings": settings_record(ladder),
         "command": command_line(ladder),
         "table": table,
+        "held_out": held_out,
         "segments": segments,
         "demo_pace": pace,
     }
     report = relative_paths(record, ladder.out)
     sections = (
         markdown(ladder, table),
+        held_out_markdown(ladder, held_out),
         curve_markdown(ladder, table),
         segments_markdown(ladder, segments),
         pace_markdown(ladder, pace),
@@ -875,6 +977,9 @@ def run_ladder(ladder: LadderSettings) -> dict:
                 for target in ladder.targets:
                     run_cell(ladder, source, seed, features, target)
                     write_report(ladder)  # after every cell, so that a long run shows its table as it goes
+                if source == "scripted" and ladder.held_out_orders and features == ladder.state_features[0]:
+                    run_held_out(ladder, seed, features)
+                    write_report(ladder)
     return write_report(ladder)
 
 

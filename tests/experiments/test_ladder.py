@@ -136,6 +136,28 @@ def test_the_report_pools_every_finished_seed_on_disk(tmp_path):
     assert (tmp_path / "ladder.md").read_text() == text
 
 
+def test_the_held_out_table_means_each_order_and_counts_a_seed_once_it_has_every_order(tmp_path):
+    held_out_file = tmp_path / "held_out.json"
+    orders = [
+        ["kettle", "microwave", "light switch", "top burner"],
+        ["microwave", "kettle", "slide cabinet", "top burner"],
+    ]
+    held_out_file.write_text(json.dumps({"orders": orders}))
+    ladder = LadderSettings(
+        out=tmp_path / "runs", results=tmp_path / "ladder", sources=("scripted",), held_out_orders_file=held_out_file
+    )
+    scores = {(0, 0): [4.0, 2.0], (0, 1): [2.0, 2.0], (1, 0): [1.0, 1.0]}  # seed 1 lacks order 1
+    for (seed, i), values in scores.items():
+        root = ladder.out / "scripted" / f"seed{seed}" / "maseil_joints" / "scripted" / f"held_out_{i}"
+        finish_stage(root / "eval_maseil_effect", score_summary(values))
+    table = write_report(ladder)["held_out"]["maseil_effect"]
+    assert table["orders"][0]["per_seed"] == {"0": 3.0, "1": 1.0} and table["orders"][1]["per_seed"] == {"0": 2.0}
+    assert table["mean_per_seed"] == {"0": 2.5} and table["mean"] == 2.5
+    text = (tmp_path / "ladder.md").read_text()
+    assert "| kettle, microwave, light switch, top burner | 3.0 | 1.0 | 2.00 |" in text
+    assert "| mean over the orders | **2.50** |  | **2.50** |" in text
+
+
 def test_the_report_gives_row_6s_boundary_f1_and_skill_nmi_over_the_seeds(tmp_path):
     ladder = LadderSettings(out=tmp_path / "runs", results=tmp_path / "ladder", targets=("MBLS", "MKSH"))
     root = ladder.out / "scripted" / "seed{}" / "maseil_kinematic" / "scripted"
@@ -289,6 +311,27 @@ def test_a_tiny_scripted_ladder_runs_each_kind_of_row_through_the_real_tools_and
     assert set(counts["table"]["scripted"]) == {"maseil_fixed_demos1"}
     assert json.loads((root / "adapt_demos1" / "result.json").read_text())["episodes"] == [0]
     assert not (root / "adapt_demos3").exists() and log.stat().st_mtime_ns == before
+
+    # A held-out order that the play draw never picked: the same training, row 6e on the order's own demos.
+    order = ("kettle", "microwave", "light switch", "top burner")
+    played = json.loads((root / "data" / "result.json").read_text())["train_orders"]
+    assert list(order) not in played
+    held_out_file = tmp_path / "held_out.json"
+    held_out_file.write_text(json.dumps({"orders": [list(order)]}))
+    trained = root / "train" / "train.log"
+    trained_before = trained.stat().st_mtime_ns
+    held = ladder_module.main([*args, "--rows=maseil_fixed", f"--held-out-orders={held_out_file}"])
+    assert trained.stat().st_mtime_ns == trained_before  # no training run again
+    cell = root.parent / "held_out_0"
+    assert (
+        json.loads((cell / "eval_maseil_effect" / "result.json").read_text())["args"].count(
+            "--env.task_order=" + ",".join(order)
+        )
+        == 1
+    )
+    assert held["held_out"]["maseil_effect"]["orders"][0]["order"] == list(order)
+    assert set(held["held_out"]["maseil_effect"]["mean_per_seed"]) == {0}
+    assert "## Held-out orders (6e" in (tmp_path / "ladder.md").read_text()
 
 
 def test_the_expert_row_holds_the_expert_to_the_evaluation_horizon(tmp_path):
