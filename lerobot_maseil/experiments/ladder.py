@@ -45,6 +45,9 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          once the object dimension its demo segment moved last reaches its demo end value;
                          time-out 2 x r_max). No labels. The labelled_effect and maseil_true_segments_effect
                          rows (DIAGNOSTIC) do the same on true segments.
+    maseil_effect_exact  row 6x: as maseil_effect, each demo segment's skill the MAP of the exact posterior
+                         p(z | segment) that the heads give in closed form (--policy.skill_assignment=exact)
+                         instead of PCOC's amortised guess at it. No labels. Not run unless asked (--rows).
     maseil_modal, maseil_modal_effect
                          the same checkpoint adapted with plan_demos="modal": when the target demos' segment
                          counts differ, the demos of the most common count make the plan (majority skills,
@@ -143,6 +146,7 @@ ADAPTATIONS |= {
     "labelled_true_skills_effect": ((TRUE_SEGMENTS, TRUE_SKILLS, *EFFECT), None, "labelled"),
     "true_segments_effect": ((TRUE_SEGMENTS, *EFFECT), None, "method"),
     "effect": (EFFECT, None, "method"),
+    "effect_exact": ((*EFFECT, "--policy.skill_assignment=exact"), None, "method"),
     "labelled_effect_segments": ((EFFECT_SEGMENTS, *EFFECT), None, "labelled"),
     "effect_segments": ((EFFECT_SEGMENTS, *EFFECT), None, "method"),
     "modal": (("--policy.plan_demos=modal",), None, "method"),
@@ -177,6 +181,7 @@ READAPTED_ROWS = {
     "maseil_true_segments_effect": ("true_segments_effect", "effect", ()),
     "maseil_true_segments": ("true_segments", "fixed", ()),
     "maseil_effect": ("effect", "effect", ()),
+    "maseil_effect_exact": ("effect_exact", "effect", ()),
     "maseil_effect_segments": ("effect_segments", "effect", ()),
     "maseil_aligned": ("aligned", "fixed", ()),
     "maseil_modal": ("modal", "fixed", ()),
@@ -214,7 +219,13 @@ PRIOR_ROWS = (
     "labelled_demos10_env_progress",
     "maseil_prior",
 )
-ROWS = DEFAULT_ROWS + DEMO_COUNT_ROWS + ("maseil_modal", "maseil_modal_effect") + TEMPERED_ROWS + PRIOR_ROWS
+ROWS = (
+    DEFAULT_ROWS
+    + DEMO_COUNT_ROWS
+    + ("maseil_modal", "maseil_modal_effect", "maseil_effect_exact")
+    + TEMPERED_ROWS
+    + PRIOR_ROWS
+)
 ROW_TITLES = {
     "expert": "1. scripted expert (DIAGNOSTIC: harness check)",
     "oracle_skill_bc": "2. skill-conditioned MLP told the true subtask, switched on env completion (DIAGNOSTIC)",
@@ -241,6 +252,8 @@ ROW_TITLES = {
     "maseil_fixed": "6. MASEIL: E-step segments, PCOC skills, fixed r_max",
     "maseil_closed_loop": "6'. MASEIL: the same, closed-loop switching",
     "maseil_effect": "6e. MASEIL: the same, effect switching (a skill ends when its object reaches its demo end value)",
+    "maseil_effect_exact": "6x. MASEIL as 6e, each demo segment's skill the MAP of the heads' exact posterior "
+    "(skill_assignment=exact) instead of PCOC's",
     "maseil_modal": "6m. MASEIL planned from the demos of the most common segment count (plan_demos=modal), "
     "fixed r_max",
     "maseil_modal_effect": "6me. MASEIL planned from the demos of the most common segment count (plan_demos=modal), "
@@ -527,7 +540,9 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
     return rows
 
 
-HELD_OUT_ROWS = ("maseil_effect",)  # what the held-out orders are scored with: the method's best row, no label
+# What the held-out orders are scored with: the method's rows without labels that the run asks for (the first,
+# when it asks for none of them).
+HELD_OUT_ROWS = ("maseil_effect", "maseil_effect_exact")
 
 
 def held_out_name(i: int) -> str:
@@ -542,7 +557,7 @@ def run_held_out(ladder: LadderSettings, seed: int, state_features: str) -> dict
     s = ladder.protocol("scripted", seed, state_features)
     first = ladder.targets[0]  # its stages are found finished where its cell ran
     train = stage_train(s, training_root(s, first), stage_data(s, first, s.out / s.source / first))
-    only = replace(ladder, rows=HELD_OUT_ROWS)
+    only = replace(ladder, rows=tuple(r for r in HELD_OUT_ROWS if r in ladder.rows) or HELD_OUT_ROWS[:1])
     results = {}
     for i, order in enumerate(ladder.held_out_orders):
         target = ",".join(order)

@@ -114,7 +114,8 @@ def adapt(
 
     observations: {observation.state: (T, ds), observation.environment_state: (T, de)} and actions (T, da),
     or lists of those (one per demo, any lengths). All demos are segmented in one padded batch (E-step and
-    the configured rule), every segment is classified by PCOC (MAP skill) and, with `max_plan_step_length`,
+    the configured rule), every segment is classified (MAP skill: PCOC's, or with skill_assignment="exact" the
+    heads' exact posterior) and, with `max_plan_step_length`,
     split into pieces of at most that length that keep its skill (each piece is then a "segment" below). The plan: when all demos have the
     same number K of segments, step k's skill is the majority over the demos of their k-th skill (ties: the
     first demo's), r_max_k the rounded mean of their k-th segment lengths and the end state the mean of their
@@ -142,8 +143,11 @@ def adapt(
     else:
         changepoints = _given_per_step("changepoints", changepoints, mask, torch.bool)
     segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
-    if skills is None:
-        skills = model.skill_log_posterior(hier).argmax(-1)  # MAP skill of each segment, (S,)
+    if skills is None and cfg.skill_assignment == "exact":
+        # argmax_z p(z | segment) under a uniform p(z): every segment under every head in closed form, (S,)
+        skills = model.score_segments(state, env_state, action, changepoints, mask).log_lik.argmax(-1)
+    elif skills is None:
+        skills = model.skill_log_posterior(hier).argmax(-1)  # PCOC's MAP skill of each segment, (S,)
     else:
         per_step = _given_per_step("skills", skills, mask, torch.long)  # (B, T)
         if bool(((per_step < 0) | (per_step >= cfg.n_skills))[mask].any()):

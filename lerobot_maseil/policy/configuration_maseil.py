@@ -15,6 +15,7 @@ SEGMENTATION_RULES = ("smoothed", "filtered", "map_drop", "k_segments", "effect"
 SWITCHING_RULES = ("fixed", "closed_loop", "effect", "env_progress")
 HEAD_CONDITIONING_RULES = ("segment", "skill", "aligned", "prior")
 PLAN_DEMOS_RULES = ("first", "modal")
+SKILL_ASSIGNMENTS = ("pcoc", "exact")
 SKILL_POSTERIORS = ("pcoc", "exact")
 SWITCH_FEATURES = ("robot+objects", "robot")
 MAX_ADAPT_DEMOS = 10
@@ -143,6 +144,14 @@ class MaseilConfig(PreTrainedConfig):
             are the steps and, under "segment", condition their heads) or "modal" (the demos with the most
             common count, ties going to the earliest of them: step k's skill is their majority, r_max_k their
             mean, and their k-th segments condition step k, as when every demo agrees).
+        skill_assignment: How adaptation names each demo segment's skill: "pcoc" (the paper's: PCOC's MAP class
+            on the segment's LSTM embedding) or "exact" (the MAP of the exact posterior p(z | segment)
+            proportional to pi_a(segment | z), times the effect model's likelihood with skill_effect_weight,
+            which the heads' closed-form scores give by enumeration: the quantity PCOC is trained to imitate
+            under skill_posterior="exact", without its amortisation error; no gradient step either way).
+            Measured on two weak checkpoints of the kitchen effect-skills setting: PCOC named the bottom
+            burner segment of 4 of 5 MBLS demos with a skill whose heads explain it 90-350 nats worse than
+            the exact posterior's.
         adaptation_temperature: Each demo step weighs 1/T of an observation in the conjugate update of its
             plan step's head (a tempered posterior): 1 is the exact posterior; T > 1 keeps the conditioned
             head nearer its skill's prior, where the few demo steps would otherwise pull it onto a fit that
@@ -264,6 +273,7 @@ class MaseilConfig(PreTrainedConfig):
     # Test time: switching between the skills of the adapted plan.
     head_conditioning: str = "segment"
     plan_demos: str = "first"
+    skill_assignment: str = "pcoc"
     adaptation_temperature: float = 1.0
     max_plan_step_length: int = 0
     switching: str = "fixed"
@@ -351,6 +361,8 @@ class MaseilConfig(PreTrainedConfig):
             )
         if not self.adaptation_temperature > 0:
             raise ValueError(f"adaptation_temperature: expected > 0, got {self.adaptation_temperature}")
+        if self.skill_assignment not in SKILL_ASSIGNMENTS:
+            raise ValueError(f"skill_assignment: expected one of {SKILL_ASSIGNMENTS}, got {self.skill_assignment!r}")
         if self.plan_demos not in PLAN_DEMOS_RULES:
             raise ValueError(f"plan_demos: expected one of {PLAN_DEMOS_RULES}, got {self.plan_demos!r}")
         if self.plan_demos != "first" and self.head_conditioning == "aligned":

@@ -48,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--policy.effect_min_change", dest="effect_min_change", type=float, default=None)
     parser.add_argument("--policy.head_conditioning", dest="head_conditioning", default=None)
     parser.add_argument("--policy.plan_demos", dest="plan_demos", default=None)
+    parser.add_argument("--policy.skill_assignment", dest="skill_assignment", default=None)
     parser.add_argument("--policy.adaptation_temperature", dest="adaptation_temperature", type=float, default=None)
     parser.add_argument("--policy.max_plan_step_length", dest="max_plan_step_length", type=int, default=None)
     parser.add_argument("--policy.segmentation_rule", dest="segmentation_rule", default=None)

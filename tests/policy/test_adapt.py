@@ -679,6 +679,40 @@ def test_given_skills_replace_pcoc():
         adapt(policy, obs, action, cuts, ids[:20])
 
 
+def chain_rule_evidence(policy: MaseilPolicy, skill: int, obs: dict, action: torch.Tensor, start: int, end: int):
+    """log p(a_start..a_end-1 | s, z = skill) as the sum of one-step posterior predictives, each after the
+    segment's earlier steps (recursive conjugate updates): the brute-force form of the closed-form evidence."""
+    prior = policy.model.primitive_prior().head(skill)
+    stats = alpaca.prior_stats(prior)
+    with torch.no_grad():
+        phi = policy.model.primitive_backbone(torch.cat([obs[OBS_STATE], obs[OBS_ENV_STATE]], -1))
+        total = 0.0
+        for t in range(start, end):
+            total += float(alpaca.log_predictive_prob(stats, prior.noise_var, phi[t], action[t]))
+            stats = alpaca.recursive_update(stats, phi[t], action[t])
+    return total
+
+
+def test_exact_skill_assignment_names_each_segment_by_its_evidence_under_every_head():
+    """skill_assignment="exact": each segment's skill is the head under which its actions are most likely
+    (chain rule over its steps), where PCOC's MAP class can be another (as on this seed)."""
+    obs, action = make_demo(1, 24)
+    cuts = torch.zeros(24, dtype=torch.bool)
+    cuts[[8, 16]] = True
+    exact = adapt(make_policy(head_conditioning="segment", skill_assignment="exact"), obs, action, cuts)
+    policy = make_policy(head_conditioning="segment")
+    by_pcoc = adapt(policy, obs, action, cuts)
+    evidence = torch.tensor(
+        [[chain_rule_evidence(policy, z, obs, action, a, b) for z in range(3)] for a, b in ((0, 8), (8, 16), (16, 24))]
+    )
+    assert exact.skills.tolist() == evidence.argmax(-1).tolist()
+    assert by_pcoc.skills.tolist() != exact.skills.tolist()
+    stats = conditioned(policy, int(exact.skills[1]), [(obs, action, 8, 16)])
+    torch.testing.assert_close(exact.natural_mean[1], stats.natural_mean, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="skill_assignment"):
+        make_policy(skill_assignment="lstm")
+
+
 def test_long_segments_become_pieces_that_keep_their_segments_skill():
     """max_plan_step_length: each segment of the reference segmentation is split into near-equal pieces; a
     piece's skill is its whole segment's MAP skill, its r_max its length, its head conditioned on it alone."""
