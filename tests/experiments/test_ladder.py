@@ -330,7 +330,8 @@ def test_a_tiny_scripted_ladder_runs_each_kind_of_row_through_the_real_tools_and
         == 1
     )
     assert held["held_out"]["maseil_effect"]["orders"][0]["order"] == list(order)
-    assert set(held["held_out"]["maseil_effect"]["mean_per_seed"]) == {0}
+    # seed keys are strings in memory as in the JSON, so that a report read back compares equal to a fresh one
+    assert set(held["held_out"]["maseil_effect"]["mean_per_seed"]) == {"0"}
     assert "## Held-out orders (6e" in (tmp_path / "ladder.md").read_text()
 
 
