@@ -65,7 +65,9 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
 Held-out orders (`--held-out-orders configs/held_out_orders.json`, scripted): new orders that no seed's play
 orders hold (kitchen_protocol.draw_play_orders), each recorded as a target's demos are and scored with row 6e
 on the checkpoint of the first target (with --train-once, the one every target shares): the issue's "orders
-that no training run saw". Their table follows the targets'.
+that no training run saw". Their table follows the targets'. `--action-noise` sets the scripted expert's DART
+noise in the play and target demos (the label stays its clean action; 0.1 by default; the expert completes
+fewer orders at more noise, so raise --play-orders to keep the number of training episodes).
 
 Every row runs once per `state_features` ("joints": robot joint positions; "kinematic": plus the end
 effector's pose and its vectors to the objects' handle sites, kitchen/kinematics.py), since that is the
@@ -309,6 +311,9 @@ class LadderSettings:
     curve_steps: tuple[int, ...] = ()
     target_episodes: int = 10  # scripted: rollouts of the target (the first adapt_demos adapt)
     primitive_features: str = "robot"  # the measured best of the protocol table (0.67 / 1.70 / 1.33)
+    # Scripted: the expert's exploration noise on the applied action in the play and target demos, the recorded
+    # label its clean action (DART; kitchen_protocol.ProtocolSettings.action_noise).
+    action_noise: float = ProtocolSettings.action_noise
     # The oracle skill-conditioned MLP.
     oracle_steps: int = 5000
     oracle_batch_size: int = 64
@@ -349,6 +354,8 @@ class LadderSettings:
         for name in (*positive, "threads", "jobs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
+        if not self.action_noise >= 0:
+            raise ValueError(f"action_noise: expected >= 0, got {self.action_noise}")
         if self.oracle_num_workers < 0:
             raise ValueError(f"oracle_num_workers: expected >= 0, got {self.oracle_num_workers}")
         self.out = Path(self.out).resolve()
@@ -365,6 +372,7 @@ class LadderSettings:
             out=self.out / source / f"seed{seed}" / f"maseil_{state_features}",
             play_orders=self.play_orders,
             held_out_orders=self.held_out_orders if source == "scripted" else (),
+            action_noise=self.action_noise,
             train_once=self.train_once,
             target_episodes=self.target_episodes,
             episode_length=self.episode_length,
@@ -737,7 +745,7 @@ def command_line(ladder: LadderSettings) -> str:
     for name in ("sources", "targets", "seeds", "state_features", "rows"):
         if getattr(ladder, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {','.join(str(v) for v in getattr(ladder, name))}")
-    for name in (*INT_SETTINGS, "primitive_features"):
+    for name in (*INT_SETTINGS, "primitive_features", "action_noise"):
         if getattr(ladder, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(ladder, name)}")
     if ladder.held_out_orders_file is not None:
@@ -1015,6 +1023,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for name in (*INT_SETTINGS, "threads", "jobs"):
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--primitive-features", default=d["primitive_features"].default)
+    p.add_argument("--action-noise", type=float, default=d["action_noise"].default, help="scripted DART noise")
     p.add_argument("--train-once", action="store_true", help="one training run per seed, shared by the targets")
     p.add_argument("--held-out-orders", type=Path, default=None, help="JSON file of orders no play set may hold")
     p.add_argument("--curve-steps", default="", help="row 6 at these saved steps of the training, e.g. 2000,4000")
@@ -1030,6 +1039,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         out=a.out,
         results=a.results,
         primitive_features=a.primitive_features,
+        action_noise=a.action_noise,
         train_once=a.train_once,
         held_out_orders_file=a.held_out_orders,
         curve_steps=tuple(int(x) for x in _csv(a.curve_steps)),

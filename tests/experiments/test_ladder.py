@@ -56,6 +56,7 @@ TOOL_ROWS = (
         ({"state_features": ()}, "state_features"),
         ({"oracle_steps": 0}, "oracle_steps"),
         ({"oracle_num_workers": -1}, "oracle_num_workers"),
+        ({"action_noise": -0.1}, "action_noise"),
         ({"targets": ("XYZW",)}, "XYZW"),
     ],
 )
@@ -77,6 +78,13 @@ def test_the_held_out_orders_file_reaches_the_scripted_protocol_and_the_command(
             LadderSettings(out=tmp_path, held_out_orders_file=bad)
     with pytest.raises(FileNotFoundError, match="held_out_orders_file"):
         LadderSettings(out=tmp_path, held_out_orders_file=tmp_path / "missing.json")
+
+
+def test_the_dart_noise_reaches_the_protocol_and_the_command_only_when_it_is_not_the_default(tmp_path):
+    assert "--action-noise" not in command_line(LadderSettings(out=tmp_path))
+    noisy = LadderSettings(out=tmp_path, action_noise=0.15)
+    assert noisy.protocol("scripted", 0, "kinematic").action_noise == 0.15
+    assert "--action-noise 0.15" in command_line(noisy)
 
 
 @pytest.mark.parametrize(
