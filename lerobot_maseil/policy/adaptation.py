@@ -145,7 +145,7 @@ def adapt(
     segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
     if skills is None and cfg.skill_assignment == "exact":
         # argmax_z p(z | segment) under a uniform p(z): every segment under every head in closed form, (S,)
-        skills = model.score_segments(state, env_state, action, changepoints, mask).log_lik.argmax(-1)
+        skills = model.segment_log_likelihood(segments, seg_phi, seg_action, hier).argmax(-1)
     elif skills is None:
         skills = model.skill_log_posterior(hier).argmax(-1)  # PCOC's MAP skill of each segment, (S,)
     else:

@@ -234,15 +234,24 @@ class Maseil(nn.Module):
         call, plus skill_effect_weight x the log-likelihood of its object change under each skill's effect model;
         PCOC's q; and with skill_prior_weight each segment under each head's prior alone."""
         segments, seg_phi, seg_action, hier = self.gather(state, env_state, action, changepoints, mask)
-        seg_stats = alpaca.segment_statistics(seg_phi, seg_action, segments.mask)
         prior = self.primitive_prior()
-        log_lik = alpaca.score_heads(prior, seg_stats)  # (S, N)
-        if self.config.skill_effect_weight:
-            log_lik = log_lik + self.config.skill_effect_weight * self.effect_log_likelihood(hier)
+        log_lik = self.segment_log_likelihood(segments, seg_phi, seg_action, hier, prior)  # (S, N)
         prior_fit = None
         if self.config.skill_prior_weight:
             prior_fit = alpaca.score_heads_prior_predictive(prior, seg_phi, seg_action, segments.mask)
         return SegmentScores(segments, log_lik, self.skill_log_posterior(hier), prior_fit)
+
+    def segment_log_likelihood(
+        self, segments: Segments, seg_phi: Tensor, seg_action: Tensor, hier: Segments, prior: alpaca.Prior | None = None
+    ) -> Tensor:
+        """log pi_a(segment_j | z) of gathered segments (self.gather's output) under every head in closed form,
+        plus skill_effect_weight x the log-likelihood of their object change under each skill's effect model,
+        (S, N). `prior`: the primitive's, when the caller has it already."""
+        seg_stats = alpaca.segment_statistics(seg_phi, seg_action, segments.mask)
+        log_lik = alpaca.score_heads(self.primitive_prior() if prior is None else prior, seg_stats)  # (S, N)
+        if self.config.skill_effect_weight:
+            log_lik = log_lik + self.config.skill_effect_weight * self.effect_log_likelihood(hier)
+        return log_lik
 
     def forward(self, state: Tensor, env_state: Tensor, action: Tensor, mask: Tensor) -> tuple[Tensor, dict]:
         """Loss of a batch of windows: state (B, T, ds), env_state (B, T, de), action (B, T, da), mask (B, T)."""
