@@ -149,9 +149,10 @@ class MaseilConfig(PreTrainedConfig):
             proportional to pi_a(segment | z), times the effect model's likelihood with skill_effect_weight,
             which the heads' closed-form scores give by enumeration: the quantity PCOC is trained to imitate
             under skill_posterior="exact", without its amortisation error; no gradient step either way).
-            Measured on two weak checkpoints of the kitchen effect-skills setting: PCOC named the bottom
-            burner segment of 4 of 5 MBLS demos with a skill whose heads explain it 90-350 nats worse than
-            the exact posterior's.
+            On the kitchen effect-skills setting (ladder row 6x, three seeds) it changed 11 of 39 plans and the
+            scores little (targets 2.93 / 1.93 / 3.60 against PCOC's 2.93 / 1.97 / 3.60, held-out orders 2.86
+            against 2.76); on two earlier checkpoints (since lost) PCOC had named a bottom burner segment with a
+            skill whose heads explained it 90-350 nats worse.
         adaptation_temperature: Each demo step weighs 1/T of an observation in the conjugate update of its
             plan step's head (a tempered posterior): 1 is the exact posterior; T > 1 keeps the conditioned
             head nearer its skill's prior, where the few demo steps would otherwise pull it onto a fit that
