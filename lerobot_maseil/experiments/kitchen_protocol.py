@@ -86,6 +86,10 @@ class ProtocolSettings:
     # expert's own, DART-style, so that the clone learns recoveries; "applied": the noisy one).
     action_noise: float = 0.1
     action_label: str = "clean"
+    # The noise of the target's demos alone; None: action_noise. DART's noise is a training device: the demos a
+    # user gives for a new order are plain ones, and at noise 0.15 the expert completes ~half its rollouts, too
+    # few of the target's for the demos adaptation asks (0: every rollout completes).
+    target_action_noise: float | None = None
     # observation.state of every dataset and of the eval env: "joints" or "kinematic" (kitchen/kinematics.py).
     state_features: str = "joints"
     # Training.
@@ -109,6 +113,9 @@ class ProtocolSettings:
         if self.action_label not in ACTION_LABELS:
             raise ValueError(f"action_label: expected one of {ACTION_LABELS}, got {self.action_label!r}")
         check_state_features(self.state_features)
+        for name in ("action_noise", "target_action_noise"):
+            if (value := getattr(self, name)) is not None and not value >= 0:
+                raise ValueError(f"{name}: expected >= 0, got {value}")
         if self.source not in SOURCES:
             raise ValueError(f"source: expected one of {SOURCES}, got {self.source!r}")
         self.targets = tuple(self.targets)
@@ -146,6 +153,10 @@ class ProtocolSettings:
         self.train_config = Path(self.train_config)
         if not self.train_config.is_file():
             raise FileNotFoundError(f"train_config: no such file {self.train_config}")
+
+    def demo_action_noise(self) -> float:
+        """The scripted expert's noise in the target's demos."""
+        return self.action_noise if self.target_action_noise is None else self.target_action_noise
 
     def eval_init_state(self) -> str:
         """Human demos start from D4RL's pose, the scripted expert from v1's default reset."""
@@ -238,7 +249,7 @@ def write_target_demos(out: Path, source: str, target: str, s: ProtocolSettings,
         out,
         episodes_per_order=episodes,
         seed=s.seed + 500_000,
-        action_noise=s.action_noise,
+        action_noise=s.demo_action_noise(),
         action_label=s.action_label,
         overwrite=True,
         state_features=s.state_features,
@@ -291,18 +302,20 @@ def stage_data(s: ProtocolSettings, target: str, root: Path, demos_only: bool = 
             }
         ),
     }
+    # Only when set, so that the stages of runs from before the setting existed stay valid.
+    target_noise = {} if s.target_action_noise is None else {"target_action_noise": s.target_action_noise}
     # The held-out set, when the draw picked one of its orders (and so swapped it): a set that the draw never
     # touches changes nothing, and the stages of runs without it stay valid.
     held_out = {}
     if s.source == "scripted" and held_out_in_draw(s, excluded):
         held_out = {"held_out_orders": [list(o) for o in s.held_out_orders]}
     if demos_only:
-        return run_stage(root / "data", timed(demos), {**inputs, "demos_only": True})
+        return run_stage(root / "data", timed(demos), {**inputs, **target_noise, "demos_only": True})
     if not s.train_once:
-        return run_stage(root / "data", timed(training, demos), {**inputs, **held_out})
+        return run_stage(root / "data", timed(training, demos), {**inputs, **target_noise, **held_out})
     shared = {k: v for k, v in inputs.items() if k not in ("target", "target_episodes")}
     train = run_stage(training_root(s, target) / "data", timed(training), {**shared, "excluded": excluded, **held_out})
-    return {**train, **run_stage(root / "data", timed(demos), {**inputs, "train_once": True})}
+    return {**train, **run_stage(root / "data", timed(demos), {**inputs, **target_noise, "train_once": True})}
 
 
 # lerobot-train flags the protocol decides itself (its own options set them): an override may not.
@@ -530,6 +543,8 @@ def command_line(s: ProtocolSettings) -> str:
     ):
         if getattr(s, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(s, name)}")
+    if s.target_action_noise is not None:
+        args.append(f"--target-action-noise {s.target_action_noise}")
     if s.train_once:
         args.append("--train-once")
     if s.switching != defaults.switching:
@@ -627,6 +642,9 @@ def parse_settings(argv: Sequence[str] | None = None) -> ProtocolSettings:
     for name in ints:
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--action-noise", type=float, default=d["action_noise"].default)
+    p.add_argument(
+        "--target-action-noise", type=float, default=None, help="the target demos' (default: --action-noise)"
+    )
     p.add_argument("--action-label", choices=("applied", "clean"), default=d["action_label"].default)
     p.add_argument("--state-features", choices=STATE_FEATURES, default=d["state_features"].default)
     p.add_argument("--train-config", type=Path, default=d["train_config"].default)
@@ -639,6 +657,7 @@ def parse_settings(argv: Sequence[str] | None = None) -> ProtocolSettings:
         out=a.out,
         demos_path=a.demos,
         action_noise=a.action_noise,
+        target_action_noise=a.target_action_noise,
         action_label=a.action_label,
         state_features=a.state_features,
         train_config=a.train_config,

@@ -67,7 +67,8 @@ orders hold (kitchen_protocol.draw_play_orders), each recorded as a target's dem
 on the checkpoint of the first target (with --train-once, the one every target shares): the issue's "orders
 that no training run saw". Their table follows the targets'. `--action-noise` sets the scripted expert's DART
 noise in the play and target demos (the label stays its clean action; 0.1 by default; the expert completes
-fewer orders at more noise, so raise --play-orders to keep the number of training episodes).
+fewer orders at more noise, so raise --play-orders to keep the number of training episodes);
+`--target-action-noise` the target and held-out demos' alone (e.g. 0: plain demos beside DART play data).
 
 Every row runs once per `state_features` ("joints": robot joint positions; "kinematic": plus the end
 effector's pose and its vectors to the objects' handle sites, kitchen/kinematics.py), since that is the
@@ -314,6 +315,7 @@ class LadderSettings:
     # Scripted: the expert's exploration noise on the applied action in the play and target demos, the recorded
     # label its clean action (DART; kitchen_protocol.ProtocolSettings.action_noise).
     action_noise: float = ProtocolSettings.action_noise
+    target_action_noise: float | None = None  # the target and held-out demos' alone (None: action_noise)
     # The oracle skill-conditioned MLP.
     oracle_steps: int = 5000
     oracle_batch_size: int = 64
@@ -354,8 +356,9 @@ class LadderSettings:
         for name in (*positive, "threads", "jobs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
-        if not self.action_noise >= 0:
-            raise ValueError(f"action_noise: expected >= 0, got {self.action_noise}")
+        for name in ("action_noise", "target_action_noise"):
+            if (value := getattr(self, name)) is not None and not value >= 0:
+                raise ValueError(f"{name}: expected >= 0, got {value}")
         if self.oracle_num_workers < 0:
             raise ValueError(f"oracle_num_workers: expected >= 0, got {self.oracle_num_workers}")
         self.out = Path(self.out).resolve()
@@ -373,6 +376,7 @@ class LadderSettings:
             play_orders=self.play_orders,
             held_out_orders=self.held_out_orders if source == "scripted" else (),
             action_noise=self.action_noise,
+            target_action_noise=self.target_action_noise,
             train_once=self.train_once,
             target_episodes=self.target_episodes,
             episode_length=self.episode_length,
@@ -748,6 +752,8 @@ def command_line(ladder: LadderSettings) -> str:
     for name in (*INT_SETTINGS, "primitive_features", "action_noise"):
         if getattr(ladder, name) != getattr(defaults, name):
             args.append(f"--{name.replace('_', '-')} {getattr(ladder, name)}")
+    if ladder.target_action_noise is not None:
+        args.append(f"--target-action-noise {ladder.target_action_noise}")
     if ladder.held_out_orders_file is not None:
         args.append(f"--held-out-orders {ladder.held_out_orders_file}")
     if ladder.train_once:
@@ -1024,6 +1030,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=int, default=d[name].default)
     p.add_argument("--primitive-features", default=d["primitive_features"].default)
     p.add_argument("--action-noise", type=float, default=d["action_noise"].default, help="scripted DART noise")
+    p.add_argument(
+        "--target-action-noise", type=float, default=None, help="the target demos' (default: --action-noise)"
+    )
     p.add_argument("--train-once", action="store_true", help="one training run per seed, shared by the targets")
     p.add_argument("--held-out-orders", type=Path, default=None, help="JSON file of orders no play set may hold")
     p.add_argument("--curve-steps", default="", help="row 6 at these saved steps of the training, e.g. 2000,4000")
@@ -1040,6 +1049,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         results=a.results,
         primitive_features=a.primitive_features,
         action_noise=a.action_noise,
+        target_action_noise=a.target_action_noise,
         train_once=a.train_once,
         held_out_orders_file=a.held_out_orders,
         curve_steps=tuple(int(x) for x in _csv(a.curve_steps)),

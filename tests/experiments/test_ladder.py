@@ -57,6 +57,7 @@ TOOL_ROWS = (
         ({"oracle_steps": 0}, "oracle_steps"),
         ({"oracle_num_workers": -1}, "oracle_num_workers"),
         ({"action_noise": -0.1}, "action_noise"),
+        ({"target_action_noise": -0.1}, "target_action_noise"),
         ({"targets": ("XYZW",)}, "XYZW"),
     ],
 )
@@ -85,6 +86,11 @@ def test_the_dart_noise_reaches_the_protocol_and_the_command_only_when_it_is_not
     noisy = LadderSettings(out=tmp_path, action_noise=0.15)
     assert noisy.protocol("scripted", 0, "kinematic").action_noise == 0.15
     assert "--action-noise 0.15" in command_line(noisy)
+    assert noisy.protocol("scripted", 0, "kinematic").demo_action_noise() == 0.15
+    assert "--target-action-noise" not in command_line(noisy)
+    plain_demos = LadderSettings(out=tmp_path, action_noise=0.15, target_action_noise=0.0)
+    assert plain_demos.protocol("scripted", 0, "kinematic").demo_action_noise() == 0.0
+    assert "--target-action-noise 0.0" in command_line(plain_demos)
 
 
 @pytest.mark.parametrize(

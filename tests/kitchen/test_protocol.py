@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
+import numpy as np
 import pytest
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from lerobot_maseil.experiments import kitchen_protocol as protocol
 from lerobot_maseil.experiments import stages
@@ -182,3 +185,27 @@ def test_the_scripted_training_data_holds_no_held_out_order(tmp_path, monkeypatc
     assert played[1] == first_two[1] and played[0] not in (first_two[0], NAMED_TASK_ORDERS["MBLS"])
     with pytest.raises(ValueError, match="held_out_orders"):
         ProtocolSettings(source="human", held_out_orders=s.held_out_orders)
+
+
+def test_target_demos_take_their_own_noise_and_the_play_data_keeps_the_dart_noise(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
+
+    def recorded(out: Path, **noise) -> tuple[np.ndarray, np.ndarray]:
+        s = ProtocolSettings(source="scripted", targets=("MBLS",), out=out, play_orders=1, target_episodes=1, **noise)
+        data = protocol.stage_data(s, "MBLS", s.out / "scripted" / "MBLS")
+        return tuple(
+            np.asarray(LeRobotDataset("local/x", root=data[part]).hf_dataset["observation.state"])
+            for part in ("train", "target")
+        )
+
+    _, plain_target = recorded(tmp_path / "plain", action_noise=0.0)
+    dart_play, dart_target = recorded(tmp_path / "dart", action_noise=0.1)
+    play, target = recorded(tmp_path / "mixed", action_noise=0.1, target_action_noise=0.0)
+    np.testing.assert_array_equal(target, plain_target)
+    np.testing.assert_array_equal(play, dart_play)
+    assert not np.array_equal(dart_target[: len(target)], target[: len(dart_target)])
+    with pytest.raises(ValueError, match="target_action_noise"):
+        ProtocolSettings(target_action_noise=-0.1)
+    cmd = protocol.command_line(ProtocolSettings(action_noise=0.2, target_action_noise=0.0))
+    assert "--action-noise 0.2" in cmd and "--target-action-noise 0.0" in cmd
+    assert protocol.parse_settings(["--target-action-noise=0"]).demo_action_noise() == 0.0
