@@ -254,8 +254,13 @@ def write_target_demos(out: Path, source: str, target: str, s: ProtocolSettings,
         overwrite=True,
         state_features=s.state_features,
     )
-    if not summary["written"]:
-        raise RuntimeError(f"scripted expert wrote no {target} episodes: {summary}")
+    if not summary["written"] or summary["successful"] < s.adapt_demos:
+        # Here, not at the adapt stage: its error would name an episode index, not the noise that lost the demos.
+        raise RuntimeError(
+            f"scripted expert completed {summary['successful']} of {summary['rollouts']} {target} rollouts at action "
+            f"noise {s.demo_action_noise()}, fewer than adapt_demos={s.adapt_demos}: lower --target-action-noise "
+            "or raise --target-episodes"
+        )
     return {"target": str(out), "target_expert_success": f"{summary['successful']}/{summary['rollouts']}"}
 
 

@@ -209,3 +209,14 @@ def test_target_demos_take_their_own_noise_and_the_play_data_keeps_the_dart_nois
     cmd = protocol.command_line(ProtocolSettings(action_noise=0.2, target_action_noise=0.0))
     assert "--action-noise 0.2" in cmd and "--target-action-noise 0.0" in cmd
     assert protocol.parse_settings(["--target-action-noise=0"]).demo_action_noise() == 0.0
+
+
+def test_too_few_completed_target_demos_stop_the_data_stage_and_name_the_noise(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_LEROBOT_HOME", str(tmp_path / "hf_lerobot"))
+    s = ProtocolSettings(
+        source="scripted", targets=("MBLS",), out=tmp_path, target_episodes=2, adapt_demos=2, action_noise=0.6
+    )
+    root = tmp_path / "scripted" / "MBLS"
+    with pytest.raises(RuntimeError, match=r"completed [01] of 2 MBLS rollouts at action noise 0.6.*adapt_demos=2"):
+        protocol.stage_data(s, "MBLS", root, demos_only=True)
+    assert not (root / "data" / "result.json").exists()  # a rerun records again instead of adapting on too few
