@@ -65,6 +65,15 @@ POSITIVE_SETTINGS = (
 )
 
 
+def check_action_noises(settings) -> None:
+    """The scripted expert's noises of a settings object (its `action_noise` and `target_action_noise`, None
+    meaning "as action_noise"): each >= 0. The protocol's settings and the ladder's, which sets them for every
+    protocol run it builds, check them alike."""
+    for name in ("action_noise", "target_action_noise"):
+        if (value := getattr(settings, name)) is not None and not value >= 0:
+            raise ValueError(f"{name}: expected >= 0, got {value}")
+
+
 @dataclass
 class ProtocolSettings:
     """Everything that decides a protocol run; stored in the report so that it can be re-run."""
@@ -113,9 +122,7 @@ class ProtocolSettings:
         if self.action_label not in ACTION_LABELS:
             raise ValueError(f"action_label: expected one of {ACTION_LABELS}, got {self.action_label!r}")
         check_state_features(self.state_features)
-        for name in ("action_noise", "target_action_noise"):
-            if (value := getattr(self, name)) is not None and not value >= 0:
-                raise ValueError(f"{name}: expected >= 0, got {value}")
+        check_action_noises(self)
         if self.source not in SOURCES:
             raise ValueError(f"source: expected one of {SOURCES}, got {self.source!r}")
         self.targets = tuple(self.targets)
@@ -254,7 +261,7 @@ def write_target_demos(out: Path, source: str, target: str, s: ProtocolSettings,
         overwrite=True,
         state_features=s.state_features,
     )
-    if not summary["written"] or summary["successful"] < s.adapt_demos:
+    if summary["successful"] < s.adapt_demos:  # none (nothing written) included: adapt_demos >= 1
         # Here, not at the adapt stage: its error would name an episode index, not the noise that lost the demos.
         raise RuntimeError(
             f"scripted expert completed {summary['successful']} of {summary['rollouts']} {target} rollouts at action "

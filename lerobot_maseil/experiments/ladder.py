@@ -98,6 +98,7 @@ from lerobot_maseil.experiments.kitchen_protocol import (
     SOURCES,
     SWITCHING,
     ProtocolSettings,
+    check_action_noises,
     evaluate_on_target,
     run_target,
     score_summary,
@@ -356,9 +357,7 @@ class LadderSettings:
         for name in (*positive, "threads", "jobs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
-        for name in ("action_noise", "target_action_noise"):
-            if (value := getattr(self, name)) is not None and not value >= 0:
-                raise ValueError(f"{name}: expected >= 0, got {value}")
+        check_action_noises(self)
         if self.oracle_num_workers < 0:
             raise ValueError(f"oracle_num_workers: expected >= 0, got {self.oracle_num_workers}")
         self.out = Path(self.out).resolve()
