@@ -17,6 +17,7 @@ HEAD_CONDITIONING_RULES = ("segment", "skill", "aligned", "prior")
 PLAN_DEMOS_RULES = ("first", "modal")
 SKILL_ASSIGNMENTS = ("pcoc", "exact")
 SKILL_POSTERIORS = ("pcoc", "exact")
+SKILL_EFFECTS = ("learnt", "clustered")
 SWITCH_FEATURES = ("robot+objects", "robot")
 MAX_ADAPT_DEMOS = 10
 GOAL_PREFIX = "goal."  # environment_state entries so named are the goal, not object state (the kitchen's)
@@ -100,6 +101,15 @@ class MaseilConfig(PreTrainedConfig):
             (a PCOC class-conditional: mean and variance learnt per skill): log p(segment_j | z) =
             log pi_a(actions_j | states_j, z) + w_e log N(e_j; mu_z, Sigma_z). The actions alone do not tell
             skills apart in the kitchen (one head takes every segment), while the object a segment moves does.
+        skill_effects: How the skills' effect models (with skill_effect_weight) get their means and variances:
+            "learnt" (by gradient with the rest, from random means) or "clustered" (fitted once before training,
+            and then held: k-means of what the training episodes' segments, cut by the effect rule, do to the
+            objects, n_skills clusters of which the first is held at zero for the segments that move nothing;
+            each cluster's variance its spread, at least skill_effect_min_std^2). Learnt, the Gaussians widen
+            into each other and skills cover several objects (issue 14); clustered, a skill is one kind of object
+            change, and the heads learn how to make it. Needs the training dataset: lerobot-train passes it.
+        skill_effect_min_std: Floor of a clustered effect model's standard deviation per object dimension
+            (normalised units; a subtask moves its object by 0.5-1.5, an object at rest drifts by up to ~0.3).
         skill_prior_weight: Weight w_p of the skills' priors acting alone in the M-step loss (0: the evidence
             alone): - w_p sum_j sum_z q(z | j) sum_t log N(a_t; K0_z^T phi_t, (1 + phi_t^T P0_z phi_t) sigma_z^2)
             per step, with q the M-step's skill weights (the exact posterior, PCOC's, or the label). The
@@ -245,6 +255,8 @@ class MaseilConfig(PreTrainedConfig):
     skill_posterior: str = "exact"
     skill_information_weight: float = 0.0
     skill_effect_weight: float = 0.0
+    skill_effects: str = "learnt"
+    skill_effect_min_std: float = 0.1
     skill_prior_weight: float = 0.0
 
     # E-step: MOCA run-length filter.
@@ -412,6 +424,16 @@ class MaseilConfig(PreTrainedConfig):
             raise ValueError(f"skill_information_weight: expected >= 0, got {self.skill_information_weight}")
         if not self.skill_effect_weight >= 0:
             raise ValueError(f"skill_effect_weight: expected >= 0, got {self.skill_effect_weight}")
+        if self.skill_effects not in SKILL_EFFECTS:
+            raise ValueError(f"skill_effects: expected one of {SKILL_EFFECTS}, got {self.skill_effects!r}")
+        if self.skill_effects == "clustered" and not self.skill_effect_weight:
+            raise ValueError("skill_effects='clustered' needs skill_effect_weight > 0 (else no effect model is read)")
+        if self.skill_effects == "clustered" and self.n_skills < 2:
+            raise ValueError(
+                f"skill_effects='clustered': expected n_skills >= 2 (one moves nothing), got {self.n_skills}"
+            )
+        if not self.skill_effect_min_std > 0:
+            raise ValueError(f"skill_effect_min_std: expected > 0, got {self.skill_effect_min_std}")
         if not self.skill_prior_weight >= 0:
             raise ValueError(f"skill_prior_weight: expected >= 0, got {self.skill_prior_weight}")
         if self.optimizer_weight_decay < 0 or self.optimizer_grad_clip_norm < 0:

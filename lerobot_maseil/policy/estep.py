@@ -64,17 +64,7 @@ def cut(
     `objects` (B, T, n_object_dims), the normalised object state."""
     rule = config.segmentation_rule
     if rule == "effect":
-        if objects is None or objects.shape[-1] == 0:
-            raise ValueError("segmentation_rule='effect' needs object state (n_object_dims > 0)")
-        return segmentation.effect_changepoints(
-            objects.detach(),
-            config.effect_step_change,
-            config.effect_min_motion,
-            config.effect_max_pause,
-            config.min_segment_length,
-            mask,
-            config.effect_noise_scale,
-        )
+        return effect_cut(config, objects, mask)
     if rule == "map_drop":
         return segmentation.map_drop_changepoints(filtered.log_posterior.detach(), config.map_drop_zeta, mask)
     if rule == "k_segments":
@@ -88,6 +78,23 @@ def cut(
         smoothed = _smooth(ll, filtered, hazard_logit, mask)
     return segmentation.smoothed_changepoints(
         smoothed.changepoint_prob, config.changepoint_threshold, config.min_segment_length, mask
+    )
+
+
+@torch.no_grad()
+def effect_cut(config, objects: Tensor | None, mask: Tensor) -> Tensor:
+    """The effect rule's changepoints (B, T) bool from the normalised object state objects (B, T, n_object_dims),
+    with `config`'s thresholds; it needs no learnt parameter."""
+    if objects is None or objects.shape[-1] == 0:
+        raise ValueError("segmentation_rule='effect' needs object state (n_object_dims > 0)")
+    return segmentation.effect_changepoints(
+        objects.detach(),
+        config.effect_step_change,
+        config.effect_min_motion,
+        config.effect_max_pause,
+        config.min_segment_length,
+        mask,
+        config.effect_noise_scale,
     )
 
 

@@ -33,7 +33,7 @@ from torch import Tensor, nn
 from lerobot_maseil.bayes import alpaca, moca, pcoc, segmentation
 from lerobot_maseil.dataset_checks import check_dataset_finite
 from lerobot_maseil.networks import last_outputs, mlp
-from lerobot_maseil.policy import estep
+from lerobot_maseil.policy import estep, skill_effects
 from lerobot_maseil.policy.configuration_maseil import MaseilConfig
 from lerobot_maseil.policy.observations import environment_state
 from lerobot_maseil.policy.plan import PLAN_FIELDS, PlanBuffers, SkillPlan
@@ -150,6 +150,9 @@ class Maseil(nn.Module):
             )
             # Only the class-conditional densities are read: the skills' prior p(z) is the NELBO's uniform.
             self.effect_model.log_concentration.requires_grad_(False)
+            if config.skill_effects == "clustered":  # fitted to the data once (fit_skill_effects), then held
+                self.effect_model.requires_grad_(False)
+                self.register_buffer("skill_effects_fitted", torch.zeros((), dtype=torch.bool))
 
     # --- inputs -------------------------------------------------------------------------------------
     def select_features(self, rule: str, state: Tensor, env_state: Tensor) -> Tensor:
@@ -227,6 +230,22 @@ class Maseil(nn.Module):
         change = hier.change()[:, objects]  # (S, n_obj)
         return pcoc.log_likelihood(self.effect_model(), self.effect_model.noise_var, change)
 
+    @torch.no_grad()
+    def fit_skill_effects(self, effects: Tensor) -> None:
+        """skill_effects="clustered": set each skill's effect model to a k-means cluster of the training segments'
+        object changes effects (S, n_object_dims) (skill_effects.dataset_effects), skill 0 the one at zero."""
+        means, variances = skill_effects.fit_effect_clusters(
+            effects.to(self.effect_model.prior_mean.dtype), self.config.n_skills, self.config.skill_effect_min_std
+        )
+        model = self.effect_model
+        # The prototypes are known: their own variance is its floor, and the noise takes the rest of the spread,
+        # so that the predictive variance 1/Lambda + Sigma is the cluster's spread.
+        tiny = 1e-12
+        model.prior_mean.copy_(means)
+        model.log_prior_var.fill_(math.log(tiny))
+        model.log_noise_var.copy_((variances - 2 * model.var_floor - tiny).clamp(min=tiny).log())
+        self.skill_effects_fitted.fill_(True)
+
     def score_segments(
         self, state: Tensor, env_state: Tensor, action: Tensor, changepoints: Tensor, mask: Tensor
     ) -> SegmentScores:
@@ -255,6 +274,12 @@ class Maseil(nn.Module):
 
     def forward(self, state: Tensor, env_state: Tensor, action: Tensor, mask: Tensor) -> tuple[Tensor, dict]:
         """Loss of a batch of windows: state (B, T, ds), env_state (B, T, de), action (B, T, da), mask (B, T)."""
+        if self.config.skill_effects == "clustered" and not bool(self.skill_effects_fitted):
+            raise ValueError(
+                "skill_effects='clustered': the effect models were never fitted to the training data; build the "
+                "policy with the dataset's metadata (MaseilPolicy(config, dataset_meta=...), as lerobot-train does) "
+                "or call policy.model.fit_skill_effects(skill_effects.dataset_effects(config, root, stats))"
+            )
         state, env_state, action = zero_padding(mask, state, env_state, action)
         n_steps = mask.sum().clamp(min=1).to(action.dtype)
 
@@ -342,6 +367,9 @@ class MaseilPolicy(PreTrainedPolicy):
             check_dataset_finite(dataset_meta.root, keys, "training dataset")
         self.config = config
         self.model = Maseil(config)
+        if config.skill_effects == "clustered" and dataset_meta is not None and getattr(dataset_meta, "root", None):
+            effects = skill_effects.dataset_effects(config, dataset_meta.root, dataset_meta.stats)
+            self.model.fit_skill_effects(effects)
         self.plan_buffers = PlanBuffers(config.n_phi, config.action_dim, config.switch_state_dim)
         self._plan_view: SkillPlan | None = None
         self._skill: Tensor | None = None  # active plan step of each environment, (B,) long

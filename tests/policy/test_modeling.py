@@ -566,8 +566,48 @@ def test_save_and_reload_keeps_the_effect_model(tmp_path):
         ({"skill_effect_weight": -1.0}, "skill_effect_weight"),
         ({"skill_effect_weight": 1.0, "n_object_dims": 0}, "skill_effect_weight"),
         ({"skill_prior_weight": -0.5}, "skill_prior_weight"),
+        ({"skill_effects": "kmeans"}, "skill_effects: expected one of"),
+        ({"skill_effects": "clustered"}, "skill_effects='clustered' needs skill_effect_weight > 0"),
+        ({"skill_effects": "clustered", "skill_effect_weight": 1.0, "n_skills": 1}, "n_skills >= 2"),
+        ({"skill_effect_min_std": 0.0}, "skill_effect_min_std"),
     ],
 )
 def test_the_skill_term_weights_are_checked(overrides, field):
     with pytest.raises(ValueError, match=field):
         make_config(**overrides)
+
+
+def test_clustered_effect_models_are_fitted_once_and_then_held(tmp_path):
+    """skill_effects="clustered": training refuses to start unfitted; fit_skill_effects sets skill 0 to "moves
+    nothing" and the others to the k-means clusters of the given effects, with their spread (floored) as
+    variance; a training step leaves them as they are; a reload keeps them and the fitted flag."""
+    policy = make_policy(skill_effect_weight=1.0, skill_effects="clustered", skill_effect_min_std=0.1)
+    batch = make_batch()
+    with pytest.raises(ValueError, match="never fitted"):
+        policy.forward(batch)
+    g = torch.Generator().manual_seed(0)
+    kinds = torch.zeros(3, 21)
+    kinds[1, 4], kinds[2, 7:9] = 2.0, torch.tensor([-1.5, 0.5])  # nothing, object 4 +2, object 7-8
+    kind = torch.arange(3).repeat_interleave(10)
+    effects = kinds[kind] + 0.3 * torch.randn(30, 21, generator=g) * (kinds[kind] != 0)
+    policy.model.fit_skill_effects(effects)
+    model = policy.model.effect_model
+    predictive_var = 1 / model().precision + model.noise_var  # (N, 21)
+    assert torch.equal(model.prior_mean[0], torch.zeros(21))
+    for j in (1, 2):
+        mine = (model.prior_mean - kinds[j]).norm(dim=-1).argmin()
+        members = effects[kind == j]
+        torch.testing.assert_close(model.prior_mean[mine], members.mean(0).float())
+        spread = members.var(0, unbiased=False).clamp(min=0.01)
+        torch.testing.assert_close(predictive_var[mine], spread, atol=1e-6, rtol=1e-4)
+    before = [p.clone() for p in model.parameters()]
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    torch.optim.AdamW(p for p in policy.parameters() if p.requires_grad).step()
+    assert all(p.grad is None for p in model.parameters())
+    assert all(torch.equal(a, b) for a, b in zip(before, model.parameters()))
+    policy.save_pretrained(tmp_path)
+    reloaded = MaseilPolicy.from_pretrained(tmp_path)
+    assert bool(reloaded.model.skill_effects_fitted)
+    torch.testing.assert_close(reloaded.model.effect_model.prior_mean, model.prior_mean)
+    reloaded.forward(batch)
