@@ -57,6 +57,11 @@ costs the score. Rows marked DIAGNOSTIC use ground-truth labels; nothing of thei
                          the same checkpoint adapted with adaptation_temperature = T: each target demo step
                          weighs 1/T of an observation in the heads' conjugate update, keeping each
                          conditioned head nearer its prior; fixed r_max. No labels. Not run unless asked.
+    maseil_tempered{2,4,8}_effect, maseil_prior_effect
+                         the tempered rows and row 6p (each step's head its skill's prior) with effect
+                         switching, as row 6e: with skills that are one kind of object change each
+                         (skill_effects=clustered) the priors carry the skill. Scored on the held-out orders
+                         too. No labels. Not run unless asked.
     maseil_fixed_demos{1,3,10}, maseil_aligned_demos{1,3,10}
                          the same checkpoint adapted on the first 1, 3 or 10 target demos (default and aligned
                          head conditioning), fixed r_max: the score against the number of demos (with 5, the
@@ -167,6 +172,8 @@ ADAPTATIONS |= {
     },
     "labelled_demos10": ((TRUE_SEGMENTS, TRUE_SKILLS), 10, "labelled"),
     "prior": ((PRIOR_HEADS,), None, "method"),
+    "prior_effect": ((PRIOR_HEADS, *EFFECT), None, "method"),
+    **{f"tempered{x}_effect": ((f"--policy.adaptation_temperature={x}", *EFFECT), None, "method") for x in TEMPERATURES},
 }
 ENV_COMPLETION = ("--env.goal=current_subtask",)  # what the env_progress switching reads
 READAPTED_ROWS = {
@@ -191,7 +198,9 @@ READAPTED_ROWS = {
     "maseil_modal": ("modal", "fixed", ()),
     "maseil_modal_effect": ("modal_effect", "effect", ()),
     "maseil_prior": ("prior", "fixed", ()),
+    "maseil_prior_effect": ("prior_effect", "effect", ()),
     **{f"maseil_tempered{x}": (f"tempered{x}", "fixed", ()) for x in TEMPERATURES},
+    **{f"maseil_tempered{x}_effect": (f"tempered{x}_effect", "effect", ()) for x in TEMPERATURES},
     **{f"maseil_fixed_demos{n}": (f"demos{n}", "fixed", ()) for n in DEMO_COUNTS},
     **{f"maseil_aligned_demos{n}": (f"aligned_demos{n}", "fixed", ()) for n in DEMO_COUNTS},
 }
@@ -214,7 +223,7 @@ DEFAULT_ROWS = (
 )
 DEMO_COUNT_ROWS = tuple(r for n in DEMO_COUNTS for r in (f"maseil_fixed_demos{n}", f"maseil_aligned_demos{n}"))
 # Every row there is; a run asks for DEFAULT_ROWS unless told (the others re-adapt the method's checkpoint).
-TEMPERED_ROWS = tuple(f"maseil_tempered{x}" for x in TEMPERATURES)
+TEMPERED_ROWS = tuple(f"maseil_tempered{x}{rule}" for rule in ("", "_effect") for x in TEMPERATURES)
 # Row 3 with its heads conditioned less (tempered, down to not at all) or on more demos: what the labelled skill
 # library's priors and its demo conditioning each carry.
 PRIOR_ROWS = (
@@ -222,6 +231,7 @@ PRIOR_ROWS = (
     *(f"labelled_tempered{x}_env_progress" for x in TEMPERATURES),
     "labelled_demos10_env_progress",
     "maseil_prior",
+    "maseil_prior_effect",
 )
 ROWS = (
     DEFAULT_ROWS
@@ -264,9 +274,16 @@ ROW_TITLES = {
     "effect switching",
     "maseil_prior": "6p. MASEIL with each plan step's head its skill's prior, no demo conditioning "
     "(head_conditioning=prior), fixed r_max",
+    "maseil_prior_effect": "6pe. MASEIL with each plan step's head its skill's prior (head_conditioning=prior), "
+    "effect switching",
     **{
         f"maseil_tempered{x}": f"6t (T = {x}). MASEIL adapted with each demo step weighing 1/{x} "
         "(adaptation_temperature), fixed r_max"
+        for x in TEMPERATURES
+    },
+    **{
+        f"maseil_tempered{x}_effect": f"6te (T = {x}). MASEIL adapted with each demo step weighing 1/{x} "
+        "(adaptation_temperature), effect switching"
         for x in TEMPERATURES
     },
     "maseil_effect_segments": "6s. MASEIL adapted on the effect rule's segments (cut where the moving object "
@@ -553,7 +570,12 @@ def run_cell(ladder: LadderSettings, source: str, seed: int, state_features: str
 
 # What the held-out orders are scored with: the method's rows without labels that the run asks for (the first,
 # when it asks for none of them).
-HELD_OUT_ROWS = ("maseil_effect", "maseil_effect_exact")
+HELD_OUT_ROWS = (
+    "maseil_effect",
+    "maseil_effect_exact",
+    "maseil_prior_effect",
+    *(f"maseil_tempered{x}_effect" for x in TEMPERATURES),
+)
 
 
 def held_out_name(i: int) -> str:
