@@ -173,7 +173,9 @@ ADAPTATIONS |= {
     "labelled_demos10": ((TRUE_SEGMENTS, TRUE_SKILLS), 10, "labelled"),
     "prior": ((PRIOR_HEADS,), None, "method"),
     "prior_effect": ((PRIOR_HEADS, *EFFECT), None, "method"),
-    **{f"tempered{x}_effect": ((f"--policy.adaptation_temperature={x}", *EFFECT), None, "method") for x in TEMPERATURES},
+    **{
+        f"tempered{x}_effect": ((f"--policy.adaptation_temperature={x}", *EFFECT), None, "method") for x in TEMPERATURES
+    },
 }
 ENV_COMPLETION = ("--env.goal=current_subtask",)  # what the env_progress switching reads
 READAPTED_ROWS = {
