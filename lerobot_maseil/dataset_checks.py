@@ -78,7 +78,9 @@ def read_columns(root: str | Path, keys: Sequence[str]) -> dict[str, np.ndarray]
     return out
 
 
-def check_dataset_finite(root: str | Path, keys: Sequence[str], source: str = "dataset") -> None:
-    """`check_finite` over the columns `keys` of every frame of the LeRobotDataset at `root`."""
+def check_dataset_finite(root: str | Path, keys: Sequence[str], source: str = "dataset") -> dict[str, np.ndarray]:
+    """`check_finite` over the columns `keys` of every frame of the LeRobotDataset at `root`; returns the columns
+    read (`read_columns`), so that a caller needing them does not read the files again."""
     columns = read_columns(root, keys)
     check_finite({k: columns[k] for k in keys}, columns[EPISODE_INDEX], columns[FRAME_INDEX], f"{source} {root}")
+    return columns

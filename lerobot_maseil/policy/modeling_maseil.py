@@ -278,7 +278,8 @@ class Maseil(nn.Module):
             raise ValueError(
                 "skill_effects='clustered': the effect models were never fitted to the training data; build the "
                 "policy with the dataset's metadata (MaseilPolicy(config, dataset_meta=...), as lerobot-train does) "
-                "or call policy.model.fit_skill_effects(skill_effects.dataset_effects(config, root, stats))"
+                "or call policy.model.fit_skill_effects(skill_effects.dataset_effects(config, read_columns(root, "
+                "[OBS_ENV_STATE]), stats))"
             )
         state, env_state, action = zero_padding(mask, state, env_state, action)
         n_steps = mask.sum().clamp(min=1).to(action.dtype)
@@ -362,14 +363,14 @@ class MaseilPolicy(PreTrainedPolicy):
             raise ValueError(f"config: this is a checkpoint of policy type {kind!r}, not 'maseil' (MaseilPolicy)")
         super().__init__(config)
         config.validate_features()
+        columns = None
         if dataset_meta is not None and getattr(dataset_meta, "root", None) is not None:
             keys = [k for k in (OBS_STATE, OBS_ENV_STATE, ACTION) if k in dataset_meta.features]
-            check_dataset_finite(dataset_meta.root, keys, "training dataset")
+            columns = check_dataset_finite(dataset_meta.root, keys, "training dataset")
         self.config = config
         self.model = Maseil(config)
-        if config.skill_effects == "clustered" and dataset_meta is not None and getattr(dataset_meta, "root", None):
-            effects = skill_effects.dataset_effects(config, dataset_meta.root, dataset_meta.stats)
-            self.model.fit_skill_effects(effects)
+        if config.skill_effects == "clustered" and columns is not None:  # the frames the finite check read
+            self.model.fit_skill_effects(skill_effects.dataset_effects(config, columns, dataset_meta.stats))
         self.plan_buffers = PlanBuffers(config.n_phi, config.action_dim, config.switch_state_dim)
         self._plan_view: SkillPlan | None = None
         self._skill: Tensor | None = None  # active plan step of each environment, (B,) long

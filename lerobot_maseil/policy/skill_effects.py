@@ -9,27 +9,27 @@ learnt parameter), and held there, each skill is one kind of object change, foun
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import torch
 from lerobot.utils.constants import OBS_ENV_STATE
 from torch import Tensor
 
 from lerobot_maseil.bayes import clustering
-from lerobot_maseil.dataset_checks import EPISODE_INDEX, FRAME_INDEX, read_columns
+from lerobot_maseil.dataset_checks import EPISODE_INDEX, FRAME_INDEX
 from lerobot_maseil.policy import estep
 
 
-def dataset_effects(config, root: str | Path, stats: dict) -> Tensor:
-    """o_end - o_start of every segment of every episode of the LeRobotDataset at `root`, cut by the effect rule,
-    in the units the model sees (the object state over its std + `normalization_eps`), (S, n_object_dims)."""
+def dataset_effects(config, columns: dict[str, np.ndarray], stats: dict) -> Tensor:
+    """o_end - o_start of every segment of every episode of a LeRobotDataset, cut by the effect rule, in the units
+    the model sees (the object state over its std + `normalization_eps`), (S, n_object_dims). `columns`: the
+    dataset's frames as `dataset_checks.read_columns` gives them, with the environment state among the keys."""
     from lerobot_maseil.policy.modeling_maseil import gather_segments  # modeling imports this module
 
     n_objects = config.n_object_dims
     if OBS_ENV_STATE not in stats or "std" not in stats[OBS_ENV_STATE]:
         raise ValueError(f"skill_effects='clustered': the dataset's stats have no std of {OBS_ENV_STATE}")
-    columns = read_columns(root, [OBS_ENV_STATE])
+    if OBS_ENV_STATE not in columns:
+        raise ValueError(f"skill_effects='clustered': the dataset's columns hold no {OBS_ENV_STATE}")
     objects = np.asarray(columns[OBS_ENV_STATE], dtype=np.float64)[:, :n_objects]
     std = np.asarray(stats[OBS_ENV_STATE]["std"], dtype=np.float64).reshape(-1)[:n_objects]
     objects = objects / (std + config.normalization_eps)

@@ -11,6 +11,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_maseil.bayes import segmentation
+from lerobot_maseil.dataset_checks import read_columns
 from lerobot_maseil.kitchen.dataset import load_human_demos, write_kitchen_dataset
 from lerobot_maseil.kitchen.tasks import NAMED_TASK_ORDERS, ROBOT_QPOS_DIM
 from lerobot_maseil.policy import MaseilConfig, MaseilPolicy, skill_effects
@@ -65,7 +66,7 @@ def test_dataset_effects_are_each_episodes_effect_segments_one_by_one(three_demo
         )[0]
         bounds = [0, *torch.nonzero(cuts)[:, 0].tolist(), objects.shape[1]]
         expected += [objects[0, end - 1] - objects[0, start] for start, end in zip(bounds, bounds[1:])]
-    effects = skill_effects.dataset_effects(config, root, meta.stats)
+    effects = skill_effects.dataset_effects(config, read_columns(root, [OBS_ENV_STATE]), meta.stats)
     assert effects.shape == (len(expected), 21) and len(expected) >= 3 * len(episodes)
     torch.testing.assert_close(effects, torch.stack(expected))
 
@@ -78,7 +79,9 @@ def test_the_policy_built_from_the_dataset_holds_its_effect_clusters(three_demos
     policy = MaseilPolicy(config_of(meta), dataset_meta=meta)
     means = policy.model.effect_model.prior_mean
     assert bool(policy.model.skill_effects_fitted) and torch.equal(means[0], torch.zeros(21))
-    effects = skill_effects.dataset_effects(policy.config, root, meta.stats).to(means.dtype)
+    effects = skill_effects.dataset_effects(policy.config, read_columns(root, [OBS_ENV_STATE]), meta.stats).to(
+        means.dtype
+    )
     nearest = torch.cdist(effects, means).argmin(-1)
     assert len(set(nearest.tolist())) == policy.config.n_skills  # every cluster holds segments
     for j in range(1, policy.config.n_skills):
