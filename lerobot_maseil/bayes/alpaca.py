@@ -276,11 +276,8 @@ def _evidence(
     k0 = prior.mean
     residual_sq = seg.y_sq - 2 * (k0 * seg.cross).sum(-2) + (k0 * gram_k0).sum(-2)  # diag(E^T E), (..., n_y)
     eye = torch.eye(n_phi, dtype=whitened_gram.dtype, device=whitened_gram.device)
-    a_chol, info = torch.linalg.cholesky_ex(eye + whitened_gram)  # L_A
-    if bool((info != 0).any()):
-        raise ValueError("seg.gram: I + C^T Phi^T Phi C is not positive definite even in float64; rescale the features")
-    explained = _solve_lower(a_chol, whitened_cross).square().sum(-2)  # (..., n_y)
-    log_det_ratio = 2 * a_chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # log|Lambda_n| - log|Lambda0|
+    # log|Lambda_n| - log|Lambda0| = log|A|, and |L_A^{-1} C^T Phi^T E|^2 per action dimension, (..., n_y)
+    log_det_ratio, explained = _PosteriorTerms.apply(eye + whitened_gram, whitened_cross)
     n = seg.count
     return -0.5 * (
         n * n_y * LOG_2PI
@@ -290,16 +287,39 @@ def _evidence(
     )
 
 
-def _solve_lower(chol: Tensor, rhs: Tensor) -> Tensor:
-    """chol^{-1} rhs for a lower-triangular chol (..., n, n) and rhs (..., n, k). Where chol is shared along rhs's
-    last batch dimension (size 1 there: one A for every head of a shared-covariance prior), that dimension is
-    folded into the columns, one solve of (..., n, H k), instead of the broadcast solve's H copies of chol."""
-    if chol.ndim == rhs.ndim >= 3 and chol.shape[-3] == 1 and rhs.shape[-3] > 1:
-        *batch, heads, n, k = rhs.shape
-        folded = rhs.movedim(-3, -2).reshape(*batch, n, heads * k)  # (..., n, H k)
-        solved = torch.linalg.solve_triangular(chol.squeeze(-3), folded, upper=False)
-        return solved.reshape(*batch, n, heads, k).movedim(-2, -3)
-    return torch.linalg.solve_triangular(chol, rhs, upper=False)
+class _PosteriorTerms(torch.autograd.Function):
+    """(log|A| (...), diag(B^T A^{-1} B) (..., k)) of a positive-definite A (..., n, n) (its symmetric part) and
+    B (..., n, k), broadcast, with their gradients in closed form: d log|A| / dA = A^{-1} and
+    d b^T A^{-1} b = -A^{-1} b b^T A^{-1} dA + 2 A^{-1} b . db, from one Cholesky and its inverse per matrix.
+
+    Why not autograd through cholesky and solve_triangular: their backward is two more n x n triangular solves
+    per (segment, head) pair, each a LAPACK call on a 32 x 32 matrix, where this is one batched matrix product
+    (measured, 40 segments x 7 heads, n = 32, k = 9, forward + backward: 8.4 -> 2.8 ms; the evidence's share of the
+    kitchen config's training step)."""
+
+    @staticmethod
+    def forward(ctx, a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+        a_chol, info = torch.linalg.cholesky_ex(0.5 * (a + a.transpose(-1, -2)))  # L_A, (..., n, n)
+        if bool((info != 0).any()):
+            raise ValueError(
+                "seg.gram: I + C^T Phi^T Phi C is not positive definite even in float64; rescale the features"
+            )
+        a_inv = torch.cholesky_inverse(a_chol)  # A^{-1}, (..., n, n)
+        solved = a_inv @ b  # A^{-1} B, (..., n, k)
+        ctx.save_for_backward(a_inv, solved)
+        ctx.shapes = a.shape, b.shape
+        return 2 * a_chol.diagonal(dim1=-2, dim2=-1).log().sum(-1), (b * solved).sum(-2)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_log_det: Tensor, grad_explained: Tensor) -> tuple[Tensor, Tensor]:
+        a_inv, solved = ctx.saved_tensors
+        a_shape, b_shape = ctx.shapes
+        weighted = solved * grad_explained[..., None, :]  # A^{-1} B diag(g), (..., n, k)
+        # each term summed over what it was broadcast along (A shared by the heads: (S, 1) against B's (S, N))
+        grad_a = (grad_log_det[..., None, None] * a_inv).sum_to_size(a_shape)
+        grad_a = grad_a - (weighted @ solved.transpose(-1, -2)).sum_to_size(a_shape)
+        return grad_a, (2 * weighted).sum_to_size(b_shape)
 
 
 def segment_log_evidence(prior: Prior, phi: Tensor, y: Tensor, mask: Tensor | None = None) -> Tensor:

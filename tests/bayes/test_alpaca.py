@@ -147,8 +147,8 @@ def test_prior_predictive_scores_each_step_under_each_heads_prior_alone(shared):
 
 
 def test_heads_sharing_one_covariance_score_as_heads_given_copies_of_it():
-    """shared_cov: one P0 (n_phi, n_phi) beside N means; score_heads (which folds the heads into one solve per
-    segment) equals the per-head form on the covariance copied to every head, values and gradients; head(k)
+    """shared_cov: one P0 (n_phi, n_phi) beside N means; score_heads (one A = I + C^T Phi^T Phi C per segment,
+    broadcast against the heads) equals the per-head form on the covariance copied to every head, values and gradients; head(k)
     broadcasts the shared covariance to the heads selected."""
     torch.manual_seed(3)
     module = alpaca.AlpacaPrior(5, 3, 4, mean_init_std=0.5, shared_cov=True).double()
@@ -190,6 +190,43 @@ def test_gradcheck_through_evidence():
         return alpaca.segment_log_evidence(module(), phi_in, y)
 
     assert torch.autograd.gradcheck(evidence, (phi, *params))
+
+
+@pytest.mark.parametrize("shared", [False, True])
+def test_score_heads_gradients_are_autograd_of_the_maths_md_form(shared):
+    """score_heads differentiates log|A| and B^T A^{-1} B in closed form (one Cholesky inverse per pair): its
+    gradients with respect to the features and every prior parameter equal torch autograd through the raw
+    maths.md evidence of each (segment, head) pair, and gradcheck holds on a small case."""
+    torch.manual_seed(4)
+    module = alpaca.AlpacaPrior(4, 2, 3, mean_init_std=0.5, shared_cov=shared).double()
+    with torch.no_grad():
+        module.cov_factor.add_(0.3 * torch.randn_like(module.cov_factor))
+    phi = torch.randn(5, 9, 4, dtype=torch.float64, requires_grad=True)
+    y = torch.randn(5, 9, 2, dtype=torch.float64)
+    lengths = [9, 2, 5, 7, 1]
+    mask = torch.arange(9) < torch.tensor(lengths)[:, None]
+    inputs = (phi, *module.parameters())
+
+    scores = alpaca.score_heads(module(), alpaca.segment_statistics(phi, y, mask))
+    weights = torch.randn(scores.shape, dtype=torch.float64)
+    got = torch.autograd.grad((weights * scores).sum(), inputs)
+    prior = module()
+    reference = sum(
+        weights[s, z] * _evidence_as_written_in_maths_md(prior.head(z), phi[s, :n], y[s, :n])
+        for s, n in enumerate(lengths)
+        for z in range(3)
+    )
+    want = torch.autograd.grad(reference, inputs)
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-8, atol=1e-10)
+
+    small_phi = phi[:2, :3].detach().clone().requires_grad_(True)
+    small_mask = mask[:2, :3]
+
+    def small(phi_in, *_params):
+        return alpaca.score_heads(module(), alpaca.segment_statistics(phi_in, y[:2, :3], small_mask))
+
+    assert torch.autograd.gradcheck(small, (small_phi, *module.parameters()))
 
 
 @pytest.mark.parametrize(
