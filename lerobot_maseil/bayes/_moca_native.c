@@ -191,8 +191,19 @@ typedef struct {
     double *f, *g, *g_below;        /* (D, T) each */
     double *var_f, *var_g, *var_g_below; /* (T) each */
     double *grad_psi_t;             /* d loss / d psi, transposed: (n_phi, T) */
-    double *gain_f, *gain_g, *a_gain_f, *a_gain_g, *a_delta, *scratch; /* rows of T */
+    double *a_gain_f, *a_gain_g, *a_delta, *scratch; /* rows of T */
 } lattice_adjoint_t;
+
+/* One level's Delta and gains (rows of T) as its forward computed them, which its adjoint reads again. */
+typedef struct {
+    double *delta, *gain_f, *gain_g;
+} lattice_gains_t;
+
+static lattice_gains_t lattice_gains_at(double *base, int64_t steps)
+{
+    lattice_gains_t gains = {base, base + steps, base + 2 * steps};
+    return gains;
+}
 
 /* The readout of level r, ll[b, r] = log_norm - n_y/2 log F - |f[n_phi:]|^2 / (2 F), adds to the adjoints of
  * f's residual part and of F at the points b in [r, T). */
@@ -222,23 +233,13 @@ static void lattice_readout_adjoint(lattice_level_t level, const double *grad_ll
  *     delta = f_in[:n_phi] . psi_a,  gain_f = delta / vg_in,  gain_g = delta / vf_in
  *     f = f_in - gain_f g_in,  g = g_in - gain_g f_in,  F = vf_in - gain_f delta,  G = vg_in - gain_g delta
  * leaves level r - 1's adjoints in adj (f, F in place; g, G in the swapped rows) and adds psi's. */
-static void lattice_interval_adjoint(lattice_level_t below, const double *psi_t, lattice_adjoint_t *adj, int64_t r,
-                                     int64_t steps, int64_t n_phi, int64_t dim)
+static void lattice_interval_adjoint(lattice_level_t below, const double *psi_t, const lattice_gains_t gains,
+                                     lattice_adjoint_t *adj, int64_t r, int64_t steps, int64_t n_phi, int64_t dim)
 {
-    double *delta = adj->scratch, *gain_f = adj->gain_f, *gain_g = adj->gain_g;
+    const double *delta = gains.delta, *gain_f = gains.gain_f, *gain_g = gains.gain_g;
     double *a_gain_f = adj->a_gain_f, *a_gain_g = adj->a_gain_g, *a_delta = adj->a_delta;
-    for (int64_t b = r; b < steps; ++b)
-        delta[b] = 0.0;
-    for (int64_t p = 0; p < n_phi; ++p) {
-        const double *f_in = below.f + p * steps, *psi_row = psi_t + p * steps;
-#pragma omp simd
-        for (int64_t b = r; b < steps; ++b)
-            delta[b] += f_in[b] * psi_row[b - r];
-    }
 #pragma omp simd
     for (int64_t b = r; b < steps; ++b) {
-        gain_f[b] = delta[b] / below.var_g[b - 1];
-        gain_g[b] = delta[b] / below.var_f[b];
         a_gain_f[b] = -adj->var_f[b] * delta[b];
         a_gain_g[b] = -adj->var_g[b] * delta[b];
     }
@@ -259,7 +260,18 @@ static void lattice_interval_adjoint(lattice_level_t below, const double *psi_t,
         adj->var_g_below[b - 1] = a_vg - a_gain_f[b] * gain_f[b] / vg_in;
         adj->var_f[b] = a_vf - a_gain_g[b] * gain_g[b] / vf_in;
     }
-    for (int64_t d = 0; d < dim; ++d) {
+    for (int64_t p = 0; p < n_phi; ++p) { /* f's psi part, which also fed Delta = f_psi(a+1, b) . psi_a */
+        double *a_f = adj->f + p * steps, *a_g_in = adj->g_below + p * steps, *grad_psi_row = adj->grad_psi_t + p * steps;
+        const double *a_g = adj->g + p * steps, *f_in = below.f + p * steps, *psi_row = psi_t + p * steps;
+#pragma omp simd
+        for (int64_t b = r; b < steps; ++b) {
+            const double af = a_f[b], ag = a_g[b];
+            a_g_in[b - 1] = ag - gain_f[b] * af;
+            a_f[b] = (af - gain_g[b] * ag) + a_delta[b] * psi_row[b - r];
+            grad_psi_row[b - r] += a_delta[b] * f_in[b];
+        }
+    }
+    for (int64_t d = n_phi; d < dim; ++d) {
         double *a_f = adj->f + d * steps, *a_g_in = adj->g_below + d * steps; /* g(a, b-1)'s at b - 1 */
         const double *a_g = adj->g + d * steps;
 #pragma omp simd
@@ -267,15 +279,6 @@ static void lattice_interval_adjoint(lattice_level_t below, const double *psi_t,
             const double af = a_f[b], ag = a_g[b];
             a_g_in[b - 1] = ag - gain_f[b] * af;
             a_f[b] = af - gain_g[b] * ag;
-        }
-    }
-    for (int64_t p = 0; p < n_phi; ++p) {
-        double *a_f = adj->f + p * steps, *grad_psi_row = adj->grad_psi_t + p * steps;
-        const double *f_in = below.f + p * steps, *psi_row = psi_t + p * steps;
-#pragma omp simd
-        for (int64_t b = r; b < steps; ++b) {
-            a_f[b] += a_delta[b] * psi_row[b - r];
-            grad_psi_row[b - r] += a_delta[b] * f_in[b];
         }
     }
     /* level r - 1's g and G at T - 1 feed nothing above it */
@@ -310,23 +313,25 @@ int maseil_lattice_backward(const double *psi, const double *residual, const dou
 
 #pragma omp parallel num_threads(threads) reduction(| : status)
     {
-        /* per thread: the kept levels (one per block), a block's levels, the adjoint rows (3 x (D, T) + 3 x T),
-         * psi and its gradient transposed (2 x (n_phi, T)), 6 rows of scratch */
+        /* per thread: the kept levels (one per block), a block's levels and their gains (3 rows each), the adjoint
+         * rows (3 x (D, T) + 3 x T), psi and its gradient transposed (2 x (n_phi, T)), 4 rows of scratch */
         const size_t kept = (size_t)(n_blocks > 0 ? n_blocks : 1), held = kept + LATTICE_BLOCK;
-        double *work = thread_buffer(held * level_size + (size_t)(steps * (3 * dim + 3)) +
-                                         2 * (size_t)(steps * n_phi) + 6 * (size_t)steps,
+        const size_t gains_size = 3 * (size_t)steps;
+        double *work = thread_buffer(held * level_size + LATTICE_BLOCK * gains_size + (size_t)(steps * (3 * dim + 3)) +
+                                         2 * (size_t)(steps * n_phi) + 4 * (size_t)steps,
                                      &status);
 #pragma omp for schedule(static)
         for (int64_t s = 0; s < batch; ++s) {
             if (work == NULL)
                 continue;
-            double *block = work + kept * level_size, *rows = work + held * level_size;
+            double *block = work + kept * level_size, *block_gains = work + held * level_size;
+            double *rows = block_gains + LATTICE_BLOCK * gains_size;
             lattice_adjoint_t adj;
             adj.f = rows, adj.g = adj.f + steps * dim, adj.g_below = adj.g + steps * dim;
             adj.var_f = adj.g_below + steps * dim, adj.var_g = adj.var_f + steps, adj.var_g_below = adj.var_g + steps;
             double *psi_t = adj.var_g_below + steps;
-            adj.grad_psi_t = psi_t + steps * n_phi, adj.gain_f = adj.grad_psi_t + steps * n_phi;
-            adj.gain_g = adj.gain_f + steps, adj.a_gain_f = adj.gain_g + steps, adj.a_gain_g = adj.a_gain_f + steps;
+            adj.grad_psi_t = psi_t + steps * n_phi, adj.a_gain_f = adj.grad_psi_t + steps * n_phi;
+            adj.a_gain_g = adj.a_gain_f + steps;
             adj.a_delta = adj.a_gain_g + steps, adj.scratch = adj.a_delta + steps;
             const double *psi_s = psi + s * steps * n_phi, *residual_s = residual + s * steps * n_y;
             const double *grad_ll_s = grad_ll + s * steps * runs;
@@ -341,30 +346,35 @@ int maseil_lattice_backward(const double *psi, const double *residual, const dou
                 for (int64_t r = (j - 1) * LATTICE_BLOCK + 1; r <= j * LATTICE_BLOCK; ++r) {
                     lattice_level_t to = r == j * LATTICE_BLOCK ? lattice_level_at(work + j * level_size, steps, dim)
                                                                  : lattice_level_at(block + (r % 2) * level_size, steps, dim);
-                    lattice_level(from, to, psi_t, adj.scratch, adj.gain_f, adj.gain_g, r, steps, n_phi, dim);
+                    const lattice_gains_t scratch = lattice_gains_at(block_gains, steps); /* recomputed per block below */
+                    lattice_level(from, to, psi_t, scratch.delta, scratch.gain_f, scratch.gain_g, r, steps, n_phi, dim);
                     from = to;
                 }
             }
 
             /* Adjoint, top block down: block j's levels j K + 1 .. min(j K + K, levels - 1) recomputed from its
-             * kept level j K (slot i holds level j K + 1 + i), then the adjoint of those levels, top down. */
+             * kept level j K (slot i holds level j K + 1 + i, and its gains), then the adjoint of those levels, top
+             * down. */
             for (int64_t i = 0; i < steps * (3 * dim + 3); ++i) /* every adjoint row */
                 adj.f[i] = 0.0;
             for (int64_t i = 0; i < steps * n_phi; ++i)
                 adj.grad_psi_t[i] = 0.0;
             for (int64_t j = n_blocks - 1; j >= 0; --j) {
                 const int64_t lo = j * LATTICE_BLOCK, hi = lo + LATTICE_BLOCK < levels - 1 ? lo + LATTICE_BLOCK : levels - 1;
-                for (int64_t r = lo + 1; r <= hi; ++r)
+                for (int64_t r = lo + 1; r <= hi; ++r) {
+                    const lattice_gains_t gains = lattice_gains_at(block_gains + (r - lo - 1) * gains_size, steps);
                     lattice_level(r == lo + 1 ? lattice_level_at(work + j * level_size, steps, dim)
                                               : lattice_level_at(block + (r - lo - 2) * level_size, steps, dim),
                                   lattice_level_at(block + (r - lo - 1) * level_size, steps, dim), psi_t,
-                                  adj.scratch, adj.gain_f, adj.gain_g, r, steps, n_phi, dim);
+                                  gains.delta, gains.gain_f, gains.gain_g, r, steps, n_phi, dim);
+                }
                 for (int64_t r = hi; r > lo; --r) {
                     const lattice_level_t level = lattice_level_at(block + (r - lo - 1) * level_size, steps, dim);
                     const lattice_level_t below = r == lo + 1 ? lattice_level_at(work + j * level_size, steps, dim)
                                                               : lattice_level_at(block + (r - lo - 2) * level_size, steps, dim);
                     lattice_readout_adjoint(level, grad_ll_s, &adj, r, steps, n_phi, dim, runs, half_n_y);
-                    lattice_interval_adjoint(below, psi_t, &adj, r, steps, n_phi, dim);
+                    lattice_interval_adjoint(below, psi_t, lattice_gains_at(block_gains + (r - lo - 1) * gains_size, steps),
+                                             &adj, r, steps, n_phi, dim);
                 }
             }
             lattice_readout_adjoint(lattice_level_at(work, steps, dim), grad_ll_s, &adj, 0, steps, n_phi, dim, runs,
