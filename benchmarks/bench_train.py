@@ -46,6 +46,7 @@ BASELINES = ("bc", "act", "diffusion")  # experiments/kitchen_benchmark.py's SYS
 BIN = Path(sys.executable).parent
 # The commit issue 18 was measured at (its "today": model step 0.15 s), the baseline of the model step speed-up.
 FILED_AT = "a8d622c"
+LSTM_PROBE_WIDTH = 64  # the config's hierarchy LSTM is 128 wide
 
 
 def training_data(work: Path) -> Path:
@@ -97,31 +98,22 @@ def data_path_ms(root: Path, rounds: int = 3, samples: int = 30) -> dict:
     return {mode: float(np.median(t)) for mode, t in times.items()}
 
 
-def model_step_s(root: Path, n_batches: int = 8, rounds: int = 2, batches: list | None = None) -> dict:
+def model_step_s(
+    root: Path, n_batches: int = 8, rounds: int = 2, batches: list | None = None, overrides: dict | None = None
+) -> dict:
     """Seconds of forward + backward + clip + AdamW on preprocessed batches, in process: `n_batches` different
     batches (windows differ in how many segments they hold, and so in cost) `rounds` times, after one warm-up
     round. The mean is what compares with lerobot-train's logged per-step means. `batches` (preprocessed, as
-    `preprocessed_batches` makes them) replaces the fresh ones, so that two code trees time the same windows."""
+    `preprocessed_batches` makes them) replaces the fresh ones, so that two code trees time the same windows;
+    `overrides` changes config fields (a probe of what a component costs, not the config's step)."""
     import torch
-    from lerobot.policies.factory import make_policy
 
-    import lerobot_maseil.plugin  # noqa: F401  (registers maseil, as lerobot-train's plugin discovery does)
-
-    cfg, meta, _ = config_and_dataset(root)
-    torch.manual_seed(0)
-    policy = make_policy(cfg, ds_meta=meta)
-    if batches is None:
-        batches = preprocessed_batches(root, n_batches)
-    optimizer = cfg.get_optimizer_preset().build(policy.parameters())
+    step, batches = _model_step(root, n_batches, batches, overrides)
     times = []
     for k in range(rounds + 1):
         for batch in batches:
             start = time.perf_counter()
-            loss, _ = policy.forward(batch)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm)
-            optimizer.step()
-            optimizer.zero_grad()
+            step(batch)
             if k > 0:
                 times.append(time.perf_counter() - start)
     return {
@@ -131,6 +123,67 @@ def model_step_s(root: Path, n_batches: int = 8, rounds: int = 2, batches: list 
         "batches": len(batches),
         "threads": torch.get_num_threads(),
     }
+
+
+def _model_step(root: Path, n_batches: int, batches: list | None, overrides: dict | None):
+    """(one training step on a batch, the batches): the config's policy (with `overrides`) and its optimizer."""
+    import dataclasses
+
+    import torch
+    from lerobot.policies.factory import make_policy
+
+    import lerobot_maseil.plugin  # noqa: F401  (registers maseil, as lerobot-train's plugin discovery does)
+
+    cfg, meta, _ = config_and_dataset(root)
+    if overrides:
+        cfg = dataclasses.replace(cfg, **overrides)
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=meta)
+    if batches is None:
+        batches = preprocessed_batches(root, n_batches)
+    optimizer = cfg.get_optimizer_preset().build(policy.parameters())
+
+    def step(batch: dict) -> None:
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.optimizer_grad_clip_norm)
+        optimizer.step()
+        optimizer.zero_grad()
+
+    return step, batches
+
+
+# Where the model step goes, by the torch profiler's self CPU time of these ops (the compiled kernels' time is
+# their autograd nodes' own); the rest is everything else (elementwise ops, indexing, Python).
+STEP_PARTS = {
+    "hierarchy LSTM (forward + backward)": ("aten::mkldnn_rnn_layer", "aten::mkldnn_rnn_layer_backward"),
+    "MOCA lattice (compiled, forward + adjoint)": ("_Lattice", "_LatticeBackward"),
+    "run-length filter (compiled, forward + adjoint)": ("_Filter", "_FilterBackward"),
+    "dense products (backbones, head scores)": ("aten::mm", "aten::bmm", "aten::addmm"),
+    "Choleskys of the head scores": (
+        "aten::linalg_cholesky_ex",
+        "aten::cholesky_inverse",
+        "aten::linalg_solve_triangular",
+    ),
+    "AdamW (fused)": ("aten::_fused_adamw_",),
+}
+
+
+def model_step_parts(root: Path, batches: list) -> dict:
+    """Each STEP_PARTS share of the profiled model step (one warm-up round, one profiled round of `batches`)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    step, batches = _model_step(root, len(batches), batches, None)
+    for batch in batches:
+        step(batch)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for batch in batches:
+            step(batch)
+    self_us = {event.key: event.self_cpu_time_total for event in prof.key_averages()}
+    total = sum(self_us.values())
+    parts = {name: sum(self_us.get(op, 0.0) for op in ops) / total for name, ops in STEP_PARTS.items()}
+    parts["everything else"] = 1.0 - sum(parts.values())
+    return parts
 
 
 def preprocessed_batches(root: Path, n_batches: int) -> list:
@@ -310,6 +363,20 @@ def markdown(report: dict) -> str:
         f"**full_training_minutes** (20,000 steps): {'not run (--full)' if full is None else f'{full:.1f}'}; "
         f"projected from the measured step: {report['projected_full_training_minutes']:.0f} min (goal <= 30).",
         "",
+        "Where the model step goes (torch profiler, self CPU time, the 8 batches once):",
+        "",
+        "| part | share |",
+        "|---|---|",
+        *(f"| {name} | {share:.1%} |" for name, share in report["model_step_parts"].items()),
+        "",
+    ]
+    probe = report["narrow_lstm_probe"]
+    ratios = sorted(p["ratio"] for p in probe["pairs"])
+    lines += [
+        f"Probe, not the config: the same step with a {probe['lstm_hidden_dim']}-wide hierarchy LSTM (the config's "
+        f"is 128) is {ratios[(len(ratios) - 1) // 2]:.2f}x faster (median of {len(ratios)} A B pairs: "
+        f"{', '.join(f'{r:.2f}' for r in ratios)}).",
+        "",
     ]
     return "\n".join(lines)
 
@@ -355,6 +422,18 @@ def main() -> None:
     middle = sorted(pairs, key=lambda p: p["ratio"])[(len(pairs) - 1) // 2]
     report["pairs"] = pairs
     report["model_step"] = middle["model_step"]
+    # What stands between the model step and the goal: its parts, and the step with a narrower LSTM (a probe of
+    # the hierarchy encoder's cost, not the config), A B with the config's step on the same batches.
+    import torch
+
+    batches = torch.load(args.work / "model_step_batches.pt", weights_only=False)
+    report["model_step_parts"] = model_step_parts(root, batches)
+    probe = []
+    for _ in range(args.pairs):
+        config_step = model_step_s(root, batches=batches)["mean_s"]
+        narrow = model_step_s(root, batches=batches, overrides={"lstm_hidden_dim": LSTM_PROBE_WIDTH})["mean_s"]
+        probe.append({"config_s": config_step, "narrow_lstm_s": narrow, "ratio": config_step / narrow})
+    report["narrow_lstm_probe"] = {"lstm_hidden_dim": LSTM_PROBE_WIDTH, "pairs": probe}
     runs = {}
     for w in workers:  # A B per num_workers, side by side
         for fast in (False, True):
