@@ -165,7 +165,6 @@ STEP_PARTS = {
         "aten::cholesky_inverse",
         "aten::linalg_solve_triangular",
     ),
-    "AdamW (fused)": ("aten::_fused_adamw_",),
 }
 
 

@@ -6,9 +6,8 @@ import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-import torch
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.optim import AdamWConfig, OptimizerConfig
+from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 SEGMENTER_FEATURES = ("robot", "robot+objects", "all")
@@ -22,25 +21,6 @@ SKILL_EFFECTS = ("learnt", "clustered")
 SWITCH_FEATURES = ("robot+objects", "robot")
 MAX_ADAPT_DEMOS = 10
 GOAL_PREFIX = "goal."  # environment_state entries so named are the goal, not object state (the kitchen's)
-
-
-@OptimizerConfig.register_subclass("maseil_adamw")
-@dataclass
-class FusedAdamWConfig(AdamWConfig):
-    """LeRobot's AdamW, built with torch's fused kernel where every parameter's device has one (CPU, CUDA): one
-    pass over the parameters instead of a dozen elementwise ops per tensor (measured on the kitchen config's 38
-    tensors, 2 CPU threads: 0.88 -> 0.25 ms a step, a twentieth of the model step there). Same update rule; other
-    devices get the unfused one."""
-
-    def build(self, params) -> torch.optim.Optimizer:
-        params = list(params)
-        try:
-            return torch.optim.AdamW(params, **self._adamw_kwargs(), fused=True)
-        except RuntimeError:  # a device or dtype without the fused kernel
-            return torch.optim.AdamW(params, **self._adamw_kwargs())
-
-    def _adamw_kwargs(self) -> dict:
-        return {"lr": self.lr, "betas": self.betas, "eps": self.eps, "weight_decay": self.weight_decay}
 
 
 @PreTrainedConfig.register_subclass("maseil")
@@ -459,8 +439,8 @@ class MaseilConfig(PreTrainedConfig):
         if self.optimizer_weight_decay < 0 or self.optimizer_grad_clip_norm < 0:
             raise ValueError("optimizer_weight_decay, optimizer_grad_clip_norm: expected >= 0")
 
-    def get_optimizer_preset(self) -> FusedAdamWConfig:
-        return FusedAdamWConfig(
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
             lr=self.optimizer_lr,
             weight_decay=self.optimizer_weight_decay,
             grad_clip_norm=self.optimizer_grad_clip_norm,

@@ -188,25 +188,3 @@ def test_every_shipped_training_config_names_real_fields_that_validate(path):
     cfg.validate_features()
     for name, value in policy.items():
         assert getattr(cfg, name) == value, name
-
-
-def test_optimizer_preset_is_fused_adamw_with_the_unfused_update():
-    """The preset's fused AdamW takes the step torch's plain AdamW takes, from the same state; it is what lerobot-train
-    builds (the CLI resume test round-trips its registered name through train_config.json)."""
-    torch.manual_seed(0)
-    cfg = MaseilConfig(**FEATURES)
-    preset = cfg.get_optimizer_preset()
-    params = [torch.randn(5, 3, requires_grad=True), torch.randn(4, requires_grad=True)]
-    twins = [p.detach().clone().requires_grad_(True) for p in params]
-    fused = preset.build(params)
-    plain = torch.optim.AdamW(twins, lr=preset.lr, betas=preset.betas, eps=preset.eps, weight_decay=preset.weight_decay)
-    assert fused.defaults["fused"] and not plain.defaults["fused"]
-    for _ in range(3):
-        grads = [torch.randn_like(p) for p in params]
-        for group, opt in ((params, fused), (twins, plain)):
-            for p, g in zip(group, grads):
-                p.grad = g.clone()
-            opt.step()
-    for p, q in zip(params, twins):
-        torch.testing.assert_close(p, q, rtol=1e-6, atol=1e-7)
-    assert type(preset).get_choice_name(type(preset)) == "maseil_adamw"
