@@ -47,6 +47,8 @@ BIN = Path(sys.executable).parent
 # The commit issue 18 was measured at (its "today": model step 0.15 s), the baseline of the model step speed-up.
 FILED_AT = "a8d622c"
 LSTM_PROBE_WIDTH = 64  # the config's hierarchy LSTM is 128 wide
+# The preprocessed batches every model-step timing of one run shares (written by model_step_against).
+SAVED_BATCHES = "model_step_batches.pt"
 
 
 def training_data(work: Path) -> Path:
@@ -215,7 +217,7 @@ def model_step_against(root: Path, work: Path, commit: str, pairs: int, n_batche
         ).stdout
         subprocess.run(["tar", "-x", "-C", str(staging)], input=archive, check=True)
         os.replace(staging, trees["then"])
-    saved = work / "model_step_batches.pt"
+    saved = work / SAVED_BATCHES
     torch.save(preprocessed_batches(root, n_batches), saved)
     runs = []
     for _ in range(pairs):
@@ -425,7 +427,7 @@ def main() -> None:
     # the hierarchy encoder's cost, not the config), A B with the config's step on the same batches.
     import torch
 
-    batches = torch.load(args.work / "model_step_batches.pt", weights_only=False)
+    batches = torch.load(args.work / SAVED_BATCHES, weights_only=False)
     report["model_step_parts"] = model_step_parts(root, batches)
     probe = []
     for _ in range(args.pairs):
