@@ -3,6 +3,8 @@
 The lattice run-length predictive and the run-length filter always run compiled on CPU, each with a
 compiled adjoint for training; the smoother (no gradient) too. Where no compiler works, or LEROBOT_MASEIL_NATIVE=0, `available()` is False
 and the torch forms run instead, with the same result (tests hold the two to 1e-10 in float64).
+The lattice and the filter run in their input's precision (float32 or float64; other dtypes in float64), as
+the torch forms do; the smoother in float64.
 
 The shared object goes to a per-user cache (LEROBOT_MASEIL_CACHE, else $XDG_CACHE_HOME/lerobot_maseil, else
 ~/.cache/lerobot_maseil), named by a hash of the source, the flags and the machine, written to a temporary
@@ -41,6 +43,10 @@ _LINK_FLAGS = ("-shared", "-lm")
 # 12.4 ms on 2 Python threads, as on 1; 7.7 ms with the spin off). Without OpenMP support the library is
 # built without it, and _over_batch splits the batch over Python threads instead.
 _OPENMP_FLAGS = ("-fopenmp",)
+# The same source again, as the float32 kernels (names suffixed _f32), linked into the same library.
+_FLOAT32_FLAGS = ("-DMASEIL_FLOAT32", "-fsingle-precision-constant")
+# The precisions the lattice and the filter are built in, and their kernels' name suffixes.
+_SUFFIX = {torch.float64: "", torch.float32: "_f32"}
 _DISABLE_ENV = "LEROBOT_MASEIL_NATIVE"
 logger = logging.getLogger(__name__)
 
@@ -69,7 +75,13 @@ def _build(compiler: str, openmp: bool = True) -> Path:
     version = subprocess.run([compiler, "--version"], capture_output=True, text=True, check=True).stdout
     extra = _OPENMP_FLAGS if openmp else ()
     compile_flags, link_flags = _COMPILE_FLAGS + extra, _LINK_FLAGS + extra
-    parts = [source.decode(), " ".join(compile_flags + link_flags), version, platform.machine(), _cpu_signature()]
+    parts = [
+        source.decode(),
+        " ".join(compile_flags + _FLOAT32_FLAGS + link_flags),
+        version,
+        platform.machine(),
+        _cpu_signature(),
+    ]
     key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:16]
     target = _cache_dir() / f"moca-native-{key}.so"
     if target.exists():
@@ -77,18 +89,19 @@ def _build(compiler: str, openmp: bool = True) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, partial = tempfile.mkstemp(prefix=target.name + ".", suffix=".tmp", dir=target.parent)
     os.close(fd)
-    obj = partial[: -len(".tmp")] + ".o"
+    obj64, obj32 = (partial[: -len(".tmp")] + suffix for suffix in (".o", ".f32.o"))
     try:
         for command in (
-            [compiler, *compile_flags, str(_SOURCE), "-o", obj],
-            [compiler, obj, *link_flags, "-o", partial],
+            [compiler, *compile_flags, str(_SOURCE), "-o", obj64],
+            [compiler, *compile_flags, *_FLOAT32_FLAGS, str(_SOURCE), "-o", obj32],
+            [compiler, obj64, obj32, *link_flags, "-o", partial],
         ):
             proc = subprocess.run(command, capture_output=True, text=True)
             if proc.returncode != 0:
                 raise RuntimeError(f"{' '.join(command)} failed:\n{proc.stderr[-2000:]}")
         os.replace(partial, target)
     finally:
-        for leftover in (obj, partial):
+        for leftover in (obj64, obj32, partial):
             if os.path.exists(leftover):
                 os.unlink(leftover)
     return target
@@ -128,20 +141,23 @@ def _library() -> ctypes.CDLL | None:
         logger.warning("compiled MOCA kernels unavailable, inference runs in torch: %s", err)
         _unavailable["reason"] = ("build failed", f"{type(err).__name__}: {err}")
         return None
-    lattice = lib.maseil_lattice_log_predictive
-    lattice.restype = ctypes.c_int
-    lattice.argtypes = (
-        [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 6 + [ctypes.c_double, ctypes.POINTER(ctypes.c_double), ctypes.c_int]
-    )
-    lattice_adjoint = lib.maseil_lattice_backward
-    lattice_adjoint.restype = ctypes.c_int
-    lattice_adjoint.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_int64] * 6 + [ctypes.c_int]
-    filter_ = lib.maseil_run_length_filter
-    filter_.restype = None
-    filter_.argtypes = [ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_double] * 2 + [ctypes.c_int]
-    adjoint = lib.maseil_run_length_filter_backward
-    adjoint.restype = None
-    adjoint.argtypes = [ctypes.c_void_p] * 9 + [ctypes.c_int64] * 3 + [ctypes.c_int]
+    for suffix in _SUFFIX.values():
+        lattice = getattr(lib, "maseil_lattice_log_predictive" + suffix)
+        lattice.restype = ctypes.c_int
+        lattice.argtypes = (
+            [ctypes.c_void_p] * 3
+            + [ctypes.c_int64] * 6
+            + [ctypes.c_double, ctypes.POINTER(ctypes.c_double), ctypes.c_int]
+        )
+        lattice_adjoint = getattr(lib, "maseil_lattice_backward" + suffix)
+        lattice_adjoint.restype = ctypes.c_int
+        lattice_adjoint.argtypes = [ctypes.c_void_p] * 5 + [ctypes.c_int64] * 6 + [ctypes.c_int]
+        filter_ = getattr(lib, "maseil_run_length_filter" + suffix)
+        filter_.restype = None
+        filter_.argtypes = [ctypes.c_void_p] * 7 + [ctypes.c_int64] * 3 + [ctypes.c_double] * 2 + [ctypes.c_int]
+        adjoint = getattr(lib, "maseil_run_length_filter_backward" + suffix)
+        adjoint.restype = None
+        adjoint.argtypes = [ctypes.c_void_p] * 9 + [ctypes.c_int64] * 3 + [ctypes.c_int]
     smoother = lib.maseil_run_length_smoother
     smoother.restype = None
     smoother.argtypes = [ctypes.c_void_p] * 8 + [ctypes.c_int64] * 3 + [ctypes.c_double] + [ctypes.c_int]
@@ -211,8 +227,21 @@ def _over_batch(batch: int, run) -> list:
     return list(_pool(len(chunks), os.getpid()).map(lambda chunk: run(*chunk, 1), chunks))
 
 
+def _kernel_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The precision a kernel runs in for inputs of `dtype`: theirs where built in it, else float64."""
+    return dtype if dtype in _SUFFIX else torch.float64
+
+
+def _kernel(name: str, dtype: torch.dtype):
+    return getattr(_loaded(), name + _SUFFIX[dtype])
+
+
+def _as(x: Tensor, dtype: torch.dtype) -> Tensor:
+    return x.detach().to(dtype).contiguous()
+
+
 def _float64(x: Tensor) -> Tensor:
-    return x.detach().to(torch.float64).contiguous()
+    return _as(x, torch.float64)
 
 
 def _mask_bytes(mask: Tensor | None) -> Tensor | None:
@@ -234,6 +263,7 @@ def _loaded() -> ctypes.CDLL:
 def lattice_log_predictive(psi: Tensor, residual: Tensor, levels: int, runs: int) -> Tensor | None:
     """ll[b, t, r] less its constant log_norm, for r < levels (0 where r > t or r >= levels), (B, T, runs) in
     psi's dtype, differentiable with respect to psi and residual (the compiled adjoint); None if a variance < 0.5.
+    Runs in float32 for float32 psi: the caller keeps the torch lattice's float32 rule (F0 <= its bound).
 
     psi: (B, T, n_phi), residual: (B, T, n_y), CPU. The caller adds log_norm (a function of the noise
     variance, which it differentiates) where ll is defined.
@@ -245,17 +275,18 @@ def lattice_log_predictive(psi: Tensor, residual: Tensor, levels: int, runs: int
 class _Lattice(torch.autograd.Function):
     @staticmethod
     def forward(ctx, psi, residual, levels, runs):
-        lib = _loaded()
-        psi64, residual64 = _float64(psi), _float64(residual)
-        batch, steps, n_phi = psi64.shape
-        n_y = residual64.shape[-1]
-        ll = psi64.new_zeros(batch, steps, runs)
+        dtype = _kernel_dtype(psi.dtype)
+        lattice = _kernel("maseil_lattice_log_predictive", dtype)
+        psi_k, residual_k = _as(psi, dtype), _as(residual, dtype)
+        batch, steps, n_phi = psi_k.shape
+        n_y = residual_k.shape[-1]
+        ll = psi_k.new_zeros(batch, steps, runs)
 
         def run(lo: int, hi: int, threads: int) -> float:
             min_var = ctypes.c_double()
-            status = lib.maseil_lattice_log_predictive(
-                _address(psi64, lo * steps * n_phi),
-                _address(residual64, lo * steps * n_y),
+            status = lattice(
+                _address(psi_k, lo * steps * n_phi),
+                _address(residual_k, lo * steps * n_y),
                 _address(ll, lo * steps * runs),
                 hi - lo,
                 steps,
@@ -273,22 +304,22 @@ class _Lattice(torch.autograd.Function):
 
         min_var = torch.tensor(min(_over_batch(batch, run), default=1.0), dtype=torch.float64)
         ctx.mark_non_differentiable(min_var)
-        ctx.save_for_backward(psi64, residual64)
+        ctx.save_for_backward(psi_k, residual_k)
         ctx.levels, ctx.dtypes = levels, (psi.dtype, residual.dtype)
         return ll.to(psi.dtype), min_var
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_ll, _grad_min_var):
-        lib = _loaded()
         psi, residual = ctx.saved_tensors
+        adjoint = _kernel("maseil_lattice_backward", psi.dtype)
         batch, steps, n_phi = psi.shape
         n_y, runs = residual.shape[-1], grad_ll.shape[-1]
-        grad_ll = _float64(grad_ll)
+        grad_ll = _as(grad_ll, psi.dtype)
         grad_psi, grad_residual = torch.zeros_like(psi), torch.empty_like(residual)
 
         def run(lo: int, hi: int, threads: int) -> None:
-            status = lib.maseil_lattice_backward(
+            status = adjoint(
                 _address(psi, lo * steps * n_phi),
                 _address(residual, lo * steps * n_y),
                 _address(grad_ll, lo * steps * runs),
@@ -312,8 +343,8 @@ class _Lattice(torch.autograd.Function):
 def run_length_filter(
     log_predictive: Tensor, log_hazard: Tensor, log_stay: Tensor, mask: Tensor | None, log_zero: float, exp_floor: float
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """(nll (B, T), log_belief (B, T, R), log_posterior (B, T, R)) as moca.run_length_filter, in the input's
-    dtype, differentiable with respect to log_predictive, log_hazard and log_stay (the compiled adjoint).
+    """(nll (B, T), log_belief (B, T, R), log_posterior (B, T, R)) as moca.run_length_filter, in (and computed in)
+    the input's dtype, differentiable with respect to log_predictive, log_hazard and log_stay (the compiled adjoint).
 
     log_predictive: (B, T, R); log_hazard, log_stay: (B, 1); mask: (B, T) bool or None.
     """
@@ -323,19 +354,20 @@ def run_length_filter(
 class _Filter(torch.autograd.Function):
     @staticmethod
     def forward(ctx, log_predictive, log_hazard, log_stay, mask, log_zero, exp_floor):
-        lib = _loaded()
-        ll = _float64(log_predictive)
+        dtype = _kernel_dtype(log_predictive.dtype)
+        filter_ = _kernel("maseil_run_length_filter", dtype)
+        ll = _as(log_predictive, dtype)
         batch, steps, runs = ll.shape
-        log_hazard64, log_stay64 = _float64(log_hazard.reshape(batch)), _float64(log_stay.reshape(batch))
+        log_hazard_k, log_stay_k = _as(log_hazard.reshape(batch), dtype), _as(log_stay.reshape(batch), dtype)
         mask_bytes = _mask_bytes(mask)
         nll, log_belief, log_posterior = ll.new_empty(batch, steps), torch.empty_like(ll), torch.empty_like(ll)
 
         def run(lo: int, hi: int, threads: int) -> None:
             row, cell = lo * steps * runs, lo * steps
-            lib.maseil_run_length_filter(
+            filter_(
                 _address(ll, row),
-                _address(log_hazard64, lo),
-                _address(log_stay64, lo),
+                _address(log_hazard_k, lo),
+                _address(log_stay_k, lo),
                 _address(mask_bytes, cell),
                 _address(nll, cell),
                 _address(log_belief, row),
@@ -357,17 +389,17 @@ class _Filter(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad_nll, grad_belief, grad_posterior):
-        lib = _loaded()
         (log_posterior,) = ctx.saved_tensors
+        adjoint = _kernel("maseil_run_length_filter_backward", log_posterior.dtype)
         batch, steps, runs = log_posterior.shape
-        grads = [None if g is None else _float64(g) for g in (grad_nll, grad_belief, grad_posterior)]
+        grads = [None if g is None else _as(g, log_posterior.dtype) for g in (grad_nll, grad_belief, grad_posterior)]
         grad_ll = torch.empty_like(log_posterior)
         grad_hazard, grad_stay = log_posterior.new_empty(batch), log_posterior.new_empty(batch)
         scratch = log_posterior.new_empty(batch, 2 * runs)
 
         def run(lo: int, hi: int, threads: int) -> None:
             row, cell = lo * steps * runs, lo * steps
-            lib.maseil_run_length_filter_backward(
+            adjoint(
                 _address(log_posterior, row),
                 _address(ctx.mask_bytes, cell),
                 _address(grads[0], cell),

@@ -202,9 +202,10 @@ def _blocked_log_predictive(
     return torch.where(reachable, ll, torch.zeros((), dtype=dtype))
 
 
-# float32 keeps ~7 digits; the lattice reaches a conditional variance >= 1 by downdating from the prior one,
-# F0 = 1 + |psi|^2, and so loses ~log10(F0) of them (measured: max error ~2e-5 F0 nats per entry at B=8,
-# T=250, R=100; trained kitchen segmenters have F0 ~ 40). Past this F0 it works in float64.
+# float32 keeps ~7 digits (in this form and in the compiled float32 kernel alike); the lattice reaches a
+# conditional variance >= 1 by downdating from the prior one, F0 = 1 + |psi|^2, and so loses ~log10(F0) of
+# them (measured: max error ~2e-5 F0 nats per entry at B=8, T=250, R=100; trained kitchen segmenters have
+# F0 ~ 40). Past this F0 it works in float64.
 _LATTICE_FLOAT32_MAX_PRIOR_VAR = 1e3
 
 
@@ -218,15 +219,15 @@ def _lattice_log_predictive(
     levels = min(max_run_length, steps)
     log_norm = -0.5 * (alpaca.LOG_2PI + prior.noise_var.log()).sum()
     reachable = torch.arange(levels, device=phi.device)[:, None, None] <= torch.arange(steps, device=phi.device)
+    prior_var = 1 + psi.detach().square().sum(-1)  # F(b, b) = G(b, b), (B, T); its gradient is _Lattice's job
+    if phi.dtype == torch.float32 and bool(prior_var.max() > _LATTICE_FLOAT32_MAX_PRIOR_VAR):
+        return None
     if _native.serves(psi, residual, differentiable=True):
-        ll = _native.lattice_log_predictive(psi, residual, levels, max_run_length)  # float64 inside: no float32 rule
+        ll = _native.lattice_log_predictive(psi, residual, levels, max_run_length)  # in psi's precision
         if ll is None:
             return None
         defined = F.pad(reachable.permute(1, 2, 0), (0, max_run_length - levels)).to(ll.dtype)  # (1, T, R)
         return ll + log_norm * defined
-    prior_var = 1 + psi.detach().square().sum(-1)  # F(b, b) = G(b, b), (B, T); its gradient is _Lattice's job
-    if phi.dtype == torch.float32 and bool(prior_var.max() > _LATTICE_FLOAT32_MAX_PRIOR_VAR):
-        return None
     if torch.is_grad_enabled() and (psi.requires_grad or residual.requires_grad):
         sq_innovation, variance = _Lattice.apply(psi, residual, prior_var, levels)  # (L, B, T) each, L = min(R, T)
     else:

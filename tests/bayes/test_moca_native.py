@@ -95,17 +95,34 @@ def test_compiled_kernels_give_the_torch_forms_numbers(batch, steps, runs, n_phi
         assert torch.allclose(compiled[name], want, rtol=1e-10, atol=1e-10), name
 
 
-def test_float32_in_float32_out_with_float64_accuracy():
+def test_float32_kernels_are_as_accurate_as_the_torch_float32_forms():
+    """float32 in, float32 out, computed in float32 (the float32 kernels): against float64, no worse than the
+    torch forms in float32 (moca.py's specification in that precision) and within the lattice's float32 rule
+    (~2e-5 F0 nats per entry); the gradients too."""
     prior = alpaca.AlpacaPrior(4, 2)()
     g = torch.Generator().manual_seed(3)
     phi, y = 3 * torch.randn(3, 80, 4, generator=g), torch.randn(3, 80, 2, generator=g)
-    got = _outputs(*_inference(prior, phi, y, 40, -3.0, None))
+    prior_var_max = float((1 + (phi @ prior.cov_cholesky.detach()).square().sum(-1)).max())  # F0, ~150 here
+
+    def outputs_and_gradient(prior, phi, y):
+        phi = phi.clone().requires_grad_()
+        ll = moca.run_length_log_predictive(prior, phi, y, 40)
+        filtered = moca.run_length_filter(ll, -3.0)
+        (gradient,) = torch.autograd.grad(filtered.nll.sum(), phi)
+        return _outputs(*_inference(prior, phi.detach(), y, 40, -3.0, None)), gradient
+
+    compiled, compiled_grad = outputs_and_gradient(prior, phi, y)
     with _native.torch_only():
-        want = _outputs(*_inference(prior.double(), phi.double(), y.double(), 40, -3.0, None))
+        torch32, torch32_grad = outputs_and_gradient(prior, phi, y)
+        want, want_grad = outputs_and_gradient(prior.double(), phi.double(), y.double())
     for name in ("ll", "nll", "changepoint_prob"):
-        assert got[name].dtype == torch.float32, name
-        # float32 rounding of float64 results: |ll| reaches ~1e2 here, float32 keeps ~7 digits
-        assert torch.allclose(got[name].double(), want[name], rtol=1e-6, atol=1e-5), name
+        assert compiled[name].dtype == torch.float32, name
+        error = (compiled[name].double() - want[name]).abs().max()
+        assert error <= 2 * (torch32[name].double() - want[name]).abs().max() + 1e-6, name
+    assert (compiled["ll"].double() - want["ll"]).abs().max() <= 2e-5 * prior_var_max
+    gradient_error = (compiled_grad.double() - want_grad).norm() / want_grad.norm()
+    assert compiled_grad.dtype == torch.float32
+    assert gradient_error <= 2 * (torch32_grad.double() - want_grad).norm() / want_grad.norm() + 1e-6
 
 
 @contextlib.contextmanager
