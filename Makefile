@@ -81,7 +81,7 @@ bench-kitchen-quick: $(STAMP)
 	$(PY) -m lerobot_maseil.experiments.kitchen_benchmark --quick
 
 # lerobot-train's wall per step against the model's own step, LeRobot's reads vs the plugin's (fast_windows), per
-# num_workers (~5 min on 2 cores; BENCH_TRAIN_ARGS=--full adds the config's 20,000 steps, ~24 min); writes
+# num_workers (~5 min on 2 cores; BENCH_TRAIN_ARGS=--full adds the config's 20,000 steps, ~17 min); writes
 # benchmarks/results/train.{json,md}. Run it on a quiet machine: it times the whole CPU.
 BENCH_TRAIN_ARGS ?=
 bench-train: $(STAMP)
