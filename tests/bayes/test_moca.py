@@ -213,17 +213,16 @@ def test_float32_inputs_too_ill_conditioned_for_float32_get_the_float64_answer(m
 
 
 @pytest.mark.parametrize("scale", [1.0, 3.0, 6.0, 9.0])
-def test_float32_lattice_error_stays_within_its_stated_precision(scale):
-    """The torch lattice downdates from F0 = 1 + |psi|^2: float32 error ~ eps F0 nats, float64 past its limit.
-    (The compiled one computes in float64: tests/bayes/test_moca_native.py.)"""
-    from lerobot_maseil.bayes import _native, alpaca
+def test_float32_lattice_error_stays_within_its_stated_precision(scale, kernels):
+    """The lattice, torch form and compiled float32 kernel alike, downdates from F0 = 1 + |psi|^2: float32 error
+    ~ eps F0 nats, float64 past its limit."""
+    from lerobot_maseil.bayes import alpaca
 
     prior = alpaca.AlpacaPrior(3, 2)()
     g = torch.Generator().manual_seed(1)
     phi, y = scale * torch.randn(4, 60, 3, generator=g), torch.randn(4, 60, 2, generator=g)
     with torch.no_grad():
-        with _native.torch_only():
-            got = moca.run_length_log_predictive(prior, phi, y, 30, method="lattice")
+        got = moca.run_length_log_predictive(prior, phi, y, 30, method="lattice")
         want = moca.run_length_log_predictive(prior.double(), phi.double(), y.double(), 30, method="recursive")
         prior_var = float((1 + (phi @ prior.cov_cholesky).square().sum(-1)).max())
     error = float((got.double() - want).abs().max())
