@@ -259,23 +259,24 @@ def lerobot_train(
     policy_args: tuple[str, ...] = (f"--config_path={CONFIG}",),
 ) -> dict:
     """The real lerobot-train for `steps` steps (the MASEIL config unless `policy_args` says otherwise): its
-    logged per-step update and data times."""
-    out = Path(tempfile.mkdtemp(dir=work)) / "run"
-    args = [
-        str(BIN / "lerobot-train"),
-        *policy_args,
-        f"--dataset.root={root}",
-        "--dataset.repo_id=local/bench_train",
-        f"--output_dir={out}",
-        f"--steps={steps}",
-        f"--save_freq={steps}",
-        f"--log_freq={log_freq}",
-        f"--num_workers={num_workers}",
-    ]
+    logged per-step update and data times. Its output directory (checkpoints of every run) is removed after."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "LEROBOT_MASEIL_FAST_WINDOWS": str(int(fast))}
-    start = time.perf_counter()
-    done = subprocess.run(args, capture_output=True, text=True, env=env)
-    wall = time.perf_counter() - start
+    with tempfile.TemporaryDirectory(dir=work) as scratch:
+        out = Path(scratch) / "run"
+        args = [
+            str(BIN / "lerobot-train"),
+            *policy_args,
+            f"--dataset.root={root}",
+            "--dataset.repo_id=local/bench_train",
+            f"--output_dir={out}",
+            f"--steps={steps}",
+            f"--save_freq={steps}",
+            f"--log_freq={log_freq}",
+            f"--num_workers={num_workers}",
+        ]
+        start = time.perf_counter()
+        done = subprocess.run(args, capture_output=True, text=True, env=env)
+        wall = time.perf_counter() - start
     if done.returncode != 0:
         raise RuntimeError(f"lerobot-train failed ({done.returncode}):\n{done.stderr[-3000:]}")
     log = done.stdout + done.stderr
