@@ -20,7 +20,7 @@ if TYPE_CHECKING:  # for annotations only: modeling_maseil does not import this 
 Demo = dict[str, Tensor]
 
 
-def _demo_batch(
+def demo_batch(
     observations: Demo | list[Demo], actions: Tensor | list[Tensor]
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Pad 1-10 demos into (state (B, T, ds), env_state (B, T, de), action (B, T, da), mask (B, T))."""
@@ -60,7 +60,7 @@ def _aligned_plan_step(model: Maseil, state: Tensor, env_state: Tensor, mask: Te
 
 
 def _given_per_step(name: str, values: Tensor | list[Tensor], mask: Tensor, dtype: torch.dtype) -> Tensor:
-    """Pad 1-10 per-demo per-step values (T_i,) of `dtype` into (B, T) like `_demo_batch`, checking lengths."""
+    """Pad 1-10 per-demo per-step values (T_i,) of `dtype` into (B, T) like `demo_batch`, checking lengths."""
     per_demo = [values] if isinstance(values, Tensor) else list(values)
     lengths = mask.sum(-1).tolist()
     kind = str(dtype).removeprefix("torch.")
@@ -136,18 +136,15 @@ def adapt(
     """
     model, cfg = policy.model, policy.config
     policy.eval()
-    state, env_state, action, mask = _demo_batch(observations, actions)
+    state, env_state, action, mask = demo_batch(observations, actions)
     n_demos = state.shape[0]
     if changepoints is None:
         changepoints = estep.e_step(model, state, env_state, action, mask).changepoints
     else:
         changepoints = _given_per_step("changepoints", changepoints, mask, torch.bool)
     segments, seg_phi, seg_action, hier = model.gather(state, env_state, action, changepoints, mask)
-    if skills is None and cfg.skill_assignment == "exact":
-        # argmax_z p(z | segment) under a uniform p(z): every segment under every head in closed form, (S,)
-        skills = model.segment_log_likelihood(segments, seg_phi, seg_action, hier).argmax(-1)
-    elif skills is None:
-        skills = model.skill_log_posterior(hier).argmax(-1)  # PCOC's MAP skill of each segment, (S,)
+    if skills is None:
+        skills = model.map_skills(cfg.skill_assignment, segments, seg_phi, seg_action, hier)  # (S,)
     else:
         per_step = _given_per_step("skills", skills, mask, torch.long)  # (B, T)
         if bool(((per_step < 0) | (per_step >= cfg.n_skills))[mask].any()):

@@ -217,6 +217,13 @@ class Maseil(nn.Module):
         # per training step on kitchen windows), and one padded batch runs every segment to the longest.
         return self.projection(last_outputs(self.lstm, segments.values, segments.lengths))
 
+    def map_skills(self, rule: str, segments: Segments, seg_phi: Tensor, seg_action: Tensor, hier: Segments) -> Tensor:
+        """Each gathered segment's MAP skill (S,) by the skill_assignment `rule`: "pcoc" (PCOC's class on the
+        LSTM embedding) or "exact" (argmax_z p(z | segment) under a uniform p(z), every head in closed form)."""
+        if rule == "exact":
+            return self.segment_log_likelihood(segments, seg_phi, seg_action, hier).argmax(-1)
+        return self.skill_log_posterior(hier).argmax(-1)
+
     def skill_log_posterior(self, segments: Segments) -> Tensor:
         """log q(z | h_j) for every segment and skill, (S, N), from PCOC's prior statistics."""
         stats = self.pcoc()
