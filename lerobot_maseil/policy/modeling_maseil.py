@@ -138,10 +138,20 @@ class Maseil(nn.Module):
             mean_init_std=config.head_init_std,
             shared_cov=config.shared_head_covariance,
         )
-        # Hierarchy: LSTM over a segment's (robot state, object state, action) -> PCOC embedding.
-        self.lstm = nn.LSTM(config.hierarchy_input_dim, config.lstm_hidden_dim, config.lstm_n_layers, batch_first=True)
-        self.projection = nn.Linear(config.lstm_hidden_dim, config.embedding_dim)
-        self.pcoc = pcoc.PcocPrior(config.n_skills, config.embedding_dim, mean_init_std=config.pcoc_init_std)
+        # Hierarchy: LSTM over a segment's (robot state, object state, action) -> PCOC embedding. Its weights come
+        # from a random stream of its own (seeded by one draw of the global one), so that its size leaves every
+        # later draw as it was (the effect model, the clustering, lerobot-train's batch order): under
+        # skill_posterior="exact", where it sends no gradient to the heads, two trainings that differ only in the
+        # encoder then train the same heads and differ only in what PCOC names (a paired comparison, not two
+        # draws of a training).
+        encoder_seed = int(torch.randint(0, 2**62, ()))
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(encoder_seed)
+            self.lstm = nn.LSTM(
+                config.hierarchy_input_dim, config.lstm_hidden_dim, config.lstm_n_layers, batch_first=True
+            )
+            self.projection = nn.Linear(config.lstm_hidden_dim, config.embedding_dim)
+            self.pcoc = pcoc.PcocPrior(config.n_skills, config.embedding_dim, mean_init_std=config.pcoc_init_std)
         # What each skill does to the objects: one diagonal Gaussian per skill over a segment's object change,
         # only with skill_effect_weight (older checkpoints hold no such weights).
         if config.skill_effect_weight:

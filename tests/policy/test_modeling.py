@@ -218,6 +218,38 @@ def test_the_exact_skill_posterior_is_the_nelbo_at_its_minimum_and_pcoc_learns_i
     assert bool(pcoc_grad.abs().sum() > 0)
 
 
+@pytest.mark.parametrize("posterior", ["exact", "pcoc"])
+def test_the_hierarchy_encoders_size_changes_the_heads_training_only_through_pcoc(posterior):
+    """The LSTM, projection and PCOC draw their initial weights from a stream of their own: two policies that differ
+    only in the encoder start with the same segmenter and heads and leave the global random stream in the same
+    state. Under skill_posterior="exact" (no gradient from PCOC to the heads) they then train the same segmenter
+    and heads step for step, bit for bit; under "pcoc", where q(z | h) weights the heads, they do not."""
+    batches = [make_batch(seed) for seed in (1, 2, 3)]
+
+    def train(**encoder) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        policy = make_policy(skill_posterior=posterior, **encoder)
+        after_init = torch.rand(4)  # the global stream right after the policy is built
+        optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-2)
+        for batch in batches:
+            loss, _ = policy.forward(batch)
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad()
+        rest = {n: p.detach().clone() for n, p in policy.model.named_parameters() if n.split(".")[0] in REST}
+        return rest, after_init
+
+    REST = ("segmenter", "primitive_backbone", "primitive_prior")
+    narrow, stream_narrow = train(lstm_hidden_dim=8, lstm_n_layers=2)
+    wide, stream_wide = train(lstm_hidden_dim=16, lstm_n_layers=1, embedding_dim=5)
+    assert torch.equal(stream_narrow, stream_wide)
+    assert narrow.keys() == wide.keys() and len(narrow) > 0
+    same = {n: torch.equal(narrow[n], wide[n]) for n in narrow}
+    if posterior == "exact":
+        assert all(same.values()), [n for n, ok in same.items() if not ok]
+    else:
+        assert not all(same.values())
+
+
 def test_the_segmenter_has_its_own_feature_size():
     """segmenter_n_phi sizes the E-step's backbone and prior only; None keeps n_phi for both."""
     policy = make_policy(n_phi=6, segmenter_n_phi=4)
