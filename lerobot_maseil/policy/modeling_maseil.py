@@ -140,10 +140,12 @@ class Maseil(nn.Module):
         )
         # Hierarchy: LSTM over a segment's (robot state, object state, action) -> PCOC embedding. Its weights come
         # from a random stream of its own (seeded by one draw of the global one), so that its size leaves every
-        # later draw as it was (the effect model, the clustering, lerobot-train's batch order): under
-        # skill_posterior="exact", where it sends no gradient to the heads, two trainings that differ only in the
-        # encoder then train the same heads and differ only in what PCOC names (a paired comparison, not two
-        # draws of a training).
+        # later draw as it was (the effect model, the clustering, lerobot-train's batch order): two trainings that
+        # differ only in the encoder start from the same heads on the same batches, and under
+        # skill_posterior="exact" (no gradient from PCOC to the heads) train the same heads as long as nothing
+        # couples them. Under lerobot-train they still drift apart (measured: heads 70-110 % apart after 4,000
+        # kitchen steps, 128- against 64-wide LSTM): the clip of the global gradient norm takes the encoder's
+        # early gradients in, and the training amplifies any difference (not yet told apart from nondeterminism).
         encoder_seed = int(torch.randint(0, 2**62, ()))
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(encoder_seed)
