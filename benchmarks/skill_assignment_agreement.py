@@ -14,6 +14,7 @@ read. Writes JSON (per run and cell) and prints one line per run:
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from pathlib import Path
 
@@ -27,11 +28,17 @@ from lerobot_maseil.policy.adaptation import demo_batch
 from lerobot_maseil.policy.checkpoint import load_checkpoint
 
 
+@functools.lru_cache(maxsize=1)
+def _policy(checkpoint: str):
+    """The checkpoint's policy (eval mode) and preprocessor, loaded once for the cells of a seed that share it."""
+    policy, preprocessor, _ = load_checkpoint(checkpoint)
+    return policy.eval(), preprocessor
+
+
 @torch.no_grad()
 def cell_agreement(checkpoint: str, demos: str, n_demos: int) -> tuple[int, int]:
     """(segments whose PCOC MAP skill is the exact posterior's, segments) over the demos' segments."""
-    policy, preprocessor, _ = load_checkpoint(checkpoint)
-    policy.eval()
+    policy, preprocessor = _policy(checkpoint)
     model = policy.model
     normalised = [preprocessor(dict(d)) for d in read_episodes(demos, range(n_demos))]
     observations = [{k: d[k] for k in (OBS_STATE, OBS_ENV_STATE) if k in d} for d in normalised]
